@@ -1,0 +1,129 @@
+"""Static training configuration and traced hyperparameters.
+
+`TrainConfig` fixes the shape of the compiled program (environment, horizon, buffer and
+network sizes, algorithm, exploration kind): it is a frozen, hashable dataclass, so it can
+be closed over by `jax.jit`. `HParams` holds the scalars a sweep varies (learning rates,
+tau, gamma, noise); they are traced leaves, so one compiled program serves every member of
+a `vmap`ped sweep.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+ALGOS = ("naf", "ddpg")
+EXPLORATIONS = ("gaussian", "ou", "pinv")
+BACKENDS = ("mjx", "generalized", "positional", "spring")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+  """Everything that fixes shapes or program structure (static under jit)."""
+
+  env: str = "ant"
+  backend: str = "mjx"
+  horizon: int = 0  # T; 0 = the task's default
+  episodes: int = 0  # training length in episodes of T steps; 0 = the task's default
+  episodes_per_chunk: int = 1  # one compiled train_step runs this many * T env steps
+  buffer_capacity: int = 1_000_000  # replay R (DDPG's 1e6)
+  batch_size: int = 64
+  updates_per_step: int = 5  # I, for NAF and DDPG alike
+  min_replay: int = 0  # no updates until R holds this many transitions; 0 = batch_size
+  hidden: tuple[int, ...] = (200, 200)
+  batch_norm: bool = False
+  shared_trunk: bool = False  # NAF: one trunk for V, mu, L instead of three nets
+  algo: str = "naf"
+  exploration: str = "ou"
+  pinv_start_step: int = 0  # locally invariant noise only after this many env steps
+  l_diag_bound: float = 5.0  # |pre-activation| of L's diagonal before exp (overflow guard)
+  eval_every: int = 5  # episodes between test episodes with the deterministic mu(x)
+  eval_episodes: int = 5
+  seed: int = 0
+
+  def validate(self) -> "TrainConfig":
+    """Raises ValueError naming the first impossible field; returns self."""
+    from jaxnaf import envs  # local: envs imports brax, config must stay light
+
+    def bad(field, why):
+      raise ValueError(f"{field}: {why}")
+
+    if self.env not in envs.names():
+      bad("env", f"unknown environment {self.env!r}; valid: {', '.join(envs.names())}")
+    if self.backend not in BACKENDS:
+      bad("backend", f"unknown backend {self.backend!r}; valid: {', '.join(BACKENDS)}")
+    if self.algo not in ALGOS:
+      bad("algo", f"unknown algorithm {self.algo!r}; valid: {', '.join(ALGOS)}")
+    if self.exploration not in EXPLORATIONS:
+      bad("exploration",
+          f"unknown exploration {self.exploration!r}; valid: {', '.join(EXPLORATIONS)}")
+    if self.exploration == "pinv" and self.algo != "naf":
+      bad("exploration", "'pinv' draws noise from NAF's P(x)^-1; it needs --algo naf")
+    for f in ("horizon", "episodes", "min_replay", "pinv_start_step"):
+      if getattr(self, f) < 0:
+        bad(f, f"must be >= 0, got {getattr(self, f)}")
+    for f in ("episodes_per_chunk", "buffer_capacity", "batch_size", "updates_per_step",
+              "eval_every", "eval_episodes"):
+      if getattr(self, f) < 1:
+        bad(f, f"must be >= 1, got {getattr(self, f)}")
+    if not self.hidden or any(h < 1 for h in self.hidden):
+      bad("hidden", f"needs one or more positive layer widths, got {self.hidden}")
+    if self.algo == "ddpg" and len(self.hidden) < 2:
+      bad("hidden", "DDPG's critic takes the action at its second layer: needs >= 2 layers")
+    if self.batch_size > self.buffer_capacity:
+      bad("batch_size", f"{self.batch_size} is larger than buffer_capacity "
+          f"{self.buffer_capacity}: no batch could ever be sampled")
+    if self.min_replay > self.buffer_capacity:
+      bad("min_replay", f"{self.min_replay} exceeds buffer_capacity {self.buffer_capacity}")
+    if self.min_replay and self.min_replay < self.batch_size:
+      bad("min_replay", f"{self.min_replay} is below batch_size {self.batch_size}")
+    if not (0 < self.l_diag_bound <= 40) or not math.isfinite(self.l_diag_bound):
+      bad("l_diag_bound", f"must be in (0, 40] so exp() stays finite, got {self.l_diag_bound}")
+    if self.shared_trunk and self.algo != "naf":
+      bad("shared_trunk", "applies to NAF's V, mu and L heads only")
+    return self
+
+  @property
+  def warmup(self) -> int:
+    """Transitions in R before the first update."""
+    return self.min_replay or self.batch_size
+
+
+class HParams(NamedTuple):
+  """Traced hyperparameters (scalars; a sweep stacks them along a leading axis)."""
+
+  lr: jax.Array = 1e-3  # Adam, NAF's Q (DDPG's critic)
+  actor_lr: jax.Array = 1e-4  # Adam, DDPG's actor (unused by NAF)
+  tau: jax.Array = 1e-3  # soft target update
+  gamma: jax.Array = 0.99
+  noise_scale: jax.Array = 0.3  # u = mu(x) + noise_scale * n_t
+  ou_theta: jax.Array = 0.15  # DDPG's OU process
+  ou_sigma: jax.Array = 0.2
+  pinv_temperature: jax.Array = 0.0  # c in N(0, c P^-1); 0 = rescale adaptively
+  weight_decay: jax.Array = 0.0  # L2 on critic weights (DDPG used 1e-2)
+
+  def validate(self) -> "HParams":
+    """Raises ValueError naming the first impossible hyperparameter; returns self."""
+    rules = {
+        "lr": (lambda v: v > 0, "must be > 0"),
+        "actor_lr": (lambda v: v > 0, "must be > 0"),
+        "tau": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
+        "gamma": (lambda v: 0 <= v < 1, "must be in [0, 1)"),
+        "noise_scale": (lambda v: v >= 0, "must be >= 0"),
+        "ou_theta": (lambda v: v > 0, "must be > 0"),
+        "ou_sigma": (lambda v: v >= 0, "must be >= 0"),
+        "pinv_temperature": (lambda v: v >= 0, "must be >= 0 (0 = adaptive)"),
+        "weight_decay": (lambda v: v >= 0, "must be >= 0"),
+    }
+    for name, (ok, why) in rules.items():
+      v = jnp.asarray(getattr(self, name))
+      if not bool(jnp.all(jnp.isfinite(v))) or not bool(jnp.all(ok(v))):
+        raise ValueError(f"{name}: {why}, got {v.tolist()}")
+    return self
+
+  def as_arrays(self, dtype=jnp.float32) -> "HParams":
+    return HParams(*(jnp.asarray(v, dtype) for v in self))

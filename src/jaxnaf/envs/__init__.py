@@ -1,0 +1,73 @@
+"""Tasks: one interface over the environments the trainer runs on.
+
+A `Task` gives pure `reset(key) -> State` and `step(State, u) -> State` (brax's `State`:
+`obs`, `reward`, `done`, physics in `pipeline_state`), the observation and action sizes,
+the action bounds, and the horizon T of one episode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Callable
+
+import numpy as np
+
+from jaxnaf.envs.brax_envs import BRAX_TASKS, make_brax
+
+
+def names() -> list[str]:
+  return sorted(BRAX_TASKS)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Task:
+  name: str
+  backend: str
+  horizon: int  # T: steps per episode (an episode also ends early where `terminates`)
+  obs_size: int
+  action_size: int
+  action_low: np.ndarray  # [du]
+  action_high: np.ndarray  # [du]
+  terminates: bool  # whether `done` can end an episode before T
+  dt: float
+  reset: Callable[[Any], Any]
+  step: Callable[[Any, Any], Any]
+
+
+@functools.lru_cache(maxsize=None)
+def make(name: str, backend: str = "mjx", horizon: int = 0) -> Task:
+  """Builds the task `name`; `horizon` 0 keeps its default T."""
+  if name not in BRAX_TASKS:
+    raise ValueError(f"env: unknown environment {name!r}; valid: {', '.join(names())}")
+  env, backend, default_t, terminates = make_brax(name, backend)
+  ctrl = np.asarray(env.sys.mj_model.actuator_ctrlrange, np.float32)
+  limited = np.asarray(env.sys.mj_model.actuator_ctrllimited, bool)
+  # Unlimited actuators get [-1, 1], the range every Brax policy assumes.
+  low = np.where(limited, ctrl[:, 0], -1.0).astype(np.float32)
+  high = np.where(limited, ctrl[:, 1], 1.0).astype(np.float32)
+  return Task(
+      name=name,
+      backend=backend,
+      horizon=horizon or default_t,
+      obs_size=int(env.observation_size),
+      action_size=int(env.action_size),
+      action_low=low,
+      action_high=high,
+      terminates=terminates,
+      dt=float(env.dt),
+      reset=lambda key: _canonical(env.reset(key)),
+      step=lambda state, u: _canonical(env.step(state, u)),
+  )
+
+
+def _canonical(state):
+  """Every leaf a strongly typed array, so reset and step states are one carry type."""
+  import jax
+  import jax.numpy as jnp
+
+  def strong(a):
+    a = jnp.asarray(a)
+    return jnp.asarray(a, dtype=a.dtype)
+
+  return jax.tree.map(strong, state)

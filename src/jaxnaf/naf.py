@@ -1,0 +1,83 @@
+"""Normalized Advantage Functions (paper, Algorithm 1): Q-function, loss and update.
+
+Q(x, u) = V(x) + A(x, u),   A(x, u) = -1/2 ||L(x)^T (u - mu(x))||^2   (eq. 4-5)
+so argmax_u Q = mu(x) and Q(x, mu(x)) = V(x). Targets y = r + gamma V'(x') use a target
+network with soft updates theta' <- tau theta + (1 - tau) theta'; the loss is the mean
+squared error (y - Q)^2; the optimiser is Adam with the learning rate a traced leaf.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from jaxnaf import networks
+from jaxnaf.learner import (Learner, LearnerState, adam_step, copy as _copy, guarded, l2_penalty,
+                            soft_update)
+
+
+def advantage(mu: jax.Array, l_mat: jax.Array, u: jax.Array) -> jax.Array:
+  """A = -1/2 ||L^T (u - mu)||^2. mu, u: [B, du]; L: [B, du, du] -> [B]."""
+  z = jnp.einsum("bij,bi->bj", l_mat, u - mu)  # L^T (u - mu)
+  return -0.5 * jnp.sum(z**2, -1)
+
+
+def precision(l_mat: jax.Array) -> jax.Array:
+  """P = L L^T: [..., du, du]."""
+  return l_mat @ jnp.swapaxes(l_mat, -1, -2)
+
+
+def make(cfg, task) -> Learner:
+  bounds = (jnp.asarray(task.action_low), jnp.asarray(task.action_high))
+  bn = cfg.batch_norm
+
+  def heads(params, stats, x, train):
+    return networks.naf_apply(params, stats, x, train, bounds, cfg.l_diag_bound)
+
+  def init(key) -> LearnerState:
+    params, stats = networks.naf_init(key, task.obs_size, task.action_size, cfg.hidden, bn,
+                                      cfg.shared_trunk)
+    opt_state = optax.scale_by_adam().init(params)
+    return LearnerState(params, stats, _copy(params), _copy(stats), opt_state,
+                        jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+
+  def q_fn(params, stats, x, u, train=False):
+    """Q(x, u): [B], with (V, mu, L) and the new batch-norm stats."""
+    (v, mu, l_mat), stats = heads(params, stats, x, train)
+    return v + advantage(mu, l_mat, u), (v, mu, l_mat), stats
+
+  def loss_fn(params, stats, target_params, target_stats, batch, hp):
+    # y_t = r_t + gamma V'(x_{t+1}); no bootstrap through a termination.
+    v_next = networks.naf_value(target_params, target_stats, batch.x_next)
+    y = batch.r + hp.gamma * (1.0 - batch.terminal) * v_next
+    q, (v, _, l_mat), stats = q_fn(params, stats, batch.x, batch.u, train=bn)
+    td = jax.lax.stop_gradient(y) - q
+    loss = jnp.mean(td**2) + hp.weight_decay * l2_penalty(params)
+    diag = jnp.diagonal(l_mat, axis1=-2, axis2=-1)
+    return loss, (stats, {"loss": loss, "q": jnp.mean(q), "v": jnp.mean(v),
+                          "l_diag_max": jnp.max(diag)})
+
+  def update(state: LearnerState, batch, hp) -> tuple[LearnerState, dict]:
+    (_, (stats, metrics)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+        state.params, state.stats, state.target_params, state.target_stats, batch, hp)
+    params, opt_state = adam_step(grads, state.opt_state, state.params, hp.lr)
+    proposed = state._replace(
+        params=params, stats=stats, opt_state=opt_state,
+        target_params=soft_update(state.target_params, params, hp.tau),
+        target_stats=soft_update(state.target_stats, stats, hp.tau))
+    return guarded(state, proposed, metrics["loss"], grads, metrics)
+
+  def policy(state: LearnerState, x: jax.Array) -> jax.Array:
+    """mu(x): [B, du], deterministic (batch norm with running moments)."""
+    (_, mu, _), _ = heads(state.params, state.stats, x, False)
+    return mu
+
+  def policy_and_l(state: LearnerState, x: jax.Array):
+    """(mu: [B, du], L: [B, du, du]) for the locally invariant noise."""
+    (_, mu, l_mat), _ = heads(state.params, state.stats, x, False)
+    return mu, l_mat
+
+  return Learner(init=init, update=update, policy=policy, policy_and_l=policy_and_l,
+                 q=lambda state, x, u: q_fn(state.params, state.stats, x, u)[0])
+

@@ -1,0 +1,70 @@
+"""Fixed-capacity ring buffer as a pytree: init / add / sample, all jittable.
+
+A transition is any pytree of arrays without a batch axis (the trainer stores
+`Transition(x, u, r, x_next, terminal, t)`); the buffer stores each leaf as
+`[capacity, ...]`. `add` overwrites the oldest slot once full; `sample` draws uniformly
+from the slots written so far.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class Transition(NamedTuple):
+  x: jax.Array  # [dx] observation
+  u: jax.Array  # [du] action taken
+  r: jax.Array  # [] reward
+  x_next: jax.Array  # [dx] next observation
+  terminal: jax.Array  # [] 1.0 where the episode ended by termination (no bootstrap)
+  t: jax.Array  # [] int32 time index within the episode
+
+
+class ReplayState(NamedTuple):
+  data: Any  # pytree of [capacity, ...]
+  position: jax.Array  # shape=(), int32: next slot to write
+  size: jax.Array  # shape=(), int32: slots written, <= capacity
+
+
+def init(capacity: int, example: Any) -> ReplayState:
+  """An empty buffer shaped like `example` (one transition, no batch axis)."""
+  data = jax.tree.map(lambda a: jnp.zeros((capacity,) + jnp.shape(a), jnp.asarray(a).dtype),
+                      example)
+  return ReplayState(data, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+
+
+def capacity(state: ReplayState) -> int:
+  return jax.tree.leaves(state.data)[0].shape[0]
+
+
+def add(state: ReplayState, item: Any, valid: jax.Array | bool = True) -> ReplayState:
+  """Writes one transition at `position` (if `valid`), wrapping around when full."""
+  cap = capacity(state)
+  valid = jnp.asarray(valid)
+  data = jax.tree.map(
+      lambda buf, a: jax.lax.dynamic_update_index_in_dim(
+          buf, jnp.where(valid, a, buf[state.position]).astype(buf.dtype),
+          state.position, 0),
+      state.data, item)
+  step = valid.astype(jnp.int32)
+  return ReplayState(data, (state.position + step) % cap, jnp.minimum(state.size + step, cap))
+
+
+def add_batch(state: ReplayState, items: Any) -> ReplayState:
+  """Writes n transitions (leaves [n, ...]) in order; n must not exceed capacity."""
+  cap = capacity(state)
+  n = jax.tree.leaves(items)[0].shape[0]
+  if n > cap:
+    raise ValueError(f"add_batch: {n} items exceed capacity {cap}")
+  idx = (state.position + jnp.arange(n)) % cap
+  data = jax.tree.map(lambda buf, a: buf.at[idx].set(a.astype(buf.dtype)), state.data, items)
+  return ReplayState(data, (state.position + n) % cap, jnp.minimum(state.size + n, cap))
+
+
+def sample(state: ReplayState, key: jax.Array, batch_size: int) -> Any:
+  """Uniform over written slots: leaves [batch_size, ...]. Needs size >= 1."""
+  idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(state.size, 1))
+  return jax.tree.map(lambda buf: buf[idx], state.data)
