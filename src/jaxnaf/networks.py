@@ -17,6 +17,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Params = Any
 BN_MOMENTUM = 0.99  # running-moment decay, as in DDPG's batch norm
@@ -147,12 +148,14 @@ def squash(pre: jax.Array, bounds) -> jax.Array:
 
 def lower_triangular(flat: jax.Array, du: int, l_diag_bound: float) -> jax.Array:
   """flat: [B, du(du+1)/2] -> L: [B, du, du]; diagonal exp(b tanh(z / b))."""
-  rows, cols = jnp.tril_indices(du)
-  l_mat = jnp.zeros(flat.shape[:-1] + (du, du), flat.dtype).at[..., rows, cols].set(flat)
-  diag = jnp.diagonal(l_mat, axis1=-2, axis2=-1)
-  bounded = l_diag_bound * jnp.tanh(diag / l_diag_bound)
-  eye = jnp.eye(du, dtype=flat.dtype)
-  return l_mat * (1 - eye) + jnp.exp(bounded)[..., None] * eye
+  # A constant 0/1 matrix places the entries (a matmul: far cheaper than a scatter on CPU).
+  rows, cols = np.tril_indices(du)
+  place = np.zeros((len(rows), du * du), np.float32)
+  place[np.arange(len(rows)), rows * du + cols] = 1.0
+  is_diag = (rows == cols).astype(np.float32)
+  bounded = l_diag_bound * jnp.tanh(flat / l_diag_bound)
+  entries = flat * (1.0 - is_diag) + jnp.exp(bounded) * is_diag
+  return (entries @ place.astype(flat.dtype)).reshape(flat.shape[:-1] + (du, du))
 
 
 # --- DDPG: actor mu(x) and critic Q(x, u) ----------------------------------------------

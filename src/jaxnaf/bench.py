@@ -1,0 +1,161 @@
+"""Throughput benchmark (`jaxnaf-bench`): writes JSON, one machine, one run.
+
+Measures side by side, on the current machine:
+- train: env-steps/s of the full compiled training step (acting, storing, I updates);
+- env: raw env steps/s of the same task in a `lax.scan` (random actions, no learning);
+- update: learner updates/s alone (a scan of updates on a filled replay buffer);
+- compile: seconds to lower and compile the training step.
+Each figure is the median over `--repeats` timed calls after compilation.
+
+XLA's CPU threading is set before JAX starts (see `jaxnaf.runtime`); `--threads` picks it,
+so thread settings can be compared in one command: `--threads 1,2`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+
+
+def _measure(args) -> dict:
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+
+  from jaxnaf import replay, trainer
+  from jaxnaf.config import HParams, TrainConfig
+
+  cfg = TrainConfig(env=args.env, backend=args.backend, algo=args.algo, horizon=args.horizon,
+                    buffer_capacity=args.buffer, batch_size=args.batch_size,
+                    updates_per_step=args.updates_per_step, shared_trunk=args.shared_trunk,
+                    hidden=tuple(args.hidden))
+  tr = trainer.make(cfg)
+  task = tr.task
+  hp = HParams()
+  out = {"config": {k: getattr(cfg, k) for k in ("env", "backend", "algo", "horizon",
+                                                  "batch_size", "updates_per_step",
+                                                  "shared_trunk", "hidden")},
+         "steps_per_chunk": tr.steps_per_chunk}
+
+  def timed(fn, *a):
+    times = []
+    for _ in range(args.repeats):
+      t0 = time.perf_counter()
+      jax.block_until_ready(fn(*a))
+      times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+  state = jax.jit(tr.init)(jax.random.PRNGKey(0), hp)
+  t0 = time.perf_counter()
+  step = jax.jit(tr.train_step, donate_argnums=0).lower(state).compile()
+  out["compile_s"] = time.perf_counter() - t0
+
+  # Fill past the warm-up once so every timed chunk runs I updates per step.
+  state, _ = step(state)
+  holder = [state]
+
+  def run_chunk():
+    holder[0], m = step(holder[0])
+    return m
+  out["train_chunk_s"] = timed(run_chunk)
+  out["train_env_steps_per_s"] = tr.steps_per_chunk / out["train_chunk_s"]
+  out["train_updates_per_s"] = out["train_env_steps_per_s"] * cfg.updates_per_step
+
+  n_env = tr.steps_per_chunk
+
+  @jax.jit
+  def env_scan(env_state, key):
+    def f(s, k):
+      u = jax.random.uniform(k, (task.action_size,), minval=task.action_low,
+                             maxval=task.action_high)
+      return task.step(s, u), ()
+    return jax.lax.scan(f, env_state, jax.random.split(key, n_env))[0].obs
+  env_state = task.reset(jax.random.PRNGKey(1))
+  jax.block_until_ready(env_scan(env_state, jax.random.PRNGKey(2)))
+  out["env_steps_per_s"] = n_env / timed(env_scan, env_state, jax.random.PRNGKey(2))
+
+  n_upd = args.updates
+  buffer = holder[0].replay
+
+  @jax.jit
+  def update_scan(ls, key):
+    def f(ls, k):
+      return tr.learner.update(ls, replay.sample(buffer, k, cfg.batch_size), hp)[0], ()
+    return jax.lax.scan(f, ls, jax.random.split(key, n_upd))[0].updates
+  ls = holder[0].learner
+  jax.block_until_ready(update_scan(ls, jax.random.PRNGKey(3)))
+  out["updates_per_s"] = n_upd / timed(update_scan, ls, jax.random.PRNGKey(3))
+  out["update_bound_env_steps_per_s"] = out["updates_per_s"] / cfg.updates_per_step
+  return out
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(prog="jaxnaf-bench", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--env", default="ant")
+  p.add_argument("--backend", default="mjx")
+  p.add_argument("--algo", default="naf", choices=["naf", "ddpg"])
+  p.add_argument("--horizon", type=int, default=200,
+                 help="env steps per timed chunk (and episode length T)")
+  p.add_argument("--batch-size", type=int, default=64)
+  p.add_argument("--updates-per-step", type=int, default=5)
+  p.add_argument("--hidden", type=int, nargs="+", default=[200, 200])
+  p.add_argument("--shared-trunk", action="store_true")
+  p.add_argument("--buffer", type=int, default=1_000_000)
+  p.add_argument("--updates", type=int, default=1000, help="updates per timed update scan")
+  p.add_argument("--repeats", type=int, default=3)
+  p.add_argument("--threads", default="auto",
+                 help="XLA CPU threading to compare, comma-separated: auto, 1, 2 (see "
+                      "jaxnaf.runtime); each runs in its own process")
+  p.add_argument("--out", default="", help="JSON file to write (default: print only)")
+  p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+  args = p.parse_args(argv)
+
+  if args.worker:
+    from jaxnaf import runtime
+    runtime.configure_threads(args.threads)
+    res = _measure(args)
+    res["threads"] = args.threads
+    print("JSON " + json.dumps(res), flush=True)
+    return 0
+
+  results = []
+  for threads in args.threads.split(","):
+    cmd = [sys.executable, "-m", "jaxnaf.bench", "--worker", "--threads", threads] + [
+        a for a in (argv if argv is not None else sys.argv[1:])]
+    # Later --threads wins in argparse: the worker sees this one thread setting.
+    cmd += ["--threads", threads]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("JSON ")]
+    if proc.returncode or not line:
+      print(proc.stderr[-3000:], file=sys.stderr)
+      return proc.returncode or 1
+    res = json.loads(line[-1][5:])
+    results.append(res)
+    print(f"threads={threads}: train {res['train_env_steps_per_s']:.0f} env-steps/s "
+          f"({res['train_updates_per_s']:.0f} updates/s), env {res['env_steps_per_s']:.0f} "
+          f"steps/s, update alone {res['updates_per_s']:.0f}/s, compile "
+          f"{res['compile_s']:.1f} s", flush=True)
+
+  import jax
+  report = {
+      "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                  "cpus": os.cpu_count(), "python": platform.python_version(),
+                  "jax": jax.__version__, "device": str(jax.devices()[0])},
+      "command": "jaxnaf-bench " + " ".join(argv if argv is not None else sys.argv[1:]),
+      "results": results,
+  }
+  if args.out:
+    with open(args.out, "w") as f:
+      json.dump(report, f, indent=2)
+    print(f"wrote {args.out}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,109 @@
+"""The run directory: config.json, metrics.csv, curve.png, summary.json, and progress."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import platform
+from importlib import metadata
+
+
+def versions() -> dict:
+  out = {"python": platform.python_version()}
+  for pkg in ("jax", "jaxlib", "brax", "mujoco", "mujoco-mjx", "flax", "optax", "jaxnaf"):
+    try:
+      out[pkg] = metadata.version(pkg)
+    except metadata.PackageNotFoundError:
+      out[pkg] = None
+  return out
+
+
+class RunLogger:
+  """Writes one run directory; shows a progress bar unless quiet."""
+
+  def __init__(self, run_dir: str, cfg, hp, quiet: bool = False, total_steps: int = 0):
+    os.makedirs(run_dir, exist_ok=True)
+    self.run_dir = run_dir
+    self.quiet = quiet
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+      json.dump({"config": dataclasses.asdict(cfg),
+                 "hparams": {k: float(v) for k, v in hp._asdict().items()},
+                 "versions": versions()}, f, indent=2)
+    self._csv_path = os.path.join(run_dir, "metrics.csv")
+    self._csv = None
+    self._writer = None
+    self._progress = None
+    if not quiet:
+      from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                                 TimeRemainingColumn)
+      self._progress = Progress(
+          TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
+          TextColumn("{task.fields[rate]:>6.0f} env-steps/s  return {task.fields[ret]}  "
+                     "test {task.fields[test]}"),
+          TimeRemainingColumn(), transient=False)
+      self._task = self._progress.add_task("train", total=total_steps, rate=0.0, ret="-",
+                                           test="-")
+      self._progress.start()
+    self._last_test = "-"
+
+  def info(self, msg: str) -> None:
+    if self._progress is not None:
+      self._progress.console.print(msg)
+    elif not self.quiet:
+      print(msg, flush=True)
+    else:
+      print(msg, flush=True)
+
+  def chunk(self, m: dict) -> None:
+    if self._writer is None:
+      self._fields = sorted(set(m) | {"test_return"})
+      self._csv = open(self._csv_path, "w", newline="")
+      self._writer = csv.DictWriter(self._csv, fieldnames=self._fields, extrasaction="ignore")
+      self._writer.writeheader()
+    self._writer.writerow({k: m.get(k, "") for k in self._fields})
+    self._csv.flush()
+    if "test_return" in m:
+      self._last_test = f"{m['test_return']:.1f}"
+    if self._progress is not None:
+      ret = m.get("train_return", float("nan"))
+      self._progress.update(self._task, completed=m["env_steps"], rate=m["env_steps_per_s"],
+                            ret="-" if ret != ret else f"{ret:.1f}", test=self._last_test)
+
+  def finish(self, summary: dict, evals) -> None:
+    if self._progress is not None:
+      self._progress.stop()
+    if self._csv is not None:
+      self._csv.close()
+    with open(os.path.join(self.run_dir, "summary.json"), "w") as f:
+      json.dump(summary, f, indent=2)
+    self.plot(evals)
+    print(f"done: {summary['env']} {summary['algo']}: best test return "
+          f"{summary['best_test_return']:.2f} (within 5% at episode "
+          f"{summary['episodes_to_within_5pct_of_best']:.0f}), final "
+          f"{summary['final_test_return']:.2f}, {summary['env_steps']:.0f} env steps at "
+          f"{summary['env_steps_per_s']:.0f}/s -> {self.run_dir}", flush=True)
+
+  def plot(self, evals) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(open(self._csv_path))) if os.path.exists(self._csv_path) else []
+    fig, ax = plt.subplots(figsize=(6, 4))
+    tr = [(float(r["episodes"]), float(r["train_return"])) for r in rows
+          if r.get("train_return") not in ("", "nan")]
+    if tr:
+      ax.plot(*zip(*tr), color="0.6", lw=1, label="train (with noise)")
+    if evals:
+      ax.plot([e[0] for e in evals], [e[2] for e in evals], "o-", color="C0", ms=3,
+              label="test mu(x)")
+    ax.set_xlabel("episodes")
+    ax.set_ylabel("return")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(os.path.join(self.run_dir, "curve.png"), dpi=110)
+    plt.close(fig)

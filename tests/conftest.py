@@ -1,0 +1,153 @@
+"""Shared helpers: a physics-free fake task, learner construction, the one-step probe.
+
+Rank promotion is set to "raise" at import, so the tests themselves never broadcast
+implicitly. src/jaxnaf/networks.py, however, relies on NumPy trailing-axis broadcasting
+([B, n] + [n] in `dense` and `batch_norm`, [du] * [B, du] in `squash`, [B, du, du] *
+[du, du] in `lower_triangular`), so every call *into* the package goes through `lenient`,
+which allows rank promotion for the duration of that call only (trace time, which is
+when the check happens). Once networks.py broadcasts explicitly, set
+`SRC_NEEDS_RANK_PROMOTION = False` and the whole suite runs under "raise".
+"""
+
+from __future__ import annotations
+
+import functools
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+jax.config.update("jax_numpy_rank_promotion", "raise")
+
+from jaxnaf import config as jcfg  # noqa: E402
+from jaxnaf import ddpg, naf  # noqa: E402
+from jaxnaf.learner import Learner  # noqa: E402
+from jaxnaf.replay import Transition  # noqa: E402
+
+SRC_NEEDS_RANK_PROMOTION = True
+
+
+def lenient(fn):
+  """`fn` with implicit rank promotion allowed while it runs (see the module docstring)."""
+  if not SRC_NEEDS_RANK_PROMOTION:
+    return fn
+
+  @functools.wraps(fn)
+  def wrapped(*args, **kwargs):
+    with jax.numpy_rank_promotion("allow"):
+      return fn(*args, **kwargs)
+
+  return wrapped
+
+
+def make_task(obs_size: int = 3, action_size: int = 2, low=None, high=None):
+  """A fake task with just what the learners' `make(cfg, task)` read."""
+  low = np.full(action_size, -1.0, np.float32) if low is None else np.asarray(low, np.float32)
+  high = np.full(action_size, 1.0, np.float32) if high is None else np.asarray(high, np.float32)
+  assert low.shape == high.shape == (action_size,)
+  return types.SimpleNamespace(obs_size=obs_size, action_size=action_size,
+                               action_low=low, action_high=high)
+
+
+# Asymmetric bounds, so mu's squashing to [low, high] is exercised beyond [-1, 1].
+LOW = np.array([-1.0, -2.0], np.float32)
+HIGH = np.array([1.0, 0.5], np.float32)
+
+
+def make_config(**kw) -> jcfg.TrainConfig:
+  kw.setdefault("hidden", (32, 32))
+  kw.setdefault("buffer_capacity", 1024)
+  return jcfg.TrainConfig(**kw).validate()
+
+
+def make_learner(task, **cfg_kw) -> tuple[jcfg.TrainConfig, Learner]:
+  """(cfg, learner) with every learner function wrapped by `lenient`."""
+  cfg = make_config(**cfg_kw)
+  learner = {"naf": naf.make, "ddpg": ddpg.make}[cfg.algo](cfg, task)
+  return cfg, Learner(*(None if f is None else lenient(f) for f in learner))
+
+
+def hparams(**kw) -> jcfg.HParams:
+  return jcfg.HParams(**kw).validate().as_arrays()
+
+
+def random_batch(key, task, batch_size: int, terminal: float = 0.0) -> Transition:
+  kx, ku, kr, kn = jax.random.split(key, 4)
+  du, dx = task.action_size, task.obs_size
+  return Transition(
+      x=jax.random.uniform(kx, (batch_size, dx), minval=-1.0, maxval=1.0),
+      u=jax.random.uniform(ku, (batch_size, du), minval=jnp.asarray(task.action_low),
+                           maxval=jnp.asarray(task.action_high)),
+      r=jax.random.normal(kr, (batch_size,)),
+      x_next=jax.random.uniform(kn, (batch_size, dx), minval=-1.0, maxval=1.0),
+      terminal=jnp.full((batch_size,), terminal, jnp.float32),
+      t=jnp.zeros((batch_size,), jnp.int32),
+  )
+
+
+def tree_equal(a, b) -> bool:
+  """Bitwise equality of two pytrees of arrays (same structure)."""
+  la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+  assert jax.tree.structure(a) == jax.tree.structure(b)
+  return all(np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+             for x, y in zip(la, lb))
+
+
+# --- the one-step probe: r = b(x) - (u - a(x))^T M (u - a(x)), terminal -------------
+
+
+class Probe(types.SimpleNamespace):
+  """Known optimum a(x), value b(x), curvature M of a one-step (bandit) task.
+
+  Q*(x, u) = r(x, u) exactly (terminal, so y = r), hence for NAF: mu = a, V = b, P = 2M.
+  """
+
+  def a(self, x):
+    center, half = (self.high + self.low) / 2, (self.high - self.low) / 2
+    return center[None, :] + half[None, :] * 0.6 * jnp.tanh(x @ self.W)
+
+  def b(self, x):
+    return jnp.sin(2.0 * x[:, 0]) + 0.5 * x[:, 1] * x[:, 2]
+
+  def reward(self, x, u):
+    d = u - self.a(x)
+    return self.b(x) - jnp.einsum("bi,ij,bj->b", d, self.M, d)
+
+  def dataset(self, key, n: int) -> Transition:
+    kx, ku = jax.random.split(key)
+    x = jax.random.uniform(kx, (n, self.dx), minval=-1.0, maxval=1.0)
+    u = jax.random.uniform(ku, (n, self.du), minval=self.low[None, :],
+                           maxval=self.high[None, :])
+    return Transition(x=x, u=u, r=self.reward(x, u), x_next=x,
+                      terminal=jnp.ones((n,), jnp.float32), t=jnp.zeros((n,), jnp.int32))
+
+  def heldout(self, key, n: int = 1024):
+    return jax.random.uniform(key, (n, self.dx), minval=-1.0, maxval=1.0)
+
+
+def make_probe(seed: int = 0, dx: int = 3) -> Probe:
+  k_w, k_m = jax.random.split(jax.random.key(seed))
+  du = LOW.shape[0]
+  W = jax.random.normal(k_w, (dx, du)) / np.sqrt(dx)
+  A = jax.random.normal(k_m, (du, du))
+  M = 0.5 * (A @ A.T) / du + 0.5 * jnp.eye(du)  # symmetric, eigenvalues >= 0.5
+  return Probe(dx=dx, du=du, low=jnp.asarray(LOW), high=jnp.asarray(HIGH), W=W, M=M)
+
+
+def train_on_dataset(learner, state, data: Transition, hp, key, n_updates: int,
+                     batch_size: int):
+  """n_updates learner.update calls on uniform minibatches of `data`, one jitted scan.
+
+  Returns (state, metrics stacked over the updates).
+  """
+  n = data.r.shape[0]
+
+  @jax.jit
+  def run(state, key):
+    def one(s, k):
+      idx = jax.random.randint(k, (batch_size,), 0, n)
+      return learner.update(s, jax.tree.map(lambda a: a[idx], data), hp)
+    return jax.lax.scan(one, state, jax.random.split(key, n_updates))
+
+  return run(state, key)

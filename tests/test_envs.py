@@ -1,0 +1,57 @@
+"""Every listed task resets and steps under jit and vmap with finite rewards and
+observations of the advertised size; unknown names and backends get clear errors."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxnaf import envs
+from jaxnaf.envs.brax_envs import BRAX_TASKS
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _allow_brax_broadcasting():
+  """Brax broadcasts implicitly; conftest's rank-promotion "raise" is for our own code."""
+  with jax.numpy_rank_promotion("allow"):
+    yield
+
+
+STEPS = 3
+
+
+@pytest.mark.parametrize("name", envs.names())
+def test_task_resets_and_steps_under_jit_and_vmap(name):
+  task = envs.make(name)
+  assert task.backend in BRAX_TASKS[name][1]
+  assert task.action_low.shape == task.action_high.shape == (task.action_size,)
+  assert np.all(task.action_low < task.action_high)
+
+  def rollout(key):
+    k_reset, k_u = jax.random.split(key)
+    s0 = task.reset(k_reset)
+
+    def f(s, k):
+      u = jax.random.uniform(k, (task.action_size,), minval=task.action_low,
+                             maxval=task.action_high)
+      s = task.step(s, u)
+      return s, (s.obs, s.reward, s.done)
+    return s0.obs, jax.lax.scan(f, s0, jax.random.split(k_u, STEPS))[1]
+
+  obs0, (obs, rew, done) = jax.jit(jax.vmap(rollout))(jax.random.split(jax.random.PRNGKey(0), 2))
+  assert obs0.shape == (2, task.obs_size)
+  assert obs.shape == (2, STEPS, task.obs_size)
+  assert rew.shape == done.shape == (2, STEPS)
+  assert np.all(np.isfinite(obs)) and np.all(np.isfinite(rew))
+  # Different reset keys give different initial states (the tasks randomise starts).
+  assert not np.allclose(obs0[0], obs0[1])
+
+
+def test_unknown_env_lists_valid_names():
+  with pytest.raises(ValueError, match=r"^env: unknown environment 'nope'; valid: .*ant"):
+    envs.make("nope")
+
+
+def test_unsupported_backend_is_named():
+  with pytest.raises(ValueError, match="backend"):
+    envs.make("ant", backend="warp")

@@ -1,0 +1,145 @@
+"""The compiled training step on a real (small) task: compiles once, counts right, is
+deterministic, stores consistent transitions, and evaluates."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxnaf import replay, trainer
+from jaxnaf.config import HParams, TrainConfig
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _allow_brax_broadcasting():
+  """Brax broadcasts implicitly; conftest's rank-promotion "raise" is for our own code."""
+  with jax.numpy_rank_promotion("allow"):
+    yield
+
+
+T = 40  # short episodes keep compile and run time small
+
+CONFIGS = {
+    "naf": TrainConfig(env="inverted_pendulum", horizon=T, buffer_capacity=500, batch_size=16,
+                       hidden=(32, 32), updates_per_step=2, eval_episodes=2),
+    "ddpg": TrainConfig(env="inverted_pendulum", horizon=T, buffer_capacity=500, batch_size=16,
+                        hidden=(32, 32), updates_per_step=2, eval_episodes=2, algo="ddpg"),
+    "naf_pinv": TrainConfig(env="inverted_pendulum", horizon=T, buffer_capacity=500,
+                            batch_size=16, hidden=(32, 32), updates_per_step=2,
+                            eval_episodes=2, exploration="pinv", pinv_start_step=30),
+}
+
+
+class Compiled:
+  """One trainer per config with a trace counter: the step must trace exactly once."""
+
+  def __init__(self, cfg):
+    self.tr = trainer.make(cfg)
+    self.traces = 0
+
+    def counted(state):
+      self.traces += 1
+      return self.tr.train_step(state)
+    self.step = jax.jit(counted)
+    self.init = jax.jit(self.tr.init)
+    self.evaluate = jax.jit(self.tr.evaluate)
+
+
+@pytest.fixture(scope="module", params=sorted(CONFIGS))
+def compiled(request):
+  return request.param, Compiled(CONFIGS[request.param])
+
+
+def _run(c, seed, chunks, hp=HParams()):
+  state = c.init(jax.random.PRNGKey(seed), hp)
+  out = []
+  for _ in range(chunks):
+    state, m = c.step(state)
+    out.append(jax.device_get(m))
+  return state, out
+
+
+def test_compiles_once_and_counts(compiled):
+  name, c = compiled
+  cfg = CONFIGS[name]
+  state, ms = _run(c, 0, 3)
+  assert c.traces == 1, "train_step retraced after the first chunk"
+  # Other hyperparameter values are traced leaves: still no retrace.
+  _run(c, 1, 1, HParams(lr=3e-4, noise_scale=1.0, tau=0.01))
+  assert c.traces == 1, "a new HParams value retraced the step"
+  steps = 3 * c.tr.steps_per_chunk
+  assert int(state.env_steps) == steps
+  assert int(state.replay.size) == steps
+  # Updates start once R holds a batch: I per env step from then on.
+  assert int(state.learner.updates) == cfg.updates_per_step * (steps - cfg.batch_size + 1)
+  assert int(state.learner.nonfinite) == 0
+  for m in ms:
+    assert all(np.isfinite(v) for k, v in m.items() if k != "train_return"), m
+
+
+def test_same_seed_same_result_other_seed_differs(compiled):
+  _, c = compiled
+  s1, m1 = _run(c, 7, 2)
+  s2, m2 = _run(c, 7, 2)
+  s3, _ = _run(c, 8, 2)
+  for a, b in zip(jax.tree.leaves(s1.learner), jax.tree.leaves(s2.learner)):
+    np.testing.assert_array_equal(a, b)
+  assert m1[-1]["loss"] == m2[-1]["loss"]
+  diff = [not np.array_equal(a, b) for a, b in
+          zip(jax.tree.leaves(s1.learner.params), jax.tree.leaves(s3.learner.params))]
+  assert any(diff)
+
+
+def test_transitions_are_consistent(compiled):
+  """x' of step i is x of step i+1 within an episode; t counts 0..; episodes restart."""
+  _, c = compiled
+  state, _ = _run(c, 3, 1)
+  n = int(state.replay.size)
+  d = jax.device_get(state.replay.data)
+  t, x, x_next, term = d.t[:n], d.x[:n], d.x_next[:n], d.terminal[:n]
+  assert t[0] == 0
+  cont = (t[1:] == t[:-1] + 1)
+  ended = (term[:-1] > 0) | (t[:-1] == T - 1)
+  np.testing.assert_array_equal(cont, ~ended)  # a new episode starts exactly after an end
+  np.testing.assert_allclose(x[1:][cont], x_next[:-1][cont])
+  assert np.all(t < T)
+  # The pendulum falls under random early policies: terminations are recorded.
+  assert term.sum() >= 1
+  low, high = c.tr.task.action_low, c.tr.task.action_high
+  assert np.all(d.u[:n] >= low) and np.all(d.u[:n] <= high)
+
+
+def test_evaluate_deterministic_policy(compiled):
+  name, c = compiled
+  state, _ = _run(c, 0, 1)
+  r1 = np.asarray(c.evaluate(state, jax.random.PRNGKey(5)))
+  r2 = np.asarray(c.evaluate(state, jax.random.PRNGKey(5)))
+  assert r1.shape == (CONFIGS[name].eval_episodes,)
+  np.testing.assert_array_equal(r1, r2)
+  # inverted_pendulum pays 1 per step alive: a return is a step count in [1, T].
+  assert np.all((r1 >= 1) & (r1 <= T))
+
+
+def test_vmapped_step_matches_single():
+  """Two sweep members under vmap equal two single runs (same seeds, hparams)."""
+  c = Compiled(CONFIGS["naf"])
+  hps = [HParams(lr=1e-3), HParams(lr=1e-2, noise_scale=0.1)]
+  keys = [jax.random.PRNGKey(11), jax.random.PRNGKey(12)]
+  batched = jax.vmap(c.tr.init)(jnp.stack(keys), jax.tree.map(lambda *v: jnp.asarray(v), *hps))
+  batched, _ = jax.jit(jax.vmap(c.tr.train_step))(batched)
+  for i in range(2):
+    single, _ = c.step(c.init(keys[i], hps[i]))
+    for a, b in zip(jax.tree.leaves(single.learner.params),
+                    jax.tree.leaves(batched.learner.params)):
+      np.testing.assert_allclose(a, b[i], rtol=2e-3, atol=5e-5)  # batched-matmul rounding
+
+
+@pytest.mark.parametrize("returns,episodes,best,at", [
+    ([1, 5, 9, 10, 9.8], [10, 20, 30, 40, 50], 10, 40),  # 9 < 9.5: the first >= 9.5 is 10
+    ([-100, -10, -9.6, -9.5], [1, 2, 3, 4], -9.5, 3),  # negative: within 5% of |best|
+    ([3, 3, 3], [5, 6, 7], 3, 5),
+])
+def test_paper_metric(returns, episodes, best, at):
+  b, a = trainer.paper_metric(episodes, returns)
+  assert b == pytest.approx(best)
+  assert a == at
