@@ -13,7 +13,8 @@ from jaxnaf import naf, networks
 
 DX, DU = 3, 2
 naf_apply = lenient(networks.naf_apply)
-naf_value = jax.jit(lenient(networks.naf_value), static_argnums=3)
+naf_value = lenient(networks.naf_value)
+naf_value_jit = jax.jit(naf_value)  # V(x) in eval mode (bn_train=False)
 
 
 def _diag_index(du: int) -> np.ndarray:
@@ -36,10 +37,11 @@ def setup():
   """One NAF learner (asymmetric bounds) and its jitted functions, shared by the module."""
   task = make_task(DX, DU, LOW, HIGH)
   cfg, learner = make_learner(task, batch_size=16)
-  state = jax.jit(learner.init)(jax.random.key(0))
+  init = jax.jit(learner.init)
+  state = init(jax.random.key(0))
   state = state._replace(params=_randomize_heads(state.params, jax.random.key(1)))
   return dict(
-      task=task, cfg=cfg, learner=learner, state=state,
+      task=task, cfg=cfg, learner=learner, state=state, init=init,
       bounds=(jnp.asarray(task.action_low), jnp.asarray(task.action_high)),
       update=jax.jit(learner.update), q=jax.jit(learner.q), policy=jax.jit(learner.policy),
       policy_and_l=jax.jit(learner.policy_and_l))
@@ -95,7 +97,7 @@ def test_q_at_mu_equals_v(setup):
   np.testing.assert_array_equal(np.asarray(mu2), np.asarray(mu))
   np.testing.assert_array_equal(q_mu, np.asarray(v))
   # naf_value (the target's V, V's trunk only) is the same function as naf_apply's V.
-  np.testing.assert_allclose(np.asarray(naf_value(s.params, s.stats, x)), q_mu,
+  np.testing.assert_allclose(np.asarray(naf_value_jit(s.params, s.stats, x)), q_mu,
                              rtol=1e-5, atol=1e-6)
   assert np.std(q_mu) > 1e-2  # V is not a constant
 
@@ -243,9 +245,10 @@ def test_loss_gradient_matches_finite_differences_float64(setup):
     target = _perturb(params, jax.random.key(30), 0.05)
     batch = f64(random_batch(jax.random.key(31), setup["task"], 16))
     bounds = f64(setup["bounds"])
-    loss = jax.jit(lambda p: naf_loss(p, target, batch, 0.9, bounds, 5.0))
-    grad = jax.jit(jax.grad(lambda p: naf_loss(p, target, batch, 0.9, bounds, 5.0)))
-    g = grad(params)
+    value_and_grad = jax.jit(jax.value_and_grad(
+        lambda p: naf_loss(p, target, batch, 0.9, bounds, 5.0)))
+    loss = lambda p: value_and_grad(p)[0]
+    g = value_and_grad(params)[1]
     assert all(a.dtype == jnp.float64 for a in jax.tree.leaves(g))
     h = 1e-6
     for i in range(4):
@@ -311,7 +314,7 @@ def test_soft_target_update(setup):
 
 
 def test_init_targets_equal_but_not_aliased(setup):
-  s = setup["learner"].init(jax.random.key(5))
+  s = setup["init"](jax.random.key(5))
   assert tree_equal(s.params, s.target_params)
   for a, b in zip(jax.tree.leaves(s.params), jax.tree.leaves(s.target_params)):
     assert a is not b
@@ -336,7 +339,7 @@ def test_probe_recovers_mu_v_and_p():
 
   x = probe.heldout(jax.random.key(300))
   mu, l_mat = jax.jit(learner.policy_and_l)(state, x)
-  v = naf_value(state.params, state.stats, x)
+  v = naf_value_jit(state.params, state.stats, x)
   mu_err = np.abs(np.asarray(mu - probe.a(x)))
   assert mu_err.mean() < 0.03, mu_err.mean()
   assert np.abs(np.asarray(v - probe.b(x))).mean() < 0.05
@@ -412,7 +415,7 @@ def test_variants(shared_trunk, batch_norm):
   def evaluate(s, x):
     mu, l_mat = learner.policy_and_l(s, x)
     (v, _, _), _ = naf_apply(s.params, s.stats, x, False, (LOW, HIGH), cfg.l_diag_bound)
-    return mu, l_mat, learner.q(s, x, mu), v, naf_value(s.params, s.stats, x, False)
+    return mu, l_mat, learner.q(s, x, mu), v, naf_value(s.params, s.stats, x)
 
   mu, l_mat, q_mu, v, v_target = (np.asarray(a) for a in evaluate(s, x))
   assert np.all(np.isfinite(q_mu)) and np.all(np.isfinite(l_mat))

@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import optax
 
 from jaxnaf import networks
-from jaxnaf.learner import (Learner, LearnerState, adam_step, copy as _copy, guarded, l2_penalty,
-                            soft_update)
+from jaxnaf.learner import (Learner, LearnerState, adam_init, all_finite, copy, finish,
+                            guarded_adam, keep_if, l2_penalty, soft_update)
 
 
 def make(cfg, task) -> Learner:
@@ -23,9 +22,8 @@ def make(cfg, task) -> Learner:
 
   def init(key) -> LearnerState:
     params, stats = networks.ddpg_init(key, task.obs_size, task.action_size, cfg.hidden, bn)
-    adam = optax.scale_by_adam()
-    opt_state = {"actor": adam.init(params["actor"]), "critic": adam.init(params["critic"])}
-    return LearnerState(params, stats, _copy(params), _copy(stats), opt_state,
+    opt_state = {"actor": adam_init(params["actor"]), "critic": adam_init(params["critic"])}
+    return LearnerState(params, stats, copy(params), copy(stats), opt_state,
                         jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 
   def critic_loss(critic, params, stats, target_params, target_stats, batch, hp):
@@ -47,16 +45,18 @@ def make(cfg, task) -> Learner:
         p["critic"], p, s, state.target_params, state.target_stats, batch, hp)
     (a_loss, a_stats), g_a = jax.value_and_grad(actor_loss, has_aux=True)(
         p["actor"], p, s, batch.x)
-    critic, opt_c = adam_step(g_c, state.opt_state["critic"], p["critic"], hp.lr)
-    actor, opt_a = adam_step(g_a, state.opt_state["actor"], p["actor"], hp.actor_lr)
-    params = {"actor": actor, "critic": critic}
-    stats = {"actor": a_stats, "critic": c_stats} if bn else {}
-    proposed = state._replace(
-        params=params, stats=stats, opt_state={"actor": opt_a, "critic": opt_c},
-        target_params=soft_update(state.target_params, params, hp.tau),
-        target_stats=soft_update(state.target_stats, stats, hp.tau))
+    ok = jnp.isfinite(c_loss + a_loss) & all_finite((g_c, g_a))
+    tp = state.target_params
+    critic, opt_c, t_critic = guarded_adam(g_c, state.opt_state["critic"], p["critic"],
+                                           tp["critic"], hp.lr, hp.tau, ok)
+    actor, opt_a, t_actor = guarded_adam(g_a, state.opt_state["actor"], p["actor"],
+                                         tp["actor"], hp.actor_lr, hp.tau, ok)
+    stats = keep_if(ok, {"actor": a_stats, "critic": c_stats} if bn else {}, s)
     metrics = {"loss": c_loss, "actor_loss": a_loss, "q": jnp.mean(q)}
-    return guarded(state, proposed, c_loss + a_loss, (g_c, g_a), metrics)
+    return finish(state, ok, metrics, params={"actor": actor, "critic": critic}, stats=stats,
+                  opt_state={"actor": opt_a, "critic": opt_c},
+                  target_params={"actor": t_actor, "critic": t_critic},
+                  target_stats=soft_update(state.target_stats, stats, hp.tau))
 
   def policy(state: LearnerState, x: jax.Array) -> jax.Array:
     return networks.ddpg_actor(state.params, state.stats, x, False, bounds)[0]

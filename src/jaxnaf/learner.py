@@ -1,4 +1,4 @@
-"""What NAF and DDPG share: the learner state, its interface, Adam, the guard.
+"""What NAF and DDPG share: the learner state, its interface, a fused guarded Adam.
 
 A learner is a `Learner` of pure functions (optax style); the trainer only calls these, so
 `--algo naf|ddpg` swaps one for the other without touching the training loop.
@@ -10,7 +10,6 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import optax
 
 
 class LearnerState(NamedTuple):
@@ -18,7 +17,7 @@ class LearnerState(NamedTuple):
   stats: Any  # batch-norm running moments ({} when off)
   target_params: Any
   target_stats: Any
-  opt_state: Any  # optax.scale_by_adam state (DDPG: a dict of two)
+  opt_state: Any  # AdamState (DDPG: a dict of two)
   updates: jax.Array  # shape=(), int32: applied updates
   nonfinite: jax.Array  # shape=(), int32: updates skipped for a non-finite loss or gradient
 
@@ -31,10 +30,48 @@ class Learner(NamedTuple):
   q: Callable  # (LearnerState, x [B, dx], u [B, du]) -> Q [B]
 
 
-def adam_step(grads, opt_state, params, lr):
-  """One Adam step with a traced learning rate (lr may be a vmapped sweep leaf)."""
-  updates, opt_state = optax.scale_by_adam().update(grads, opt_state, params)
-  return optax.apply_updates(params, jax.tree.map(lambda g: -lr * g, updates)), opt_state
+class AdamState(NamedTuple):
+  count: jax.Array  # shape=(), int32: applied steps (bias correction)
+  mu: Any  # first moments, like params
+  nu: Any  # second moments, like params
+
+
+def adam_init(params) -> AdamState:
+  zeros = jax.tree.map(jnp.zeros_like, params)
+  return AdamState(jnp.zeros((), jnp.int32), zeros, jax.tree.map(jnp.zeros_like, params))
+
+
+def guarded_adam(grads, opt: AdamState, params, target, lr, tau, ok,
+                 b1: float = 0.9, b2: float = 0.999, eps: float = 1e-8):
+  """Adam (as optax.adam) on params, then theta' <- tau theta + (1 - tau) theta'.
+
+  Nothing changes where `ok` is False (a non-finite loss or gradient). Each leaf is one
+  fused elementwise pass reading (p, g, m, v, p') and writing (p, m, v, p'): at NAF's
+  sizes the separate optax / soft-update / select passes cost more than the matmuls
+  (measured: the guarded optax version ran 749 updates/s, this one ~1,000).
+  Returns (params, AdamState, target).
+  """
+  count = opt.count + ok.astype(jnp.int32)
+  c = jnp.maximum(count, 1).astype(jnp.float32)
+  bc1, bc2 = 1.0 - b1**c, 1.0 - b2**c
+  okf = ok.astype(jnp.float32)
+
+  # A skip is a zero step, not a select of old vs new state: with okf = 0 every leaf keeps
+  # its value bit for bit, and each state leaf is updated in place by one fused pass.
+  def leaf(p, g, m, v, t):
+    g = jnp.where(ok, g, 0.0)  # NaN * 0 would still be NaN
+    m_new = m + okf * (1.0 - b1) * (g - m)
+    v_new = v + okf * (1.0 - b2) * (g * g - v)
+    p_new = p - okf * lr * (m_new / bc1) / (jnp.sqrt(v_new / bc2) + eps)
+    t_new = t + okf * tau * (p_new - t)
+    return p_new, m_new, v_new, t_new
+
+  flat, treedef = jax.tree.flatten(params)
+  out = [leaf(*a) for a in zip(flat, treedef.flatten_up_to(grads),
+                               treedef.flatten_up_to(opt.mu), treedef.flatten_up_to(opt.nu),
+                               treedef.flatten_up_to(target))]
+  p, m, v, t = (treedef.unflatten([o[i] for o in out]) for i in range(4))
+  return p, AdamState(count, m, v), t
 
 
 def soft_update(target, online, tau):
@@ -54,13 +91,16 @@ def all_finite(tree) -> jax.Array:
   return jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in leaves]))
 
 
-def guarded(old: LearnerState, new: LearnerState, loss, grads, metrics):
-  """Keeps `old` (and counts a skip) where the loss or any gradient is non-finite."""
-  ok = jnp.isfinite(loss) & all_finite(grads)
-  state = jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
-  state = state._replace(updates=old.updates + ok.astype(jnp.int32),
-                         nonfinite=old.nonfinite + (~ok).astype(jnp.int32))
+def finish(old: "LearnerState", ok, metrics, **fields):
+  """The new LearnerState: `fields` replaced, counters advanced, skips counted."""
+  state = old._replace(**fields, updates=old.updates + ok.astype(jnp.int32),
+                       nonfinite=old.nonfinite + (~ok).astype(jnp.int32))
   return state, {**metrics, "skipped": (~ok).astype(jnp.float32)}
+
+
+def keep_if(ok, new, old):
+  """new where ok else old, leafwise (batch-norm stats)."""
+  return jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
 
 
 def copy(tree):

@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import optax
 
 from jaxnaf import networks
-from jaxnaf.learner import (Learner, LearnerState, adam_step, copy as _copy, guarded, l2_penalty,
-                            soft_update)
+from jaxnaf.learner import (Learner, LearnerState, adam_init, all_finite, copy, finish,
+                            guarded_adam, keep_if, l2_penalty, soft_update)
 
 
 def advantage(mu: jax.Array, l_mat: jax.Array, u: jax.Array) -> jax.Array:
@@ -38,8 +37,7 @@ def make(cfg, task) -> Learner:
   def init(key) -> LearnerState:
     params, stats = networks.naf_init(key, task.obs_size, task.action_size, cfg.hidden, bn,
                                       cfg.shared_trunk)
-    opt_state = optax.scale_by_adam().init(params)
-    return LearnerState(params, stats, _copy(params), _copy(stats), opt_state,
+    return LearnerState(params, stats, copy(params), copy(stats), adam_init(params),
                         jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 
   def q_fn(params, stats, x, u, train=False):
@@ -61,12 +59,13 @@ def make(cfg, task) -> Learner:
   def update(state: LearnerState, batch, hp) -> tuple[LearnerState, dict]:
     (_, (stats, metrics)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
         state.params, state.stats, state.target_params, state.target_stats, batch, hp)
-    params, opt_state = adam_step(grads, state.opt_state, state.params, hp.lr)
-    proposed = state._replace(
-        params=params, stats=stats, opt_state=opt_state,
-        target_params=soft_update(state.target_params, params, hp.tau),
-        target_stats=soft_update(state.target_stats, stats, hp.tau))
-    return guarded(state, proposed, metrics["loss"], grads, metrics)
+    ok = jnp.isfinite(metrics["loss"]) & all_finite(grads)
+    params, opt_state, target = guarded_adam(grads, state.opt_state, state.params,
+                                             state.target_params, hp.lr, hp.tau, ok)
+    stats = keep_if(ok, stats, state.stats)
+    return finish(state, ok, metrics, params=params, stats=stats, opt_state=opt_state,
+                  target_params=target,
+                  target_stats=soft_update(state.target_stats, stats, hp.tau))
 
   def policy(state: LearnerState, x: jax.Array) -> jax.Array:
     """mu(x): [B, du], deterministic (batch norm with running moments)."""

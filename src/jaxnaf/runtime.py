@@ -27,7 +27,31 @@ def configure_threads(setting: str) -> None:
                                "intra_op_parallelism_threads=1").strip()
     return
   n = int(setting)
-  allowed = sorted(os.sched_getaffinity(0))
   if n < 1:
     raise ValueError("threads: must be >= 1")
-  os.sched_setaffinity(0, set(allowed[:n]))
+  allowed = sorted(os.sched_getaffinity(0))
+  os.sched_setaffinity(0, set(idlest_cores(allowed)[:n]))
+
+
+def idlest_cores(cores: list[int], seconds: float = 0.1) -> list[int]:
+  """`cores` sorted by busy time over a short sample of /proc/stat (idlest first), so two
+  single-core runs started side by side land on different cores."""
+  def busy():
+    out = {}
+    try:
+      with open("/proc/stat") as f:
+        for line in f:
+          parts = line.split()
+          if parts[0].startswith("cpu") and parts[0] != "cpu":
+            vals = list(map(int, parts[1:]))
+            out[int(parts[0][3:])] = sum(vals) - vals[3] - (vals[4] if len(vals) > 4 else 0)
+    except OSError:
+      pass
+    return out
+
+  import time
+
+  before = busy()
+  time.sleep(seconds)
+  after = busy()
+  return sorted(cores, key=lambda c: (after.get(c, 0) - before.get(c, 0), c))
