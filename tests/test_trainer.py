@@ -105,8 +105,10 @@ def test_transitions_are_consistent(compiled):
   assert np.all(t < T)
   # The pendulum falls under random early policies: terminations are recorded.
   assert term.sum() >= 1
-  low, high = c.tr.task.action_low, c.tr.task.action_high
-  assert np.all(d.u[:n] >= low) and np.all(d.u[:n] <= high)
+  # Stored actions are normalised to [-1, 1]; to_env maps them onto the actuator range.
+  assert np.all(np.abs(d.u[:n]) <= 1.0)
+  np.testing.assert_allclose(trainer.to_env(c.tr.task, -np.ones(1)), c.tr.task.action_low)
+  np.testing.assert_allclose(trainer.to_env(c.tr.task, np.ones(1)), c.tr.task.action_high)
 
 
 def test_evaluate_deterministic_policy(compiled):

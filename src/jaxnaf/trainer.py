@@ -14,10 +14,12 @@ fixed number of env steps, so the program's shape never depends on episode lengt
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxnaf import ddpg, envs, exploration, naf, replay
 from jaxnaf.config import HParams, TrainConfig
@@ -27,7 +29,7 @@ from jaxnaf.replay import Transition
 
 class TrainState(NamedTuple):
   learner: LearnerState
-  replay: replay.ReplayState  # R
+  replay: replay.ReplayState  # R (actions normalised to [-1, 1])
   env_state: Any  # brax State of the episode in progress
   noise: exploration.NoiseState
   t: jax.Array  # shape=(), int32: step within the current episode
@@ -49,7 +51,20 @@ class Trainer(NamedTuple):
 
 
 def make_learner(cfg: TrainConfig, task: envs.Task) -> Learner:
-  return {"naf": naf.make, "ddpg": ddpg.make}[cfg.algo](cfg, task)
+  """The learner works in normalised actions u in [-1, 1]^du (see `to_env`)."""
+  unit = dataclasses.replace(task, action_low=-np.ones(task.action_size, np.float32),
+                             action_high=np.ones(task.action_size, np.float32))
+  return {"naf": naf.make, "ddpg": ddpg.make}[cfg.algo](cfg, unit)
+
+
+def to_env(task: envs.Task, u: jax.Array) -> jax.Array:
+  """Normalised u in [-1, 1] -> the task's actuator range [low, high].
+
+  Policy, noise, replay and P(x) all live in normalised units, so the noise scale and the
+  curvature of A mean the same on every task (inverted_pendulum's range is [-3, 3]).
+  """
+  low, high = jnp.asarray(task.action_low), jnp.asarray(task.action_high)
+  return low + (u + 1.0) * (high - low) / 2.0
 
 
 def make(cfg: TrainConfig) -> Trainer:
@@ -58,7 +73,7 @@ def make(cfg: TrainConfig) -> Trainer:
   learner = make_learner(cfg, task)
   T = task.horizon
   steps_per_chunk = cfg.episodes_per_chunk * T
-  low, high = jnp.asarray(task.action_low), jnp.asarray(task.action_high)
+  low, high = -jnp.ones(task.action_size), jnp.ones(task.action_size)
   du = task.action_size
 
   def init(key: jax.Array, hp: HParams) -> TrainState:
@@ -107,7 +122,7 @@ def make(cfg: TrainConfig) -> Trainer:
     key, k_noise, k_update, k_reset = jax.random.split(state.key, 4)
     x = state.env_state.obs
     u, noise = behaviour(state, k_noise)
-    nxt = task.step(state.env_state, u)
+    nxt = task.step(state.env_state, to_env(task, u))
     terminal = nxt.done if task.terminates else jnp.zeros(())
     t_next = state.t + 1
     end = (terminal > 0) | (t_next >= T)
@@ -147,7 +162,7 @@ def make(cfg: TrainConfig) -> Trainer:
       def step(carry, _):
         env_state, alive, total = carry
         u = learner.policy(state.learner, env_state.obs[None])[0]
-        nxt = task.step(env_state, u)
+        nxt = task.step(env_state, to_env(task, u))
         total = total + alive * nxt.reward
         done = nxt.done if task.terminates else jnp.zeros(())
         return (nxt, alive * (1.0 - done), total), None

@@ -1,0 +1,82 @@
+"""jaxnaf-train end to end: bad input is one line and exit code 2; a tiny run writes the
+whole run directory; --help documents every option; every default validates."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from jaxnaf import cli
+from jaxnaf.config import HParams, TrainConfig
+
+
+def _run(*args, timeout=600):
+  return subprocess.run([sys.executable, "-m", "jaxnaf.cli", *args], capture_output=True,
+                        text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--env", "nope"], "env: unknown environment 'nope'; valid:"),
+    (["--lr", "-1"], "lr: must be > 0"),
+    (["--batch-size", "128", "--buffer-capacity", "100"], "batch_size: 128 is larger than"),
+    (["--exploration", "pinv", "--algo", "ddpg"], "exploration:"),
+    (["--threads", "many"], "threads:"),
+])
+def test_bad_input_is_one_line_exit_2(args, needle):
+  p = _run(*args, timeout=120)
+  assert p.returncode == 2, p.stderr
+  lines = [ln for ln in p.stderr.splitlines() if ln.startswith("jaxnaf-train")]
+  assert len(lines) == 1 and needle in lines[0], p.stderr
+  assert "Traceback" not in p.stderr
+
+
+def test_unknown_option_exit_2():
+  p = _run("--no-such-option", timeout=120)
+  assert p.returncode == 2 and "unrecognized arguments" in p.stderr
+
+
+def test_help_documents_every_option():
+  text = cli.build_parser().format_help()
+  for f in dataclasses.fields(TrainConfig):
+    assert cli._flag(f.name) in text, f.name
+  for name in HParams._fields:
+    assert cli._flag(name) in text, name
+
+
+def test_defaults_validate_and_parse_roundtrip():
+  _, cfg, hp = cli.parse([])
+  assert cfg == TrainConfig()
+  assert hp == HParams()
+  cfg.validate()
+  hp.validate()
+  _, cfg, _ = cli.parse(["--hidden", "64,32", "--batch-norm", "--algo", "ddpg"])
+  assert cfg.hidden == (64, 32) and cfg.batch_norm and cfg.algo == "ddpg"
+
+
+def test_list_envs():
+  p = _run("--list-envs", timeout=120)
+  assert p.returncode == 0
+  for name in ("ant", "inverted_pendulum", "swimmer"):
+    assert name in p.stdout
+
+
+def test_tiny_run_writes_run_directory(tmp_path):
+  run_dir = tmp_path / "run"
+  p = _run("--env", "inverted_pendulum", "--horizon", "20", "--episodes", "3",
+           "--hidden", "16,16", "--buffer-capacity", "200", "--batch-size", "8",
+           "--eval-every", "2", "--eval-episodes", "2", "--quiet", "--run-dir", str(run_dir))
+  assert p.returncode == 0, p.stderr[-3000:]
+  for f in ("config.json", "metrics.csv", "curve.png", "summary.json"):
+    assert (run_dir / f).exists(), f
+  cfg = json.loads((run_dir / "config.json").read_text())
+  assert cfg["config"]["horizon"] == 20 and cfg["versions"]["jax"]
+  summary = json.loads((run_dir / "summary.json").read_text())
+  assert summary["env_steps"] == 60
+  assert 1 <= summary["best_test_return"] <= 20
+  rows = (run_dir / "metrics.csv").read_text().splitlines()
+  assert len(rows) == 1 + 3
+  assert "done: inverted_pendulum naf" in p.stdout
+  assert os.path.getsize(run_dir / "curve.png") > 1000
