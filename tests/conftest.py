@@ -2,8 +2,8 @@
 
 Rank promotion is set to "raise" at import, so the tests themselves never broadcast
 implicitly. src/jaxnaf/networks.py, however, relies on NumPy trailing-axis broadcasting
-([B, n] + [n] in `dense` and `batch_norm`, [du] * [B, du] in `squash`, [B, du, du] *
-[du, du] in `lower_triangular`), so every call *into* the package goes through `lenient`,
+([B, n] + [n] in `dense` and `batch_norm`, [du] * [B, du] in `squash`, [B, n_l] * [n_l]
+in `lower_triangular`), so every call *into* the package goes through `lenient`,
 which allows rank promotion for the duration of that call only (trace time, which is
 when the check happens). Once networks.py broadcasts explicitly, set
 `SRC_NEEDS_RANK_PROMOTION = False` and the whole suite runs under "raise".

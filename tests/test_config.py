@@ -145,6 +145,12 @@ def test_hparams_sweep_with_one_bad_member_is_rejected():
     HParams(lr=np.array([1e-3, -1e-3])).validate()
 
 
+@pytest.mark.parametrize("field,values", [("tau", [1e-3, 1e-2]), ("gamma", [0.9, 0.99])])
+def test_hparams_sweep_of_interval_fields_validates(field, values):
+  hp = HParams(**{field: np.array(values)})
+  assert hp.validate() is hp
+
+
 def test_hparams_as_arrays():
   hp = HParams().as_arrays()
   assert all(isinstance(v, jnp.ndarray) and v.dtype == jnp.float32 and v.shape == ()

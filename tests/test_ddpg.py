@@ -130,6 +130,36 @@ def test_nonfinite_batch_is_skipped(setup, field):
   assert not tree_equal(s2.params["critic"], s1.params["critic"])
 
 
+@pytest.fixture(scope="module")
+def bn_trained():
+  """A batch-norm DDPG learner after a few updates (stats != target_stats), then a NaN."""
+  task = make_task(DX, DU, LOW, HIGH)
+  _, learner = make_learner(task, algo="ddpg", batch_size=32, batch_norm=True)
+  update = jax.jit(learner.update)
+  s = jax.jit(learner.init)(jax.random.key(0))
+  batch = random_batch(jax.random.key(1), task, 32)
+  batch = batch._replace(x=3.0 * batch.x + 1.0)
+  hp = hparams(tau=0.1)
+  for _ in range(3):
+    s, _ = update(s, batch, hp)
+  assert not tree_equal(s.stats, s.target_stats)
+  s1, m1 = update(s, batch._replace(r=batch.r.at[0].set(jnp.nan)), hp)
+  return s, s1, m1
+
+
+def test_nonfinite_batch_is_skipped_with_batch_norm(bn_trained):
+  s, s1, m1 = bn_trained
+  assert float(m1["skipped"]) == 1.0
+  assert int(s1.nonfinite) == 1 and int(s1.updates) == int(s.updates)
+  for name in ("params", "stats", "target_params", "opt_state"):
+    assert tree_equal(getattr(s1, name), getattr(s, name)), name
+
+
+def test_nonfinite_batch_leaves_target_stats_unchanged(bn_trained):
+  s, s1, _ = bn_trained
+  assert tree_equal(s1.target_stats, s.target_stats)
+
+
 def test_weight_decay_enters_the_critic_loss(setup):
   s = setup["state"]
   batch = random_batch(jax.random.key(6), setup["task"], 16)

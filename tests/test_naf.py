@@ -61,6 +61,17 @@ def test_mu_is_within_bounds_and_not_trivial(setup):
   assert np.std(mu, axis=0).min() > 0.05
 
 
+@pytest.mark.parametrize("pre,expect", [(1e3, HIGH), (-1e3, LOW), (0.0, (LOW + HIGH) / 2)])
+def test_mu_squashes_onto_the_action_bounds(setup, pre, expect):
+  """mu = low + (high - low) (tanh(pre) + 1) / 2: saturates at the bounds, centre at 0."""
+  s = setup["state"]
+  params = dict(s.params)
+  params["mu"] = {"w": jnp.zeros_like(params["mu"]["w"]),
+                  "b": jnp.full_like(params["mu"]["b"], pre)}
+  mu = np.asarray(setup["policy"](s._replace(params=params), _xs(15, n=8)))
+  np.testing.assert_allclose(mu, np.broadcast_to(expect, mu.shape), rtol=1e-6, atol=1e-6)
+
+
 def test_gradient_of_q_in_u_vanishes_at_mu(setup):
   s, x = setup["state"], _xs(11)
   mu = setup["policy"](s, x)
@@ -269,7 +280,7 @@ def test_update_loss_is_the_paper_loss_and_step_follows_gradient(setup):
   s = s._replace(target_params=_perturb(s.params, jax.random.key(50), 0.05))
   batch = random_batch(jax.random.key(51), setup["task"], 16)
   lr = 1e-4
-  hp = hparams(lr=lr, gamma=0.9)
+  hp = hparams(lr=lr, gamma=0.9, mu_reg=0.0)  # the paper's loss alone
   value_and_grad = jax.jit(jax.value_and_grad(
       lambda p, t: naf_loss(p, t, batch, hp.gamma, setup["bounds"], 5.0)))
   loss_of = lambda p: value_and_grad(p, s.target_params)[0]
@@ -382,6 +393,37 @@ def test_nonfinite_batch_is_skipped(setup, field):
   assert all(np.all(np.isfinite(np.asarray(a))) for a in jax.tree.leaves(s2.params))
 
 
+@pytest.fixture(scope="module")
+def bn_trained():
+  """A batch-norm NAF learner after a few updates (stats != target_stats), and its update."""
+  task = make_task(DX, DU, LOW, HIGH)
+  _, learner = make_learner(task, batch_size=32, batch_norm=True)
+  update = jax.jit(learner.update)
+  s = jax.jit(learner.init)(jax.random.key(0))
+  batch = random_batch(jax.random.key(1), task, 32)
+  batch = batch._replace(x=3.0 * batch.x + 1.0)
+  hp = hparams(tau=0.1)
+  for _ in range(3):
+    s, _ = update(s, batch, hp)
+  assert not tree_equal(s.stats, s.target_stats)
+  bad = batch._replace(r=batch.r.at[0].set(jnp.nan))
+  s1, m1 = update(s, bad, hp)
+  return s, s1, m1
+
+
+def test_nonfinite_batch_is_skipped_with_batch_norm(bn_trained):
+  s, s1, m1 = bn_trained
+  assert float(m1["skipped"]) == 1.0
+  assert int(s1.nonfinite) == 1 and int(s1.updates) == int(s.updates)
+  for name in ("params", "stats", "target_params", "opt_state"):
+    assert tree_equal(getattr(s1, name), getattr(s, name)), name
+
+
+def test_nonfinite_batch_leaves_target_stats_unchanged(bn_trained):
+  s, s1, _ = bn_trained
+  assert tree_equal(s1.target_stats, s.target_stats)
+
+
 # --- shared trunk and batch norm variants ---------------------------------------------------
 
 
@@ -422,3 +464,27 @@ def test_variants(shared_trunk, batch_norm):
   np.testing.assert_array_equal(q_mu, v)  # Q(x, mu) = V in eval mode
   np.testing.assert_allclose(v_target, q_mu, rtol=1e-5, atol=1e-5)
   assert np.all(np.asarray(mu) >= LOW) and np.all(np.asarray(mu) <= HIGH)
+
+
+# --- mu_reg: a saturated tanh policy comes back ------------------------------------------
+
+
+def test_mu_reg_pulls_a_saturated_policy_out_of_tanh_saturation(setup):
+  """With mu's pre-activation at +8 (tanh' ~ 5e-7) the paper loss cannot move mu; the
+  mu_reg penalty brings it back (the failure seen on inverted_pendulum without it)."""
+  s = setup["state"]
+  params = dict(s.params)
+  params["mu"] = {"w": jnp.zeros_like(params["mu"]["w"]),
+                  "b": jnp.full_like(params["mu"]["b"], 8.0)}
+  s = s._replace(params=params)
+  data = random_batch(jax.random.key(60), setup["task"], 512, terminal=1.0)
+  def pre(st):
+    out, _ = naf_apply(st.params, st.stats, data.x, False, setup["bounds"], 5.0, with_pre=True)
+    return float(jnp.mean(out[3]))
+  moved = {}
+  for reg in (0.0, 1e-3):
+    s1, _ = train_on_dataset(setup["learner"], s, data, hparams(lr=1e-3, mu_reg=reg),
+                             jax.random.key(61), 600, 16)
+    moved[reg] = pre(s1)
+  assert moved[0.0] > 7.5, moved  # stuck: no gradient through the saturated tanh
+  assert moved[1e-3] < 8.0 - 1.0, moved  # the penalty's gradient moves it back

@@ -52,6 +52,8 @@ HELP = {
     "ou_sigma": "OU diffusion (stationary variance sigma^2 / (2 theta))",
     "pinv_temperature": "pinv: c in N(0, c P^-1); 0 rescales c so tr(c P^-1)/du = 1",
     "weight_decay": "L2 penalty on the Q-network's weights",
+    "mu_reg": "penalty mu_reg * mean(pre^2) on mu's pre-tanh activation: keeps the policy "
+              "out of tanh saturation, where its gradient vanishes",
 }
 CHOICES = {"backend": BACKENDS, "algo": ALGOS, "exploration": EXPLORATIONS}
 

@@ -105,19 +105,21 @@ class HParams(NamedTuple):
   ou_sigma: jax.Array = 0.2
   pinv_temperature: jax.Array = 0.0  # c in N(0, c P^-1); 0 = rescale adaptively
   weight_decay: jax.Array = 0.0  # L2 on critic weights (DDPG used 1e-2)
+  mu_reg: jax.Array = 1e-3  # penalty on mu's pre-tanh activation (see naf.py)
 
   def validate(self) -> "HParams":
     """Raises ValueError naming the first impossible hyperparameter; returns self."""
     rules = {
         "lr": (lambda v: v > 0, "must be > 0"),
         "actor_lr": (lambda v: v > 0, "must be > 0"),
-        "tau": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
-        "gamma": (lambda v: 0 <= v < 1, "must be in [0, 1)"),
+        "tau": (lambda v: (0 < v) & (v <= 1), "must be in (0, 1]"),
+        "gamma": (lambda v: (0 <= v) & (v < 1), "must be in [0, 1)"),
         "noise_scale": (lambda v: v >= 0, "must be >= 0"),
         "ou_theta": (lambda v: v > 0, "must be > 0"),
         "ou_sigma": (lambda v: v >= 0, "must be >= 0"),
         "pinv_temperature": (lambda v: v >= 0, "must be >= 0 (0 = adaptive)"),
         "weight_decay": (lambda v: v >= 0, "must be >= 0"),
+        "mu_reg": (lambda v: v >= 0, "must be >= 0"),
     }
     for name, (ok, why) in rules.items():
       v = jnp.asarray(getattr(self, name))

@@ -34,17 +34,18 @@ def make(cfg, task) -> Learner:
     loss = jnp.mean((jax.lax.stop_gradient(y) - q) ** 2) + hp.weight_decay * l2_penalty(critic)
     return loss, (c_stats, q)
 
-  def actor_loss(actor, params, stats, x):
-    mu, a_stats = networks.ddpg_actor({**params, "actor": actor}, stats, x, bn, bounds)
+  def actor_loss(actor, params, stats, x, hp):
+    (mu, pre), a_stats = networks.ddpg_actor({**params, "actor": actor}, stats, x, bn, bounds,
+                                             with_pre=True)
     q, _ = networks.ddpg_critic(params, stats, x, mu, False)
-    return -jnp.mean(q), a_stats
+    return -jnp.mean(q) + hp.mu_reg * jnp.mean(pre**2), a_stats
 
   def update(state: LearnerState, batch, hp) -> tuple[LearnerState, dict]:
     p, s = state.params, state.stats
     (c_loss, (c_stats, q)), g_c = jax.value_and_grad(critic_loss, has_aux=True)(
         p["critic"], p, s, state.target_params, state.target_stats, batch, hp)
     (a_loss, a_stats), g_a = jax.value_and_grad(actor_loss, has_aux=True)(
-        p["actor"], p, s, batch.x)
+        p["actor"], p, s, batch.x, hp)
     ok = jnp.isfinite(c_loss + a_loss) & all_finite((g_c, g_a))
     tp = state.target_params
     critic, opt_c, t_critic = guarded_adam(g_c, state.opt_state["critic"], p["critic"],
@@ -56,7 +57,8 @@ def make(cfg, task) -> Learner:
     return finish(state, ok, metrics, params={"actor": actor, "critic": critic}, stats=stats,
                   opt_state={"actor": opt_a, "critic": opt_c},
                   target_params={"actor": t_actor, "critic": t_critic},
-                  target_stats=soft_update(state.target_stats, stats, hp.tau))
+                  target_stats=keep_if(ok, soft_update(state.target_stats, stats, hp.tau),
+                                       state.target_stats))
 
   def policy(state: LearnerState, x: jax.Array) -> jax.Array:
     return networks.ddpg_actor(state.params, state.stats, x, False, bounds)[0]

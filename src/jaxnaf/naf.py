@@ -49,23 +49,27 @@ def make(cfg, task) -> Learner:
     # y_t = r_t + gamma V'(x_{t+1}); no bootstrap through a termination.
     v_next = networks.naf_value(target_params, target_stats, batch.x_next)
     y = batch.r + hp.gamma * (1.0 - batch.terminal) * v_next
-    q, (v, _, l_mat), stats = q_fn(params, stats, batch.x, batch.u, train=bn)
+    (v, mu, l_mat, pre), stats = networks.naf_apply(params, stats, batch.x, bn, bounds,
+                                                    cfg.l_diag_bound, with_pre=True)
+    q = v + advantage(mu, l_mat, batch.u)
     td = jax.lax.stop_gradient(y) - q
-    loss = jnp.mean(td**2) + hp.weight_decay * l2_penalty(params)
+    loss = jnp.mean(td**2)  # the paper's loss, reported as 'loss'
+    # mu_reg keeps tanh(pre) out of saturation, where dmu/dpre ~ 0 and mu cannot return.
+    objective = loss + hp.weight_decay * l2_penalty(params) + hp.mu_reg * jnp.mean(pre**2)
     diag = jnp.diagonal(l_mat, axis1=-2, axis2=-1)
-    return loss, (stats, {"loss": loss, "q": jnp.mean(q), "v": jnp.mean(v),
-                          "l_diag_max": jnp.max(diag)})
+    return objective, (stats, {"loss": loss, "q": jnp.mean(q), "v": jnp.mean(v),
+                               "l_diag_max": jnp.max(diag)})
 
   def update(state: LearnerState, batch, hp) -> tuple[LearnerState, dict]:
-    (_, (stats, metrics)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+    (objective, (stats, metrics)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
         state.params, state.stats, state.target_params, state.target_stats, batch, hp)
-    ok = jnp.isfinite(metrics["loss"]) & all_finite(grads)
+    ok = jnp.isfinite(objective) & all_finite(grads)
     params, opt_state, target = guarded_adam(grads, state.opt_state, state.params,
                                              state.target_params, hp.lr, hp.tau, ok)
-    stats = keep_if(ok, stats, state.stats)
-    return finish(state, ok, metrics, params=params, stats=stats, opt_state=opt_state,
-                  target_params=target,
-                  target_stats=soft_update(state.target_stats, stats, hp.tau))
+    return finish(state, ok, metrics, params=params, stats=keep_if(ok, stats, state.stats),
+                  opt_state=opt_state, target_params=target,
+                  target_stats=keep_if(ok, soft_update(state.target_stats, stats, hp.tau),
+                                       state.target_stats))
 
   def policy(state: LearnerState, x: jax.Array) -> jax.Array:
     """mu(x): [B, du], deterministic (batch norm with running moments)."""

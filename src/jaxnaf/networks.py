@@ -118,19 +118,21 @@ def _trunks(params, stats, x, train):
   return h, ({"trunk": s_new} if stats else {})
 
 
-def naf_apply(params, stats, x: jax.Array, train: bool, bounds, l_diag_bound: float):
+def naf_apply(params, stats, x: jax.Array, train: bool, bounds, l_diag_bound: float,
+              with_pre: bool = False):
   """x: [B, dx] -> (V: [B], mu: [B, du], L: [B, du, du] lower-triangular), new stats.
 
   mu = tanh scaled to the action bounds (low, high: [du]); L's diagonal is exp of a
   pre-activation bounded smoothly to (-l_diag_bound, l_diag_bound), so P = L L^T stays
-  finite and positive definite.
+  finite and positive definite. `with_pre` appends mu's pre-tanh activation [B, du].
   """
   h, stats = _trunks(params, stats, x, train)
   h_v, h_mu, h_l = (h[0], h[0], h[0]) if h.shape[0] == 1 else (h[0], h[1], h[2])
   v = dense(params["v"], h_v)[:, 0]
-  mu = squash(dense(params["mu"], h_mu), bounds)
+  pre = dense(params["mu"], h_mu)
+  mu = squash(pre, bounds)
   l_mat = lower_triangular(dense(params["l"], h_l), mu.shape[-1], l_diag_bound)
-  return (v, mu, l_mat), stats
+  return ((v, mu, l_mat, pre) if with_pre else (v, mu, l_mat)), stats
 
 
 def naf_value(params, stats, x: jax.Array, bn_train: bool = False) -> jax.Array:
@@ -155,7 +157,9 @@ def lower_triangular(flat: jax.Array, du: int, l_diag_bound: float) -> jax.Array
   is_diag = (rows == cols).astype(np.float32)
   bounded = l_diag_bound * jnp.tanh(flat / l_diag_bound)
   entries = flat * (1.0 - is_diag) + jnp.exp(bounded) * is_diag
-  return (entries @ place.astype(flat.dtype)).reshape(flat.shape[:-1] + (du, du))
+  # HIGHEST: exact placement on accelerators too (TF32 would round L's entries).
+  out = jnp.matmul(entries, place.astype(flat.dtype), precision=jax.lax.Precision.HIGHEST)
+  return out.reshape(flat.shape[:-1] + (du, du))
 
 
 # --- DDPG: actor mu(x) and critic Q(x, u) ----------------------------------------------
@@ -177,10 +181,11 @@ def ddpg_init(key, obs_size: int, action_size: int, hidden, batch_norm_on: bool)
   return params, stats
 
 
-def ddpg_actor(params, stats, x, train: bool, bounds):
-  """x: [B, dx] -> mu: [B, du], new actor stats."""
+def ddpg_actor(params, stats, x, train: bool, bounds, with_pre: bool = False):
+  """x: [B, dx] -> mu: [B, du] (and its pre-tanh activation if with_pre), new stats."""
   h, s = trunk_apply(params["actor"]["trunk"], stats.get("actor", {}), x, train)
-  return squash(dense(params["actor"]["out"], h), bounds), s
+  pre = dense(params["actor"]["out"], h)
+  return ((squash(pre, bounds), pre) if with_pre else squash(pre, bounds)), s
 
 
 def ddpg_critic(params, stats, x, u, train: bool):
