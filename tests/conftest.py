@@ -151,3 +151,30 @@ def train_on_dataset(learner, state, data: Transition, hp, key, n_updates: int,
     return jax.lax.scan(one, state, jax.random.split(key, n_updates))
 
   return run(state, key)
+
+
+def bn_skip_case(algo: str, dx: int = 3, du: int = 2):
+  """A batch-norm learner after a few updates (stats != target_stats), then a NaN batch.
+
+  Returns (state before, state after the NaN update, its metrics).
+  """
+  task = make_task(dx, du, LOW, HIGH)
+  _, learner = make_learner(task, algo=algo, batch_size=32, batch_norm=True)
+  update = jax.jit(learner.update)
+  s = jax.jit(learner.init)(jax.random.key(0))
+  batch = random_batch(jax.random.key(1), task, 32)
+  batch = batch._replace(x=3.0 * batch.x + 1.0)
+  hp = hparams(tau=0.1)
+  for _ in range(3):
+    s, _ = update(s, batch, hp)
+  assert not tree_equal(s.stats, s.target_stats)
+  s1, m1 = update(s, batch._replace(r=batch.r.at[0].set(jnp.nan)), hp)
+  return s, s1, m1
+
+
+def assert_skipped(s, s1, m1):
+  """The update from s to s1 was skipped: counted, and every state leaf unchanged."""
+  assert float(m1["skipped"]) == 1.0
+  assert int(s1.nonfinite) == int(s.nonfinite) + 1 and int(s1.updates) == int(s.updates)
+  for name in ("params", "stats", "target_params", "target_stats", "opt_state"):
+    assert tree_equal(getattr(s1, name), getattr(s, name)), name

@@ -7,8 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import (HIGH, LOW, hparams, lenient, make_config, make_learner, make_probe,
-                      make_task, random_batch, train_on_dataset, tree_equal)
+from conftest import (HIGH, LOW, assert_skipped, bn_skip_case, hparams, lenient, make_config,
+                      make_learner, make_probe, make_task, random_batch, train_on_dataset,
+                      tree_equal)
 from jaxnaf import networks
 
 DX, DU = 3, 2
@@ -132,32 +133,12 @@ def test_nonfinite_batch_is_skipped(setup, field):
 
 @pytest.fixture(scope="module")
 def bn_trained():
-  """A batch-norm DDPG learner after a few updates (stats != target_stats), then a NaN."""
-  task = make_task(DX, DU, LOW, HIGH)
-  _, learner = make_learner(task, algo="ddpg", batch_size=32, batch_norm=True)
-  update = jax.jit(learner.update)
-  s = jax.jit(learner.init)(jax.random.key(0))
-  batch = random_batch(jax.random.key(1), task, 32)
-  batch = batch._replace(x=3.0 * batch.x + 1.0)
-  hp = hparams(tau=0.1)
-  for _ in range(3):
-    s, _ = update(s, batch, hp)
-  assert not tree_equal(s.stats, s.target_stats)
-  s1, m1 = update(s, batch._replace(r=batch.r.at[0].set(jnp.nan)), hp)
-  return s, s1, m1
+  return bn_skip_case("ddpg")
 
 
 def test_nonfinite_batch_is_skipped_with_batch_norm(bn_trained):
-  s, s1, m1 = bn_trained
-  assert float(m1["skipped"]) == 1.0
-  assert int(s1.nonfinite) == 1 and int(s1.updates) == int(s.updates)
-  for name in ("params", "stats", "target_params", "opt_state"):
-    assert tree_equal(getattr(s1, name), getattr(s, name)), name
-
-
-def test_nonfinite_batch_leaves_target_stats_unchanged(bn_trained):
-  s, s1, _ = bn_trained
-  assert tree_equal(s1.target_stats, s.target_stats)
+  """Everything, the target networks' batch-norm moments included, stays unchanged."""
+  assert_skipped(*bn_trained)
 
 
 def test_weight_decay_enters_the_critic_loss(setup):
