@@ -6,10 +6,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import (
+  HIGH,
+  LOW,
+  assert_skipped,
+  bn_skip_case,
+  hparams,
+  lenient,
+  make_config,
+  make_learner,
+  make_probe,
+  make_task,
+  random_batch,
+  train_on_dataset,
+  tree_equal,
+)
 
-from conftest import (HIGH, LOW, assert_skipped, bn_skip_case, hparams, lenient, make_config,
-                      make_learner, make_probe, make_task, random_batch, train_on_dataset,
-                      tree_equal)
 from jaxnaf import networks
 
 DX, DU = 3, 2

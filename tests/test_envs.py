@@ -2,7 +2,6 @@
 observations of the advertised size; unknown names and backends get clear errors."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

@@ -6,8 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import tree_equal
+
 from jaxnaf import replay
 from jaxnaf.replay import Transition
 

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnaf import replay, trainer
+from jaxnaf import trainer
 from jaxnaf.config import HParams, TrainConfig
 
 

@@ -24,7 +24,6 @@ import time
 
 def _measure(args) -> dict:
   import jax
-  import jax.numpy as jnp
   import numpy as np
 
   from jaxnaf import replay, trainer

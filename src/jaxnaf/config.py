@@ -45,7 +45,7 @@ class TrainConfig:
   eval_episodes: int = 5
   seed: int = 0
 
-  def validate(self) -> "TrainConfig":
+  def validate(self) -> TrainConfig:
     """Raises ValueError naming the first impossible field; returns self."""
     from jaxnaf import envs  # local: envs imports brax, config must stay light
 
@@ -107,7 +107,7 @@ class HParams(NamedTuple):
   weight_decay: jax.Array = 0.0  # L2 on critic weights (DDPG used 1e-2)
   mu_reg: jax.Array = 1e-3  # penalty on mu's pre-tanh activation (see naf.py)
 
-  def validate(self) -> "HParams":
+  def validate(self) -> HParams:
     """Raises ValueError naming the first impossible hyperparameter; returns self."""
     rules = {
         "lr": (lambda v: v > 0, "must be > 0"),
@@ -127,5 +127,5 @@ class HParams(NamedTuple):
         raise ValueError(f"{name}: {why}, got {v.tolist()}")
     return self
 
-  def as_arrays(self, dtype=jnp.float32) -> "HParams":
+  def as_arrays(self, dtype=jnp.float32) -> HParams:
     return HParams(*(jnp.asarray(v, dtype) for v in self))

@@ -12,8 +12,18 @@ import jax
 import jax.numpy as jnp
 
 from jaxnaf import networks
-from jaxnaf.learner import (Learner, LearnerState, adam_init, all_finite, copy, finish,
-                            guarded_adam, keep_if, l2_penalty, soft_update)
+from jaxnaf.learner import (
+  Learner,
+  LearnerState,
+  adam_init,
+  all_finite,
+  copy,
+  finish,
+  guarded_adam,
+  keep_if,
+  l2_penalty,
+  soft_update,
+)
 
 
 def make(cfg, task) -> Learner:

@@ -6,7 +6,8 @@ A learner is a `Learner` of pure functions (optax style); the trainer only calls
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -91,7 +92,7 @@ def all_finite(tree) -> jax.Array:
   return jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in leaves]))
 
 
-def finish(old: "LearnerState", ok, metrics, **fields):
+def finish(old: LearnerState, ok, metrics, **fields):
   """The new LearnerState: `fields` replaced, counters advanced, skips counted."""
   state = old._replace(**fields, updates=old.updates + ok.astype(jnp.int32),
                        nonfinite=old.nonfinite + (~ok).astype(jnp.int32))

@@ -36,8 +36,13 @@ class RunLogger:
     self._writer = None
     self._progress = None
     if not quiet:
-      from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
-                                 TimeRemainingColumn)
+      from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeRemainingColumn,
+      )
       self._progress = Progress(
           TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
           TextColumn("{task.fields[rate]:>6.0f} env-steps/s  return {task.fields[ret]}  "

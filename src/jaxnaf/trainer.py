@@ -15,7 +15,8 @@ fixed number of env steps, so the program's shape never depends on episode lengt
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -35,7 +36,7 @@ class Task:
   step: Callable[[Any, Any], Any]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def make(name: str, backend: str = "mjx", horizon: int = 0) -> Task:
   """Builds the task `name`; `horizon` 0 keeps its default T."""
   if name not in BRAX_TASKS:
