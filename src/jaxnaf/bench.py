@@ -24,6 +24,7 @@ import time
 
 def _measure(args) -> dict:
   import jax
+  import jax.numpy as jnp
   import numpy as np
 
   from jaxnaf import replay, trainer
@@ -90,7 +91,52 @@ def _measure(args) -> dict:
   jax.block_until_ready(update_scan(ls, jax.random.PRNGKey(3)))
   out["updates_per_s"] = n_upd / timed(update_scan, ls, jax.random.PRNGKey(3))
   out["update_bound_env_steps_per_s"] = out["updates_per_s"] / cfg.updates_per_step
+
+  # The FLOP ceiling: matmul FLOPs of one update (forward, backward, target V) against
+  # this process's measured matmul rate at the same sizes.
+  flops = update_matmul_flops(cfg, task)
+  out["update_matmul_mflop"] = flops / 1e6
+  h = cfg.hidden[-1]
+  a = jnp.ones((cfg.batch_size, h))
+  w = jnp.ones((h, h)) / h
+
+  @jax.jit
+  def mm_chain(a):
+    return jax.lax.scan(lambda c, _: (c @ w, ()), a, None, length=2000)[0]
+  jax.block_until_ready(mm_chain(a))
+  out["matmul_gflop_per_s"] = 2 * cfg.batch_size * h * h * 2000 / timed(mm_chain, a) / 1e9
+  out["flop_ceiling_env_steps_per_s"] = (out["matmul_gflop_per_s"] * 1e9 / flops
+                                         / cfg.updates_per_step)
   return out
+
+
+def update_matmul_flops(cfg, task) -> float:
+  """Matmul FLOPs of one NAF/DDPG update on a batch (2 per multiply-add).
+
+  Forward of every layer, backward (weight and input gradients, no input gradient for the
+  first layer), and the target network's forward (V alone for NAF; mu' and Q' for DDPG).
+  """
+  dx, du, B = task.obs_size, task.action_size, cfg.batch_size
+  sizes = (dx,) + tuple(cfg.hidden)
+
+  def mlp(n_in_extra=0, out=1):
+    layers = [(a + (n_in_extra if i == 1 else 0), b)
+              for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:]))] + [(sizes[-1], out)]
+    fwd = sum(a * b for a, b in layers)
+    bwd = 2 * fwd - layers[0][0] * layers[0][1]  # no gradient w.r.t. the input x
+    return fwd, bwd
+
+  if cfg.algo == "naf":
+    n_l = du * (du + 1) // 2
+    outs = (1 + du + n_l,) if cfg.shared_trunk else (1, du, n_l)
+    fb = [mlp(out=o) for o in outs]
+    macs = sum(f + b for f, b in fb) + mlp(out=1)[0]  # + target V forward
+  else:
+    a_f, a_b = mlp(out=du)
+    c_f, c_b = mlp(n_in_extra=du, out=1)
+    # critic fwd+bwd; actor fwd+bwd through the critic (critic fwd+input bwd); targets fwd
+    macs = (c_f + c_b) + (a_f + a_b) + (c_f + c_b) + (a_f + c_f)
+  return 2.0 * macs * B
 
 
 def main(argv=None) -> int:
@@ -139,7 +185,9 @@ def main(argv=None) -> int:
     print(f"threads={threads}: train {res['train_env_steps_per_s']:.0f} env-steps/s "
           f"({res['train_updates_per_s']:.0f} updates/s), env {res['env_steps_per_s']:.0f} "
           f"steps/s, update alone {res['updates_per_s']:.0f}/s, compile "
-          f"{res['compile_s']:.1f} s", flush=True)
+          f"{res['compile_s']:.1f} s; FLOP ceiling {res['flop_ceiling_env_steps_per_s']:.0f} "
+          f"env-steps/s ({res['update_matmul_mflop']:.0f} MFLOP/update at "
+          f"{res['matmul_gflop_per_s']:.0f} GFLOP/s)", flush=True)
 
   import jax
   report = {
