@@ -1,0 +1,308 @@
+"""Hyperparameter sweeps: `vmap(train_step)` over (setting, seed) members, as one program.
+
+A sweep is N members, each a (hyperparameter setting, seed) pair. The members' `HParams`
+are traced leaves stacked along a leading axis [N], so one compiled program trains all of
+them:
+
+    members = sweep.members(sweep.grid(lr=[1e-4, 1e-3, 1e-2], noise_scale=[0.1, 0.3, 1.0]),
+                            seeds=range(5))                  # N = 45
+    sw = sweep.make(trainer.make(cfg), members)              # sharded over local devices
+    state = sw.init()                                        # TrainState, leaves [N, ...]
+    state, metrics = sw.train_step(state)                    # metrics: leaves [N]
+    returns = sw.evaluate(state, chunk)                      # [N, eval_episodes]
+
+Member i with seed s and hyperparameters h is the same computation as the unbatched
+`trainer.init(PRNGKey(s), h)` followed by `train_step` (`jaxnaf-train --seed s ...`).
+
+Static choices that change shapes (batch norm, widths, algorithm, ...) cannot share a
+program: `static_grid` expands them into several `TrainConfig`s, each its own sweep,
+run one after another.
+
+Sharding: the leading member axis is laid over a 1-D `Mesh` of the local devices (axis
+name `sweep`) with `NamedSharding(mesh, P('sweep'))` on every leaf of the TrainState, so
+each device trains N / D members and no data moves between devices during training. A
+member count that does not split evenly is padded by repeating the last member (the
+padding is marked in `Members.valid` and dropped from results) or, with `pad=False`,
+refused. Several hosts: call `jax.distributed.initialize()` before anything else on every
+host; `jax.devices()` then lists all hosts' devices, and `make_mesh(jax.devices())` lays the
+sweep over all of them (each host holds and feeds its own members' shards).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from typing import Callable, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from jaxnaf.config import HParams, TrainConfig
+from jaxnaf.trainer import Trainer, TrainState
+
+SWEEP_AXIS = "sweep"
+EVAL_KEY_OFFSET = 1_000_003  # jaxnaf-train's test-episode key: PRNGKey(seed + offset)
+# Sampled log-uniformly by `sample` (scale parameters); the others uniformly.
+LOG_UNIFORM = ("lr", "actor_lr", "tau", "weight_decay", "pinv_temperature")
+
+
+# --- what to sweep --------------------------------------------------------------------
+
+
+def grid(**values: Sequence[float]) -> list[HParams]:
+  """Cartesian product of HParams values (others at their defaults), first field slowest.
+
+  grid(lr=[1e-4, 1e-3], noise_scale=[0.1, 0.3]) -> 4 settings.
+  """
+  _check_fields(values, HParams._fields, "HParams")
+  names = list(values)
+  return [HParams(**dict(zip(names, combo)))
+          for combo in itertools.product(*(list(values[n]) for n in names))]
+
+
+def sample(n: int, ranges: dict[str, tuple[float, float]], seed: int = 0,
+           base: HParams = HParams()) -> list[HParams]:
+  """n random settings: each field in `ranges` drawn from [lo, hi], log-uniformly for the
+  scale parameters in LOG_UNIFORM (lr, actor_lr, tau, weight_decay), uniformly otherwise."""
+  _check_fields(ranges, HParams._fields, "HParams")
+  if n < 1:
+    raise ValueError(f"random: needs n >= 1, got {n}")
+  rng = np.random.default_rng(seed)
+  cols = {}
+  for name, (lo, hi) in ranges.items():
+    if not lo <= hi:
+      raise ValueError(f"{name}: random range needs lo <= hi, got {lo}..{hi}")
+    if name in LOG_UNIFORM:
+      if lo <= 0:
+        raise ValueError(f"{name}: log-uniform range needs lo > 0, got {lo}")
+      cols[name] = np.exp(rng.uniform(np.log(lo), np.log(hi), n))
+    else:
+      cols[name] = rng.uniform(lo, hi, n)
+  return [base._replace(**{k: float(v[i]) for k, v in cols.items()}) for i in range(n)]
+
+
+def static_grid(cfg: TrainConfig, **values: Sequence) -> list[TrainConfig]:
+  """Cartesian product of static TrainConfig fields: one compiled program each."""
+  _check_fields(values, [f.name for f in dataclasses.fields(TrainConfig)], "TrainConfig")
+  names = list(values)
+  return [dataclasses.replace(cfg, **dict(zip(names, combo)))
+          for combo in itertools.product(*(list(values[n]) for n in names))]
+
+
+def _check_fields(given, valid, what):
+  for name in given:
+    if name not in valid:
+      raise ValueError(f"{name}: not a {what} field; valid: {', '.join(valid)}")
+
+
+class Members(NamedTuple):
+  """The N members of one sweep program, setting-major (member = setting * S + seed index)."""
+
+  hp: HParams  # leaves [N] float32
+  seeds: np.ndarray  # [N] int: PRNG seed of each member
+  setting: np.ndarray  # [N] int: index into the list of settings
+  valid: np.ndarray  # [N] bool: False for padding (a copy of the last member)
+
+  @property
+  def n(self) -> int:
+    return len(self.seeds)
+
+  def select(self, idx) -> "Members":
+    """The members at positions idx (an index array or slice)."""
+    return Members(HParams(*(np.asarray(v)[idx] for v in self.hp)), self.seeds[idx],
+                   self.setting[idx], self.valid[idx])
+
+
+def members(settings: Sequence[HParams], seeds: Sequence[int]) -> Members:
+  """Every setting times every seed: N = len(settings) * len(seeds)."""
+  settings, seeds = list(settings), [int(s) for s in seeds]
+  if not settings or not seeds:
+    raise ValueError("sweep: needs at least one setting and one seed")
+  if len(set(seeds)) != len(seeds):
+    raise ValueError(f"seeds: repeated seed in {seeds}")
+  for h in settings:
+    HParams(*h).validate()
+  rows = [(h, s, i) for i, h in enumerate(settings) for s in seeds]
+  hp = HParams(*(np.asarray([float(r[0][f]) for r in rows], np.float32)
+                 for f in range(len(HParams._fields))))
+  return Members(hp, np.asarray([r[1] for r in rows]), np.asarray([r[2] for r in rows]),
+                 np.ones(len(rows), bool))
+
+
+def pad(m: Members, multiple: int) -> Members:
+  """Members padded to a multiple of `multiple` by repeating the last one (valid=False)."""
+  extra = -m.n % multiple
+  if not extra:
+    return m
+  rep = lambda a: np.concatenate([np.asarray(a), np.repeat(np.asarray(a)[-1:], extra)])
+  return Members(HParams(*(rep(v) for v in m.hp)), rep(m.seeds), rep(m.setting),
+                 np.concatenate([m.valid, np.zeros(extra, bool)]))
+
+
+# --- the compiled sweep ---------------------------------------------------------------
+
+
+def make_mesh(devices=None, n_members: int | None = None) -> Mesh:
+  """1-D mesh with axis `sweep` over `devices` (default: all of them, every host's
+  after jax.distributed.initialize()); with n_members below the device count, only the
+  first n_members devices (more would hold only padding)."""
+  devices = list(jax.devices() if devices is None else devices)
+  if n_members is not None:
+    devices = devices[:max(1, min(len(devices), n_members))]
+  return Mesh(np.asarray(devices), (SWEEP_AXIS,))
+
+
+class Sweep(NamedTuple):
+  trainer: Trainer
+  members: Members  # padded to the mesh: members.n % devices == 0
+  mesh: Mesh | None  # None: the default device, no sharding
+  init: Callable  # () -> TrainState with leaves [N, ...]
+  train_step: Callable  # TrainState -> (TrainState, metrics [N]); donates its input
+  evaluate: Callable  # (TrainState, chunk) -> test returns [N, eval_episodes]
+  compile: Callable  # TrainState -> the compiled train_step (compiled once, then cached)
+
+  @property
+  def devices(self) -> int:
+    return 1 if self.mesh is None else self.mesh.devices.size
+
+
+def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members: bool = True,
+         donate: bool = True) -> Sweep:
+  """Compiles nothing yet; returns jitted, vmapped init / train_step / evaluate.
+
+  mesh: "auto" lays the members over all local devices (none when there is one device);
+  None runs unsharded on the default device; or a Mesh with a `sweep` axis.
+  """
+  if isinstance(mesh, str):
+    mesh = make_mesh(n_members=m.n) if len(jax.devices()) > 1 else None
+  if mesh is not None:
+    if SWEEP_AXIS not in mesh.axis_names:
+      raise ValueError(f"mesh: needs an axis named {SWEEP_AXIS!r}, has {mesh.axis_names}")
+    d = mesh.shape[SWEEP_AXIS]
+    if m.n % d:
+      if not pad_members:
+        raise ValueError(
+            f"sweep: {m.n} members do not split evenly over {d} devices; use a multiple "
+            f"of {d} members, or allow padding (the last member is repeated and dropped)")
+      m = pad(m, d)
+    sharding = NamedSharding(mesh, PartitionSpec(SWEEP_AXIS))
+    jit = lambda f, **kw: jax.jit(f, in_shardings=sharding, out_shardings=sharding, **kw)
+  else:
+    sharding = None
+    jit = jax.jit
+
+  seeds = jnp.asarray(m.seeds, jnp.int32)
+  hp = HParams(*(jnp.asarray(v, jnp.float32) for v in m.hp))
+  if sharding is not None:
+    seeds, hp = jax.device_put((seeds, hp), sharding)
+  keys_init = jit(jax.vmap(jax.random.PRNGKey))
+  init_fn = jit(jax.vmap(tr.init))
+  step_fn = jit(jax.vmap(tr.train_step), donate_argnums=0 if donate else ())
+
+  def init() -> TrainState:
+    return init_fn(keys_init(seeds), hp)
+
+  def eval_members(state, seeds, chunk):
+    def one(st, seed):
+      key = jax.random.fold_in(jax.random.PRNGKey(seed + EVAL_KEY_OFFSET), chunk)
+      return tr.evaluate(st, key)
+    return jax.vmap(one)(state, seeds)
+
+  if sharding is not None:
+    eval_fn = jax.jit(eval_members, in_shardings=(sharding, sharding, None),
+                      out_shardings=sharding)
+  else:
+    eval_fn = jax.jit(eval_members)
+
+  def evaluate(state: TrainState, chunk) -> jax.Array:
+    return eval_fn(state, seeds, jnp.asarray(chunk, jnp.int32))
+
+  executables = {}
+
+  def compile_step(state: TrainState):
+    if "step" not in executables:
+      executables["step"] = step_fn.lower(state).compile()
+    return executables["step"]
+
+  return Sweep(tr, m, mesh, init, step_fn, evaluate, compile_step)
+
+
+# --- driving it (impure: Python loop at chunk boundaries) ------------------------------
+
+
+class History(NamedTuple):
+  metrics: dict  # name -> [chunks, N] numpy
+  eval_episodes: np.ndarray  # [K] training episodes at each evaluation
+  eval_env_steps: np.ndarray  # [K]
+  test_returns: np.ndarray  # [K, N] mean test return per member
+  wall_s: float  # training wall time, compile excluded
+  compile_s: float
+
+
+def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
+        on_chunk: Callable | None = None, state: TrainState | None = None):
+  """Trains every member for n_chunks chunks, testing as jaxnaf-train does (every
+  eval_every episodes and after the last chunk). Returns (state, History).
+
+  on_chunk(chunk, metrics [N] numpy dict, test_returns [N] or None) is called per chunk.
+  The History holds the N real members only (padding dropped); the state keeps them all.
+  """
+  import time
+
+  cfg = sw.trainer.cfg
+  eval_every = cfg.eval_every if eval_every is None else eval_every
+  t0 = time.perf_counter()
+  state = sw.init() if state is None else state
+  step = sw.compile(state)
+  jax.block_until_ready(sw.evaluate(state, 0))  # compiles the test episodes
+  compile_s = time.perf_counter() - t0
+  hist: dict[str, list] = {}
+  evals_ep, evals_steps, evals_ret = [], [], []
+  next_eval = 0
+  t_start = time.perf_counter()
+  valid = np.asarray(sw.members.valid)
+  for chunk in range(n_chunks):
+    state, m = step(state)
+    m = {k: np.asarray(v)[valid] for k, v in jax.device_get(m).items()}
+    done_eps = (chunk + 1) * cfg.episodes_per_chunk
+    test = None
+    if done_eps >= next_eval or chunk == n_chunks - 1:
+      test = np.asarray(sw.evaluate(state, chunk)).mean(axis=-1)[valid]
+      evals_ep.append(float(m["episodes"][0]))
+      evals_steps.append(float(m["env_steps"][0]))
+      evals_ret.append(test)
+      next_eval = done_eps + eval_every
+    for k, v in m.items():
+      hist.setdefault(k, []).append(v)
+    if on_chunk is not None:
+      on_chunk(chunk, m, test)
+  wall = time.perf_counter() - t_start
+  return state, History({k: np.stack(v) for k, v in hist.items()}, np.asarray(evals_ep),
+                        np.asarray(evals_steps), np.stack(evals_ret), wall, compile_s)
+
+
+def member_summary(hist: History) -> tuple[np.ndarray, np.ndarray]:
+  """Per member: (best test return [N], first episode within 5% of it [N]), the paper's
+  Table 1 metric (`trainer.paper_metric`)."""
+  from jaxnaf.trainer import paper_metric
+
+  out = [paper_metric(hist.eval_episodes, hist.test_returns[:, i])
+         for i in range(hist.test_returns.shape[1])]
+  return np.asarray([o[0] for o in out]), np.asarray([o[1] for o in out])
+
+
+def mean_ci(x, confidence: float = 0.95) -> tuple[float, float]:
+  """Mean and the half-width of its Student-t confidence interval (nan for one value)."""
+  x = np.asarray(x, float)
+  x = x[np.isfinite(x)]
+  if x.size == 0:
+    return float("nan"), float("nan")
+  if x.size == 1:
+    return float(x[0]), float("nan")
+  from scipy import stats
+
+  half = stats.t.ppf(0.5 + confidence / 2, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size)
+  return float(x.mean()), float(half)
