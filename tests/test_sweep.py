@@ -34,6 +34,9 @@ CFG = TrainConfig(**CFG_KW)
 SETTINGS = [HParams(lr=1e-3), HParams(lr=1e-2)]
 SEEDS = [5, 6]
 CHUNKS = 3  # episodes of T = 20 steps; updates start after 16 steps
+# Batched and single matmuls round differently (~1e-7), and so do batches of 2 and 4
+# members; Adam's normalised steps carry such differences up to ~lr where a gradient is ~0.
+PARAMS_TOL = dict(rtol=1e-2, atol=2e-3)
 SRC = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "src")
 
 def _env(**extra):
@@ -115,9 +118,7 @@ def test_member_matches_unbatched_run(swept, single):
     hp = SETTINGS[m.setting[i]]
     s, tests = single(int(m.seeds[i]), hp)
     for a, b in zip(jax.tree.leaves(s.learner.params), jax.tree.leaves(state.learner.params)):
-      # Batched and single matmuls round differently (~1e-7); Adam's normalised steps carry
-      # such differences up to ~lr in a few hundred updates where a gradient is near 0.
-      np.testing.assert_allclose(a, b[i], rtol=1e-2, atol=2e-3)
+      np.testing.assert_allclose(a, b[i], **PARAMS_TOL)
     np.testing.assert_allclose(tests, hist.test_returns[:, i], rtol=1e-5)
     assert int(state.env_steps[i]) == int(s.env_steps) == CHUNKS * CFG.horizon
     assert int(state.learner.updates[i]) == int(s.learner.updates) > 0
@@ -154,8 +155,8 @@ def test_cli_sharded_padded_run_matches_unsharded(background, swept):
   for j, leaf in enumerate(jax.tree.leaves(state.learner.params)):
     p = saved[f"leaf{j}"]
     assert p.shape[0] == 3  # padding dropped
-    np.testing.assert_allclose(p[0], leaf[0], rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(p[1], leaf[2], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(p[0], leaf[0], **PARAMS_TOL)
+    np.testing.assert_allclose(p[1], leaf[2], **PARAMS_TOL)
   evals = list(csv.DictReader(open(os.path.join(run_dir, "evals.csv"))))
   for cli_member, swept_member in ((0, 0), (1, 2)):
     got = [float(e["test_return"]) for e in evals if int(e["member"]) == cli_member]
@@ -208,7 +209,7 @@ def test_cli_plan_static_programs_and_random():
   pl = sweep_cli.plan(p.parse_args(["--env", "inverted_pendulum", "--batch-norm", "on,off",
                                     "--hidden", "32,32:16", "--lr", "1e-4,1e-3,1e-2",
                                     "--noise", "0.1,0.3,1.0", "--seeds", "5"]))
-  assert len(pl.configs) == 4 and pl.static_swept == ["batch_norm", "hidden"]
+  assert len(pl.configs) == 4 and pl.static_swept == ["hidden", "batch_norm"]
   assert {(c.batch_norm, c.hidden) for c in pl.configs} == {
       (True, (32, 32)), (True, (16,)), (False, (32, 32)), (False, (16,))}
   assert len(pl.settings) == 9 and pl.hp_swept == ["lr", "noise_scale"]

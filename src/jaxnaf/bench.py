@@ -9,6 +9,13 @@ Each figure is the median over `--repeats` timed calls after compilation.
 
 XLA's CPU threading is set before JAX starts (see `jaxnaf.runtime`); `--threads` picks it,
 so thread settings can be compared in one command: `--threads 1,2`.
+
+`--sweep-sizes 1,4,16,64` measures sweeps instead (`jaxnaf.sweep`): for each size N, the
+compile time of the vmapped training step and the aggregate and per-member env-steps/s,
+for each CPU layout in `--layouts` (each in its own process): dev2 = one single-threaded
+XLA device per core with the sweep sharded over them, pin1 = one device pinned to one
+core, auto = one device with XLA's default threading. The first layout runs every size,
+the others `--compare-sizes`.
 """
 
 from __future__ import annotations
@@ -94,6 +101,136 @@ def _measure(args) -> dict:
   return out
 
 
+# name: (forced CPU host devices, runtime.configure_threads setting)
+LAYOUTS = {"dev2": (2, "flags1"), "pin1": (1, "1"), "auto": (1, "auto"),
+           "dev2auto": (2, "auto")}
+
+
+def _update_flops(tr, state, hp) -> float:
+  """XLA's FLOP count of one learner update on a batch (cost analysis of the compiled op)."""
+  import jax
+
+  from jaxnaf import replay
+
+  batch = replay.sample(state.replay, jax.random.PRNGKey(0), tr.cfg.batch_size)
+  exe = jax.jit(tr.learner.update).lower(state.learner, batch, hp).compile()
+  cost = exe.cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  return float(cost.get("flops", float("nan")))
+
+
+def _measure_sweep(args, sizes) -> list[dict]:
+  import jax
+  import numpy as np
+
+  from jaxnaf import sweep, trainer
+  from jaxnaf.config import HParams, TrainConfig
+
+  cfg = TrainConfig(env=args.env, backend=args.backend, algo=args.algo, horizon=args.horizon,
+                    buffer_capacity=args.buffer, batch_size=args.batch_size,
+                    updates_per_step=args.updates_per_step, shared_trunk=args.shared_trunk,
+                    hidden=tuple(args.hidden))
+  tr = trainer.make(cfg)
+  out = []
+  for n in sizes:
+    # n members: the lr grid of the paper cycled over seeds 0..n-1 (values do not matter
+    # for speed; distinct seeds and lrs make every member's work real).
+    lrs = [1e-4, 1e-3, 1e-2]
+    m = sweep.members([HParams()], range(n))
+    m = m._replace(hp=m.hp._replace(lr=np.asarray([lrs[i % 3] for i in range(n)], np.float32)))
+    sw = sweep.make(tr, m)
+    state = sw.init()
+    jax.block_until_ready(state)
+    t0 = time.perf_counter()
+    step = sw.compile(state)
+    compile_s = time.perf_counter() - t0
+    state, _ = step(state)  # past the warm-up: every timed chunk runs I updates per step
+    jax.block_until_ready(state)
+    times = []
+    for _ in range(args.repeats):
+      t0 = time.perf_counter()
+      state, met = step(state)
+      jax.block_until_ready(met)
+      times.append(time.perf_counter() - t0)
+    chunk_s = float(np.median(times))
+    res = {"members": n, "padded_members": sw.members.n, "devices": sw.devices,
+           "compile_s": compile_s, "chunk_s": chunk_s,
+           "aggregate_env_steps_per_s": n * tr.steps_per_chunk / chunk_s,
+           "per_member_env_steps_per_s": tr.steps_per_chunk / chunk_s}
+    if n == sizes[0]:
+      single = jax.tree.map(lambda a: a[0], state)
+      res["update_flops"] = _update_flops(tr, single, HParams().as_arrays())
+    print(f"  N={n}: compile {compile_s:.1f} s, {res['aggregate_env_steps_per_s']:.0f} "
+          f"env-steps/s aggregate, {res['per_member_env_steps_per_s']:.1f} per member",
+          file=sys.stderr, flush=True)
+    out.append(res)
+    del state, step, sw
+  return out
+
+
+def _sweep_main(args, argv) -> int:
+  layouts = args.layouts.split(",")
+  for name in layouts:
+    if name not in LAYOUTS:
+      print(f"jaxnaf-bench: error: layouts: unknown {name!r}; valid: {', '.join(LAYOUTS)}",
+            file=sys.stderr)
+      return 2
+  sizes = [int(v) for v in args.sweep_sizes.split(",")]
+  compare = [int(v) for v in args.compare_sizes.split(",")]
+  results = []
+  for i, name in enumerate(layouts):
+    devices, threads = LAYOUTS[name]
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
+                        f" --xla_force_host_platform_device_count={devices}").strip()
+    use = sizes if i == 0 else compare
+    cmd = [sys.executable, "-m", "jaxnaf.bench", *argv, "--worker", "--threads", threads,
+           "--sweep-sizes", ",".join(map(str, use))]
+    print(f"layout {name} ({devices} device(s), threads {threads}): sizes {use}", flush=True)
+    proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=env)
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("JSON ")]
+    if proc.returncode or not line:
+      return proc.returncode or 1
+    for r in json.loads(line[-1][5:]):
+      r.update(layout=name, forced_devices=devices, threads=threads)
+      results.append(r)
+  by = {(r["layout"], r["members"]): r for r in results}
+  base = by.get(("pin1", 1)) or by.get((layouts[0], 1))
+  summary = {}
+  if base:
+    flops = base.get("update_flops") or next(
+        (r["update_flops"] for r in results if "update_flops" in r), float("nan"))
+    summary = {"one_member_reference": f"{base['layout']} N=1",
+               "one_member_env_steps_per_s": base["aggregate_env_steps_per_s"],
+               "update_flops": flops,
+               "flops_per_env_step": flops * args.updates_per_step}
+    for (name, n), r in by.items():
+      r["ratio_to_one_member"] = r["aggregate_env_steps_per_s"] / base[
+          "aggregate_env_steps_per_s"]
+  import jax
+  report = {
+      "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                  "cpus": os.cpu_count(), "python": platform.python_version(),
+                  "jax": jax.__version__,
+                  "load_average_at_end": os.getloadavg()},
+      "command": "jaxnaf-bench " + " ".join(argv),
+      "config": {"env": args.env, "algo": args.algo, "horizon": args.horizon,
+                 "buffer": args.buffer, "batch_size": args.batch_size,
+                 "updates_per_step": args.updates_per_step, "hidden": args.hidden,
+                 "repeats": args.repeats},
+      "summary": summary, "sweep_results": results}
+  print(json.dumps(summary, indent=2))
+  for r in results:
+    print(f"{r['layout']:8s} N={r['members']:3d}: {r['aggregate_env_steps_per_s']:7.0f} "
+          f"aggregate, {r['per_member_env_steps_per_s']:6.1f} per member, compile "
+          f"{r['compile_s']:.1f} s, x{r.get('ratio_to_one_member', float('nan')):.2f}")
+  if args.out:
+    with open(args.out, "w") as f:
+      json.dump(report, f, indent=2)
+    print(f"wrote {args.out}")
+  return 0
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(prog="jaxnaf-bench", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -113,9 +250,24 @@ def main(argv=None) -> int:
                  help="XLA CPU threading to compare, comma-separated: auto, 1, 2 (see "
                       "jaxnaf.runtime); each runs in its own process")
   p.add_argument("--out", default="", help="JSON file to write (default: print only)")
+  p.add_argument("--sweep-sizes", default="",
+                 help="sweep mode: member counts to measure, e.g. 1,4,16,64")
+  p.add_argument("--layouts", default="dev2,pin1,auto",
+                 help="sweep mode: CPU layouts to compare (" + ", ".join(LAYOUTS) + ")")
+  p.add_argument("--compare-sizes", default="1,16",
+                 help="sweep mode: sizes measured for the layouts after the first")
   p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
   args = p.parse_args(argv)
 
+  argv = list(argv if argv is not None else sys.argv[1:])
+  if args.worker and args.sweep_sizes:
+    from jaxnaf import runtime
+    runtime.configure_threads(args.threads)
+    res = _measure_sweep(args, [int(v) for v in args.sweep_sizes.split(",")])
+    print("JSON " + json.dumps(res), flush=True)
+    return 0
+  if args.sweep_sizes:
+    return _sweep_main(args, argv)
   if args.worker:
     from jaxnaf import runtime
     runtime.configure_threads(args.threads)
