@@ -53,16 +53,16 @@ def build_parser() -> argparse.ArgumentParser:
     default = ",".join(map(str, f.default)) if f.name == "hidden" else f.default
     if f.type in ("bool", bool):
       g.add_argument(cli._flag(f.name), dest=f.name, nargs="?", const="on", default=None,
-                     metavar="on,off", help=f"{cli.HELP[f.name]} (default: off)")
+                     metavar="on,off", help=f"{cli.HELP.get(f.name, f.name)} (default: off)")
       g.add_argument("--no-" + f.name.replace("_", "-"), dest=f.name, action="store_const",
                      const="off", help=argparse.SUPPRESS)
     else:
       g.add_argument(cli._flag(f.name), dest=f.name, default=None,
-                     help=f"{cli.HELP[f.name]} (default: {default})")
+                     help=f"{cli.HELP.get(f.name, f.name)} (default: {default})")
   h = p.add_argument_group("hyperparameters (comma lists: their grid is one program)")
   for name, default in HParams._field_defaults.items():
     h.add_argument(cli._flag(name), *ALIASES.get(name, []), dest=name, default=None,
-                   help=f"{cli.HELP[name]} (default: {default})")
+                   help=f"{cli.HELP.get(name, name)} (default: {default})")
   s = p.add_argument_group("sweep")
   s.add_argument("--seeds", default="3",
                  help="a count S (seeds seed..seed+S-1) or a comma list of seeds")
