@@ -336,7 +336,7 @@ def run(args, pl: Plan) -> list[dict]:
     for i in range(members.n):
       ident = {"program": p_i, "member": i, "setting": int(members.setting[i]),
                "seed": int(members.seeds[i]), **{k: _fmt(v) for k, v in static_label.items()},
-               **{n: float(members.hp[j][i]) for j, n in enumerate(hp_names)}}
+               **{n: float(pl.settings[members.setting[i]][j]) for j, n in enumerate(hp_names)}}
       k_eval = 0
       for c in range(n_chunks):
         row = dict(ident, chunk=c, **{k: float(v[c][i]) for k, v in hist.metrics.items()})
