@@ -42,8 +42,13 @@ def test_task_resets_and_steps_under_jit_and_vmap(name):
   assert obs.shape == (2, STEPS, task.obs_size)
   assert rew.shape == done.shape == (2, STEPS)
   assert np.all(np.isfinite(obs)) and np.all(np.isfinite(rew))
-  # Different reset keys give different initial states (the tasks randomise starts).
-  assert not np.allclose(obs0[0], obs0[1])
+  if name in FIXED_START:
+    np.testing.assert_array_equal(obs0[0], obs0[1])
+  else:  # different reset keys give different initial states (the tasks randomise starts)
+    assert not np.allclose(obs0[0], obs0[1])
+
+
+FIXED_START = {"reacher_single"}
 
 
 def test_unknown_env_lists_valid_names():

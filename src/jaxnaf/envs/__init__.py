@@ -2,7 +2,9 @@
 
 A `Task` gives pure `reset(key) -> State` and `step(State, u) -> State` (brax's `State`:
 `obs`, `reward`, `done`, physics in `pipeline_state`), the observation and action sizes,
-the action bounds, and the horizon T of one episode.
+the action bounds, and the horizon T of one episode. Tasks that support model-based
+training also carry a `ModelSpec` (`envs/models.py`): the state vector x, the observation
+and the reward as functions of it, and the simulator restarted from x.
 """
 
 from __future__ import annotations
@@ -14,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from jaxnaf.envs.brax_envs import BRAX_TASKS, make_brax
+from jaxnaf.envs.brax_envs import BRAX_TASKS, UNIT_ACTION, make_brax
+from jaxnaf.envs.models import ModelSpec, make_spec
 
 
 def names() -> list[str]:
@@ -34,6 +37,14 @@ class Task:
   dt: float
   reset: Callable[[Any], Any]
   step: Callable[[Any, Any], Any]
+  model: ModelSpec | None = None  # None: no model-based training on this task
+
+
+def model_names() -> list[str]:
+  """Tasks with a known reward function and state vector (model-based training)."""
+  from jaxnaf.envs.models import SPECS
+
+  return sorted(SPECS)
 
 
 @functools.cache
@@ -45,8 +56,9 @@ def make(name: str, backend: str = "mjx", horizon: int = 0) -> Task:
   ctrl = np.asarray(env.sys.mj_model.actuator_ctrlrange, np.float32)
   limited = np.asarray(env.sys.mj_model.actuator_ctrllimited, bool)
   # Unlimited actuators get [-1, 1], the range every Brax policy assumes.
-  low = np.where(limited, ctrl[:, 0], -1.0).astype(np.float32)
-  high = np.where(limited, ctrl[:, 1], 1.0).astype(np.float32)
+  low = np.where(limited & (name not in UNIT_ACTION), ctrl[:, 0], -1.0).astype(np.float32)
+  high = np.where(limited & (name not in UNIT_ACTION), ctrl[:, 1], 1.0).astype(np.float32)
+  spec = make_spec(name, env)
   return Task(
       name=name,
       backend=backend,
@@ -59,6 +71,7 @@ def make(name: str, backend: str = "mjx", horizon: int = 0) -> Task:
       dt=float(env.dt),
       reset=lambda key: _canonical(env.reset(key)),
       step=lambda state, u: _canonical(env.step(state, u)),
+      model=spec,
   )
 
 

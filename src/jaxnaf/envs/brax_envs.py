@@ -6,6 +6,9 @@ Brax's environments run on this JAX; brax's trainers do not (they call the remov
 - `swimmer` has no mjx backend; its `generalized` backend calls
   `jnp.clip(a_min=...)`, a keyword this JAX removed. `brax.fluid` gets a clip that maps
   `a_min`/`a_max` to `min`/`max`, and swimmer defaults to `generalized`.
+
+`reacher_single` is Brax's reacher with one fixed target and a fixed initial state: the
+single-target setting the paper uses for its fitted time-varying linear models.
 """
 
 from __future__ import annotations
@@ -45,7 +48,32 @@ BRAX_TASKS = {
         "inverted_pendulum", ("mjx", "generalized", "positional", "spring"), 1000, True),
     "inverted_double_pendulum": (
         "inverted_double_pendulum", ("mjx", "generalized", "positional", "spring"), 1000, True),
+    "reacher_single": ("reacher", ("mjx", "generalized", "positional", "spring"), 50, False),
 }
+
+# Envs whose `step` maps its action from [-1, 1] onto the actuator range itself: their
+# input range is [-1, 1], not the MJCF's ctrlrange (mapping twice would saturate early).
+UNIT_ACTION = frozenset({"humanoid", "pusher", "inverted_pendulum"})
+
+# reacher_single: arm straight along x at rest; target at (0.1, 0.1), 0.14 from the base
+# (the arm reaches 0.21).
+SINGLE_TARGET = (0.1, 0.1)
+
+
+def _single_target(env):
+  """Brax's reacher with a deterministic reset: q = (0, 0, target), qd = 0."""
+  import jax.numpy as jp
+  from brax.envs.base import State
+
+  def reset(rng):
+    q = jp.zeros(env.sys.q_size()).at[2:].set(jp.asarray(SINGLE_TARGET))
+    pipeline_state = env.pipeline_init(q, jp.zeros(env.sys.qd_size()))
+    zero = jp.zeros(())
+    return State(pipeline_state, env._get_obs(pipeline_state), zero, zero,
+                 {"reward_dist": zero, "reward_ctrl": zero})
+
+  env.reset = reset
+  return env
 
 
 def make_brax(name: str, backend: str):
@@ -61,4 +89,6 @@ def make_brax(name: str, backend: str):
   if name == "swimmer":
     _patch_brax_fluid()
   env = brax_envs.get_environment(brax_name, backend=backend)
+  if name == "reacher_single":
+    env = _single_target(env)
   return env, backend, horizon, terminates

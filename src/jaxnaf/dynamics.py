@@ -1,0 +1,127 @@
+"""Time-varying linear-Gaussian dynamics, fitted per time step (paper 5.3, as in GPS).
+
+    p_t(x_{t+1} | x_t, u_t) = N(F_t [x_t; u_t] + f_t, N_t),   t = 0 .. T-1
+
+For each t the N samples y_i = [x_t; u_t; x_{t+1}] give an empirical mean mu_hat and
+(biased) covariance S; with a normal-inverse-Wishart prior (mu0, Phi, m, n0)
+
+    Sigma = [N S + Phi + N m / (N + m) (mu_hat - mu0)(mu_hat - mu0)^T] / (N + n0),
+
+then reg * I on the diagonal and conditioning on [x; u] give F_t, f_t, N_t. The fit is one
+function of one time step, `vmap`ped over t; samples carry 0/1 weights, so episodes that
+terminated early simply contribute nothing at later t (a step with no samples falls back
+to the prior).
+
+The prior: GPS fits a GMM over the (x, u, x') tuples of recent iterations and takes the
+cluster-weighted moments at each t. Here it is the one-cluster case, the moments of all
+samples pooled over t (the current and the previous batch of episodes): a global linear
+model that the per-t fits shrink towards. With n = 5 episodes a step has 5 samples in
+D = 2 dx + du (28 on reacher) dimensions, so S has rank <= 4 and the prior is what makes
+Sigma full rank; one cluster needs no EM iterations inside the compiled step, is
+deterministic, and costs one [D, D] covariance per refit. Its weight follows GPS: m = 1
+and n0 = max(N_pool - 2 - D, 1) / N_pool, both times `strength` (1 = one sample's worth).
+
+All functions are pure and follow their inputs' dtype (x64-safe).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class Prior(NamedTuple):
+  mu0: jax.Array  # [D], D = dx + du + dx
+  Phi: jax.Array  # [D, D] prior scatter
+  m: jax.Array  # [] weight of mu0
+  n0: jax.Array  # [] weight of Phi
+
+
+class LinearGaussian(NamedTuple):
+  F: jax.Array  # [T, dx, dx + du]
+  f: jax.Array  # [T, dx]
+  N: jax.Array  # [T, dx, dx] noise covariance
+  chol_N: jax.Array  # [T, dx, dx] lower Cholesky factor of N_t (for sampling)
+  x0_mu: jax.Array  # [dx] initial-state mean
+  x0_sigma: jax.Array  # [dx, dx] initial-state covariance (diagonal, floored)
+
+
+def empty(T: int, dx: int, du: int, dtype=jnp.float32) -> LinearGaussian:
+  """A placeholder of the right shapes (x_{t+1} = 0 + N(0, I)) before the first fit."""
+  eye = jnp.broadcast_to(jnp.eye(dx, dtype=dtype), (T, dx, dx))
+  return LinearGaussian(jnp.zeros((T, dx, dx + du), dtype), jnp.zeros((T, dx), dtype), eye, eye,
+                        jnp.zeros(dx, dtype), jnp.eye(dx, dtype=dtype))
+
+
+def moments(y: jax.Array, w: jax.Array):
+  """Weighted count, mean and biased covariance of samples. y: [N, D], w: [N] in {0, 1}."""
+  count = jnp.sum(w)
+  mean = jnp.sum(w[:, None] * y, 0) / jnp.maximum(count, 1)
+  d = (y - mean[None]) * w[:, None]
+  cov = d.T @ d / jnp.maximum(count, 1)
+  return count, mean, cov
+
+
+def pooled_prior(y: jax.Array, w: jax.Array, strength: float = 1.0) -> Prior:
+  """The one-cluster GMM prior from samples pooled over t. y: [M, D], w: [M]."""
+  count, mu0, cov = moments(y, w)
+  D = y.shape[-1]
+  n0 = jnp.maximum(count - 2 - D, 1.0) / jnp.maximum(count, 1)
+  m = jnp.ones((), y.dtype)
+  return Prior(mu0, strength * m * cov, strength * m, strength * n0)
+
+
+def no_prior(D: int, dtype=jnp.float32) -> Prior:
+  """Plain maximum likelihood: Sigma = S."""
+  z = jnp.zeros((), dtype)
+  return Prior(jnp.zeros(D, dtype), jnp.zeros((D, D), dtype), z, z)
+
+
+def _sym(a):
+  return 0.5 * (a + jnp.swapaxes(a, -1, -2))
+
+
+def fit_step(y: jax.Array, w: jax.Array, prior: Prior, dx: int, du: int, reg: float = 1e-6):
+  """(F_t, f_t, N_t) from one step's samples. y: [N, D] = [x; u; x'], w: [N]."""
+  n, mu_hat, S = moments(y, w)
+  d = mu_hat - prior.mu0
+  sigma = (n * S + prior.Phi + (n * prior.m / jnp.maximum(n + prior.m, 1e-12)) * jnp.outer(d, d))
+  sigma = _sym(sigma / jnp.maximum(n + prior.n0, 1e-12))
+  # reg on [x; u] keeps the conditioning solvable (GPS's sig_reg); on x' it keeps N_t
+  # positive definite where a state coordinate never moves (reacher's fixed target).
+  sigma = sigma + reg * jnp.eye(sigma.shape[0], dtype=sigma.dtype)
+  mu = jnp.where(n > 0, mu_hat, prior.mu0)
+  it = dx + du
+  s_in, s_cross, s_out = sigma[:it, :it], sigma[:it, it:], sigma[it:, it:]
+  chol_in = jax.scipy.linalg.cho_factor(s_in, lower=True)
+  F = jax.scipy.linalg.cho_solve(chol_in, s_cross).T  # [dx, dx + du]
+  f = mu[it:] - F @ mu[:it]
+  N = _sym(s_out - F @ s_in @ F.T)
+  return F, f, N
+
+
+def fit(x: jax.Array, u: jax.Array, x_next: jax.Array, w: jax.Array, prior: Prior,
+        reg: float = 1e-6) -> LinearGaussian:
+  """Fits every t at once. x, x_next: [N, T, dx]; u: [N, T, du]; w: [N, T] in {0, 1}."""
+  dx, du = x.shape[-1], u.shape[-1]
+  y = jnp.concatenate([x, u, x_next], -1)  # [N, T, D]
+  F, f, N = jax.vmap(lambda yt, wt: fit_step(yt, wt, prior, dx, du, reg),
+                     in_axes=(1, 1))(y, w)
+  chol_N = jnp.linalg.cholesky(N)
+  _, x0_mu, x0_cov = moments(x[:, 0], w[:, 0])
+  x0_sigma = jnp.diag(jnp.maximum(jnp.diag(x0_cov), 1e-6))
+  return LinearGaussian(F, f, N, chol_N, x0_mu, x0_sigma)
+
+
+def predict(model: LinearGaussian, x: jax.Array, u: jax.Array, t: jax.Array) -> jax.Array:
+  """Mean of x_{t+1}: F_t [x; u] + f_t. x: [dx], u: [du], t: [] int."""
+  return model.F[t] @ jnp.concatenate([x, u]) + model.f[t]
+
+
+def sample(model: LinearGaussian, key: jax.Array, x: jax.Array, u: jax.Array,
+           t: jax.Array) -> jax.Array:
+  """x_{t+1} ~ N(F_t [x; u] + f_t, N_t). x: [dx], u: [du], t: [] int."""
+  eps = jax.random.normal(key, x.shape, x.dtype)
+  return predict(model, x, u, t) + model.chol_N[t] @ eps

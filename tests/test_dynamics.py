@@ -1,0 +1,124 @@
+"""The time-varying linear-Gaussian fit against a synthetic system with known F_t, f_t,
+N_t (x64), and the prior's job: well-posed fits from 5 samples."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxnaf import dynamics
+
+DX, DU, T = 3, 2, 6
+
+
+@pytest.fixture(autouse=True)
+def _x64():
+  with jax.enable_x64(True):
+    yield
+
+
+def true_system(key):
+  """Stable random F_t, offsets f_t and noise covariances N_t: [T, ...] float64."""
+  kF, kf, kN = jax.random.split(key, 3)
+  F = 0.5 * jax.random.normal(kF, (T, DX, DX + DU), jnp.float64) / np.sqrt(DX + DU)
+  f = jax.random.normal(kf, (T, DX), jnp.float64)
+  A = 0.03 * jax.random.normal(kN, (T, DX, DX), jnp.float64)
+  N = A @ jnp.swapaxes(A, 1, 2) + 1e-3 * jnp.eye(DX)[None]
+  return F, f, N
+
+
+def rollouts(key, system, n):
+  """n episodes under random actions: x, u, x_next [n, T, .]."""
+  F, f, N = system
+  k0, ku, ke = jax.random.split(key, 3)
+  x0 = 1.0 + 0.5 * jax.random.normal(k0, (n, DX), jnp.float64)
+  u = jax.random.normal(ku, (n, T, DU), jnp.float64)
+  eps = jax.random.normal(ke, (n, T, DX), jnp.float64)
+  chol = jnp.linalg.cholesky(N)
+
+  def step(x, inp):
+    t, u_t, e_t = inp
+    x_next = jnp.einsum("ij,nj->ni", F[t], jnp.concatenate([x, u_t], -1)) + f[t][None] + e_t @ chol[t].T
+    return x_next, (x, x_next)
+
+  _, (xs, x_next) = jax.lax.scan(step, x0, (jnp.arange(T), jnp.swapaxes(u, 0, 1),
+                                            jnp.swapaxes(eps, 0, 1)))
+  return jnp.swapaxes(xs, 0, 1), u, jnp.swapaxes(x_next, 0, 1)
+
+
+def errors(n, seed=0):
+  system = true_system(jax.random.PRNGKey(100))
+  x, u, x_next = rollouts(jax.random.PRNGKey(seed), system, n)
+  D = 2 * DX + DU
+  m = dynamics.fit(x, u, x_next, jnp.ones((n, T)), dynamics.no_prior(D, jnp.float64))
+  F, f, N = system
+  return (float(jnp.max(jnp.abs(m.F - F))), float(jnp.max(jnp.abs(m.f - f))),
+          float(jnp.max(jnp.abs(m.N - N)) / jnp.max(jnp.abs(N))), m)
+
+
+def test_fit_recovers_known_system_and_error_falls_with_samples():
+  e = {n: errors(n)[:3] for n in (20, 100, 1000)}
+  for i in range(3):  # F, f and N errors each fall as N grows
+    assert e[20][i] > e[100][i] > e[1000][i], e
+  eF, ef, eN = e[1000]
+  assert eF < 0.05 and ef < 0.1 and eN < 0.15, e[1000]
+  m = errors(1000)[3]
+  # Without a prior the fit is least squares with an intercept, and N_t the (biased)
+  # residual covariance: compare with numpy's lstsq on the same data.
+  x, u, x_next = rollouts(jax.random.PRNGKey(0), true_system(jax.random.PRNGKey(100)), 1000)
+  m = dynamics.fit(x, u, x_next, jnp.ones((1000, T)), dynamics.no_prior(2 * DX + DU, jnp.float64),
+                   reg=0.0)
+  for t in range(T):
+    Z = np.concatenate([x[:, t], u[:, t], np.ones((1000, 1))], 1)
+    sol = np.linalg.lstsq(Z, np.asarray(x_next[:, t]), rcond=None)[0].T
+    np.testing.assert_allclose(m.F[t], sol[:, :-1], atol=1e-9)
+    np.testing.assert_allclose(m.f[t], sol[:, -1], atol=1e-9)
+    resid = np.asarray(x_next[:, t]) - Z @ sol.T
+    np.testing.assert_allclose(m.N[t], resid.T @ resid / 1000, atol=1e-12)
+  assert m.F.dtype == jnp.float64  # x64 in, x64 out
+  np.testing.assert_allclose(m.chol_N @ jnp.swapaxes(m.chol_N, 1, 2), m.N, atol=1e-12)
+
+
+def test_five_samples_with_the_prior_stay_positive_definite_and_finite():
+  n = 5
+  system = true_system(jax.random.PRNGKey(100))
+  x, u, x_next = rollouts(jax.random.PRNGKey(3), system, n)
+  w = jnp.ones((n, T))
+  D = 2 * DX + DU
+  y = jnp.concatenate([x, u, x_next], -1).reshape(-1, D)
+  prior = dynamics.pooled_prior(y, w.reshape(-1))
+  m = dynamics.fit(x, u, x_next, w, prior)
+  for leaf in m:
+    assert bool(jnp.all(jnp.isfinite(leaf)))
+  assert float(jnp.min(jnp.linalg.eigvalsh(m.N))) > 0
+  # The posterior's [x; u] block is well conditioned: the gains stay bounded.
+  assert float(jnp.max(jnp.abs(m.F))) < 10
+
+
+def test_zero_weight_samples_are_ignored_and_empty_steps_fall_back_to_the_prior():
+  n = 40
+  system = true_system(jax.random.PRNGKey(100))
+  x, u, x_next = rollouts(jax.random.PRNGKey(4), system, n)
+  D = 2 * DX + DU
+  prior = dynamics.pooled_prior(jnp.concatenate([x, u, x_next], -1).reshape(-1, D),
+                                jnp.ones(n * T))
+  w = jnp.ones((n, T)).at[30:].set(0.0).at[:, T - 1].set(0.0)
+  masked = dynamics.fit(x, u, x_next, w, prior)
+  # Garbage in the masked rows changes nothing.
+  junk = x.at[30:].set(1e6)
+  np.testing.assert_allclose(dynamics.fit(junk, u, x_next, w, prior).F, masked.F, atol=1e-9)
+  subset = dynamics.fit(x[:30, :T - 1], u[:30, :T - 1], x_next[:30, :T - 1],
+                        jnp.ones((30, T - 1)), prior)
+  np.testing.assert_allclose(masked.F[:T - 1], subset.F, atol=1e-9)
+  # A step with no samples is the prior's conditional: finite and positive definite.
+  assert bool(jnp.all(jnp.isfinite(masked.F[T - 1])))
+  assert float(jnp.min(jnp.linalg.eigvalsh(masked.N[T - 1]))) > 0
+
+
+def test_sampling_matches_the_model_moments():
+  m = errors(1000)[3]
+  x, u, t = jnp.ones(DX), jnp.ones(DU), 2
+  keys = jax.random.split(jax.random.PRNGKey(0), 20000)
+  s = jax.vmap(lambda k: dynamics.sample(m, k, x, u, t))(keys)
+  np.testing.assert_allclose(s.mean(0), dynamics.predict(m, x, u, t), atol=0.01)
+  np.testing.assert_allclose(jnp.cov(s.T), m.N[t], atol=0.01 * float(jnp.max(m.N[t])) + 1e-4)
