@@ -136,3 +136,17 @@ def test_under_jit_scan():
   assert int(st.position) == 2 and int(st.size) == 4
   drawn = np.asarray(sample(st, jax.random.key(2), 500)["a"])
   assert set(drawn.tolist()) == {4.0, 6.0, 7.0, 8.0}
+
+
+@pytest.mark.parametrize("start", [0, 3])
+def test_masked_add_batch_packs_the_valid_items(start):
+  st = replay.init(5, item(0))
+  for i in range(start):
+    st = add(st, item(100 + i))
+  values, valid = [1, 2, 3, 4], [True, False, True, True]
+  seq = st
+  for v, ok in zip(values, valid):
+    seq = add(seq, item(v), ok)
+  batched = add_batch(st, items(values), jnp.asarray(valid))
+  assert tree_equal(batched, seq)
+  assert int(batched.size) == min(start + 3, 5)

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 ALGOS = ("naf", "ddpg")
 EXPLORATIONS = ("gaussian", "ou", "pinv")
 BACKENDS = ("mjx", "generalized", "positional", "spring")
+MODELS = ("none", "fitted", "true", "nn")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +42,16 @@ class TrainConfig:
   exploration: str = "ou"
   pinv_start_step: int = 0  # locally invariant noise only after this many env steps
   l_diag_bound: float = 5.0  # |pre-activation| of L's diagonal before exp (overflow guard)
+  # Model-based acceleration (Algorithm 2): imagination rollouts under a model.
+  model: str = "none"  # none | fitted (time-varying linear) | true (simulator) | nn
+  rollout_length: int = 10  # l: steps per imagination rollout
+  rollout_every: int = 0  # m: every m env steps, m rollouts from B_old; 0 = batch_size
+  refit_episodes: int = 5  # n: episodes per B; refit and B_old <- B when B is full
+  imagination_episodes: int = 0  # switch imagination off after this many episodes; 0 = never
+  fictional_capacity: int = 100_000  # R_f capacity (transitions)
+  prior_strength: float = 1.0  # weight of the pooled NIW prior, in samples
+  model_hidden: tuple[int, ...] = (200, 200)  # nn model's widths
+  model_buffer: int = 100_000  # nn model: real state transitions it trains on
   eval_every: int = 5  # episodes between test episodes with the deterministic mu(x)
   eval_episodes: int = 5
   seed: int = 0
@@ -83,9 +94,35 @@ class TrainConfig:
       bad("min_replay", f"{self.min_replay} is below batch_size {self.batch_size}")
     if not (0 < self.l_diag_bound <= 40) or not math.isfinite(self.l_diag_bound):
       bad("l_diag_bound", f"must be in (0, 40] so exp() stays finite, got {self.l_diag_bound}")
+    if self.model not in MODELS:
+      bad("model", f"unknown model {self.model!r}; valid: {', '.join(MODELS)}")
+    if self.model != "none" and self.env not in envs.model_names():
+      bad("model", f"env {self.env!r} has no known reward function and state vector for "
+          f"model-based training; supported: {', '.join(envs.model_names())}")
+    for f in ("rollout_length", "refit_episodes", "fictional_capacity", "model_buffer"):
+      if getattr(self, f) < 1:
+        bad(f, f"must be >= 1, got {getattr(self, f)}")
+    for f in ("rollout_every", "imagination_episodes"):
+      if getattr(self, f) < 0:
+        bad(f, f"must be >= 0, got {getattr(self, f)}")
+    if self.model != "none":
+      if self.rollout_length * self.rollouts > self.fictional_capacity:
+        bad("fictional_capacity", f"{self.fictional_capacity} cannot hold one batch of "
+            f"{self.rollouts} rollouts of {self.rollout_length} steps")
+      if self.batch_size > self.fictional_capacity:
+        bad("fictional_capacity", f"{self.fictional_capacity} is below batch_size")
+      if not (self.prior_strength >= 0 and math.isfinite(self.prior_strength)):
+        bad("prior_strength", f"must be finite and >= 0, got {self.prior_strength}")
+      if not self.model_hidden or any(h < 1 for h in self.model_hidden):
+        bad("model_hidden", f"needs positive layer widths, got {self.model_hidden}")
     if self.shared_trunk and self.algo != "naf":
       bad("shared_trunk", "applies to NAF's V, mu and L heads only")
     return self
+
+  @property
+  def rollouts(self) -> int:
+    """m: rollouts per imagination round, one round every m env steps (Algorithm 2)."""
+    return self.rollout_every or self.batch_size
 
   @property
   def warmup(self) -> int:
@@ -106,6 +143,7 @@ class HParams(NamedTuple):
   pinv_temperature: jax.Array = 0.0  # c in N(0, c P^-1); 0 = rescale adaptively
   weight_decay: jax.Array = 0.0  # L2 on critic weights (DDPG used 1e-2)
   mu_reg: jax.Array = 1e-3  # penalty on mu's pre-tanh activation (see naf.py)
+  model_lr: jax.Array = 1e-3  # Adam, the nn dynamics model
 
   def validate(self) -> HParams:
     """Raises ValueError naming the first impossible hyperparameter; returns self."""
@@ -120,6 +158,7 @@ class HParams(NamedTuple):
         "pinv_temperature": (lambda v: v >= 0, "must be >= 0 (0 = adaptive)"),
         "weight_decay": (lambda v: v >= 0, "must be >= 0"),
         "mu_reg": (lambda v: v >= 0, "must be >= 0"),
+        "model_lr": (lambda v: v > 0, "must be > 0"),
     }
     for name, (ok, why) in rules.items():
       v = jnp.asarray(getattr(self, name))

@@ -53,15 +53,26 @@ def add(state: ReplayState, item: Any, valid: jax.Array | bool = True) -> Replay
   return ReplayState(data, (state.position + step) % cap, jnp.minimum(state.size + step, cap))
 
 
-def add_batch(state: ReplayState, items: Any) -> ReplayState:
-  """Writes n transitions (leaves [n, ...]) in order; n must not exceed capacity."""
+def add_batch(state: ReplayState, items: Any, valid: jax.Array | None = None) -> ReplayState:
+  """Writes n transitions (leaves [n, ...]) in order; n must not exceed capacity.
+
+  With `valid` ([n] bool) only the valid items are written, packed in order: the buffer
+  then holds no placeholders (imagined rollouts stop early at terminations).
+  """
   cap = capacity(state)
   n = jax.tree.leaves(items)[0].shape[0]
   if n > cap:
     raise ValueError(f"add_batch: {n} items exceed capacity {cap}")
-  idx = (state.position + jnp.arange(n)) % cap
-  data = jax.tree.map(lambda buf, a: buf.at[idx].set(a.astype(buf.dtype)), state.data, items)
-  return ReplayState(data, (state.position + n) % cap, jnp.minimum(state.size + n, cap))
+  if valid is None:
+    idx, count = (state.position + jnp.arange(n)) % cap, n
+  else:
+    valid = jnp.asarray(valid, bool)
+    slot = (state.position + jnp.cumsum(valid) - 1) % cap
+    idx = jnp.where(valid, slot, cap)  # out of range: dropped by the scatter
+    count = jnp.sum(valid).astype(jnp.int32)
+  data = jax.tree.map(lambda buf, a: buf.at[idx].set(a.astype(buf.dtype), mode="drop"),
+                      state.data, items)
+  return ReplayState(data, (state.position + count) % cap, jnp.minimum(state.size + count, cap))
 
 
 def sample(state: ReplayState, key: jax.Array, batch_size: int) -> Any:

@@ -10,6 +10,11 @@ Everything that changes lives in `TrainState` (HParams included), so
 `jax.jit(jax.vmap(train_step))` runs a sweep. Episodes last T steps or end earlier where
 the task terminates; the env resets inside the scan (no host round trip), and a chunk is a
 fixed number of env steps, so the program's shape never depends on episode lengths.
+
+With `cfg.model != "none"` the same scan runs Algorithm 2: every env step also stores the
+state transition in B; every m steps, once a model exists, m imagination rollouts of l
+steps from B_old go to R_f; I * l updates from R_f follow the I from R; when B holds n
+episodes the fitted model is refitted on it and B_old <- B.
 """
 
 from __future__ import annotations
@@ -22,10 +27,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnaf import ddpg, envs, exploration, naf, replay
+from jaxnaf import ddpg, dynamics, envs, exploration, imagination, naf, nn_dynamics, replay
 from jaxnaf.config import HParams, TrainConfig
 from jaxnaf.learner import Learner, LearnerState
 from jaxnaf.replay import Transition
+
+
+class ModelBasedState(NamedTuple):
+  """Algorithm 2's state (None in TrainState when cfg.model == "none")."""
+
+  B: imagination.EpisodeBuffer  # the current n episodes (states)
+  B_old: imagination.EpisodeBuffer  # the previous n: where rollouts start
+  fictional: replay.ReplayState  # R_f
+  dynamics: Any  # LinearGaussian (fitted), NNDynamicsState (nn), () (true)
+  ready: jax.Array  # [] bool: B_old holds a full batch, so rollouts can start
+  refits: jax.Array  # [] int32
+  imagined: jax.Array  # [] int32: fictional transitions stored
+  fictional_updates: jax.Array  # [] int32
 
 
 class TrainState(NamedTuple):
@@ -39,6 +57,7 @@ class TrainState(NamedTuple):
   episodes: jax.Array  # shape=(), int32: completed training episodes
   key: jax.Array
   hp: HParams  # traced hyperparameters (leaves [] or [S] under a sweep)
+  mb: ModelBasedState | None = None  # model-based acceleration, when on
 
 
 class Trainer(NamedTuple):
@@ -76,9 +95,29 @@ def make(cfg: TrainConfig) -> Trainer:
   steps_per_chunk = cfg.episodes_per_chunk * T
   low, high = -jnp.ones(task.action_size), jnp.ones(task.action_size)
   du = task.action_size
+  spec = task.model
+  model_based = cfg.model != "none"
+  if model_based and spec is None:
+    raise ValueError(f"model: env {cfg.env!r} has no model spec for model-based training")
+  dx = spec.state_size if model_based else 0
+  n_ep = cfg.refit_episodes
+
+  def mb_init(key) -> ModelBasedState:
+    b = imagination.buffer_init(n_ep, T, dx, du)
+    example = Transition(
+        x=jnp.zeros(task.obs_size), u=jnp.zeros(du), r=jnp.zeros(()),
+        x_next=jnp.zeros(task.obs_size), terminal=jnp.zeros(()), t=jnp.zeros((), jnp.int32))
+    dyn = {"fitted": lambda: dynamics.empty(T, dx, du),
+           "true": lambda: (),
+           "nn": lambda: nn_dynamics.init(key, dx, du, cfg.model_hidden, cfg.model_buffer)}
+    zero = jnp.zeros((), jnp.int32)
+    return ModelBasedState(b, b, replay.init(cfg.fictional_capacity, example),
+                           dyn[cfg.model](), jnp.zeros((), bool), zero, zero, zero)
 
   def init(key: jax.Array, hp: HParams) -> TrainState:
     k_learner, k_env, key = jax.random.split(key, 3)
+    # The model gets a key of its own, so turning it on leaves the other draws unchanged.
+    k_model = jax.random.fold_in(key, 7)
     example = Transition(
         x=jnp.zeros(task.obs_size), u=jnp.zeros(du), r=jnp.zeros(()),
         x_next=jnp.zeros(task.obs_size), terminal=jnp.zeros(()), t=jnp.zeros((), jnp.int32))
@@ -93,6 +132,7 @@ def make(cfg: TrainConfig) -> Trainer:
         episodes=jnp.zeros((), jnp.int32),
         key=key,
         hp=jax.tree.map(lambda v: jnp.asarray(v, jnp.float32), hp),
+        mb=mb_init(k_model) if model_based else None,
     )
 
   def behaviour(state: TrainState, key):
@@ -107,17 +147,80 @@ def make(cfg: TrainConfig) -> Trainer:
       n, noise = exploration.step(cfg.exploration, state.noise, key, state.hp)
     return exploration.act(mu[0], n, state.hp.noise_scale, low, high), noise
 
-  def updates(learner_state, buffer, key, hp):
-    """I minibatch updates from R (a scan, so the I steps compile once)."""
+  def updates(learner_state, buffer, key, hp, n=cfg.updates_per_step):
+    """n minibatch updates from `buffer` (a scan, so the n steps compile once)."""
     def one(ls, k):
       return learner.update(ls, replay.sample(buffer, k, cfg.batch_size), hp)
-    learner_state, m = jax.lax.scan(one, learner_state, jax.random.split(key, cfg.updates_per_step))
+    learner_state, m = jax.lax.scan(one, learner_state, jax.random.split(key, n))
     return learner_state, jax.tree.map(jnp.mean, m)
 
   def no_updates(learner_state, buffer, key, hp):
     """Before R holds `warmup` transitions: no update, zero metrics of the same shape."""
     shapes = jax.eval_shape(updates, learner_state, buffer, key, hp)[1]
     return learner_state, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+  # --- Algorithm 2 ------------------------------------------------------------------
+
+  def model_step(mb: ModelBasedState, key, x, u, t):
+    """x_{t+1} under the configured model. x: [dx], u: [du] normalised, t: [] int32."""
+    if cfg.model == "fitted":
+      return dynamics.sample(mb.dynamics, key, x, u, t)
+    if cfg.model == "true":
+      return spec.simulate(x, to_env(task, u))
+    return nn_dynamics.predict(mb.dynamics, x, u)
+
+  def noise_std(hp):
+    """Imagined actions draw noise from the behaviour noise's stationary marginal."""
+    if cfg.exploration == "gaussian":
+      return hp.noise_scale
+    return hp.noise_scale * hp.ou_sigma / jnp.sqrt(2.0 * hp.ou_theta)
+
+  def imagine(mb: ModelBasedState, learner_state, key, hp) -> ModelBasedState:
+    """m rollouts of l steps from B_old under the current policy -> R_f."""
+    k_start, k_roll = jax.random.split(key)
+    x0, t0 = imagination.sample_starts(mb.B_old, k_start, cfg.rollouts)
+    out, valid = imagination.rollout(
+        lambda k, x, u, t: model_step(mb, k, x, u, t),
+        lambda obs: learner.policy(learner_state, obs), spec, lambda u: to_env(task, u),
+        x0, t0, k_roll, cfg.rollout_length, T, noise_std(hp), low, high)
+    return mb._replace(fictional=replay.add_batch(mb.fictional, out, valid),
+                       imagined=mb.imagined + jnp.sum(valid).astype(jnp.int32))
+
+  def refit(mb: ModelBasedState) -> ModelBasedState:
+    """B is full: M <- fit(B) (prior pooled over B and B_old); B_old <- B; B <- empty."""
+    b, dyn = mb.B, mb.dynamics
+    if cfg.model == "fitted":
+      y = jnp.concatenate([jnp.concatenate([e.x, e.u, e.x_next], -1).reshape(-1, 2 * dx + du)
+                           for e in (b, mb.B_old)])
+      w = jnp.concatenate([b.w.reshape(-1), mb.B_old.w.reshape(-1)])
+      prior = dynamics.pooled_prior(y, w, cfg.prior_strength)
+      dyn = dynamics.fit(b.x, b.u, b.x_next, b.w, prior)
+    return mb._replace(B=imagination.buffer_clear(b), B_old=b, dynamics=dyn,
+                       ready=jnp.ones((), bool), refits=mb.refits + 1)
+
+  def model_based_step(state: TrainState, mb: ModelBasedState, x_s, u, x_s_next, key):
+    """Store in B, train the nn model, imagine -> (mb, imagination on?)."""
+    k_nn, k_imag = jax.random.split(key)
+    slot = state.episodes % n_ep
+    mb = mb._replace(B=imagination.buffer_add(mb.B, slot, state.t, x_s, u, x_s_next))
+    if cfg.model == "nn":
+      dyn = nn_dynamics.observe(mb.dynamics, x_s, u, x_s_next)
+      dyn = jax.lax.cond(dyn.data.size >= cfg.batch_size,
+                         lambda d: nn_dynamics.train_step(d, k_nn, cfg.batch_size,
+                                                          state.hp.model_lr),
+                         lambda d: d, dyn)
+      mb = mb._replace(dynamics=dyn)
+    on = ((state.episodes < cfg.imagination_episodes) if cfg.imagination_episodes
+          else jnp.ones((), bool))
+    go = mb.ready & on & (state.env_steps % cfg.rollouts == 0)
+    mb = jax.lax.cond(go, imagine, lambda mb, *_: mb, mb, state.learner, k_imag, state.hp)
+    return mb, on
+
+  def fictional_updates(learner_state, mb, key, hp):
+    """I * l updates from R_f."""
+    n = cfg.updates_per_step * cfg.rollout_length
+    learner_state, _ = updates(learner_state, mb.fictional, key, hp, n)
+    return learner_state, mb._replace(fictional_updates=mb.fictional_updates + n)
 
   def env_step(state: TrainState, _):
     key, k_noise, k_update, k_reset = jax.random.split(state.key, 4)
@@ -128,9 +231,19 @@ def make(cfg: TrainConfig) -> Trainer:
     t_next = state.t + 1
     end = (terminal > 0) | (t_next >= T)
     buffer = replay.add(state.replay, Transition(x, u, nxt.reward, nxt.obs, terminal, state.t))
+    mb = state.mb
+    if model_based:  # Algorithm 2: B, the nn model, imagination (before this step's updates)
+      k_mb, k_fict = jax.random.split(jax.random.fold_in(k_update, 1))
+      mb, imagination_on = model_based_step(state, mb, spec.state(state.env_state), u,
+                                            spec.state(nxt), k_mb)
     ready = buffer.size >= cfg.warmup
     learner_state, m = jax.lax.cond(ready, updates, no_updates, state.learner, buffer,
                                     k_update, state.hp)
+    if model_based:
+      go = imagination_on & (mb.fictional.size >= cfg.batch_size)
+      learner_state, mb = jax.lax.cond(go, fictional_updates, lambda ls, mb, *_: (ls, mb),
+                                       learner_state, mb, k_fict, state.hp)
+      mb = jax.lax.cond(end & ((state.episodes + 1) % n_ep == 0), refit, lambda mb: mb, mb)
     ret = state.episode_return + nxt.reward
     env_state = jax.lax.cond(end, lambda: task.reset(k_reset), lambda: nxt)
     state = state._replace(
@@ -138,7 +251,7 @@ def make(cfg: TrainConfig) -> Trainer:
         noise=jax.tree.map(lambda a: jnp.where(end, jnp.zeros_like(a), a), noise),
         t=jnp.where(end, 0, t_next), episode_return=jnp.where(end, 0.0, ret),
         env_steps=state.env_steps + 1, episodes=state.episodes + end.astype(jnp.int32),
-        key=key)
+        key=key, mb=mb)
     return state, ({**m, "updated": ready.astype(jnp.float32)}, end, ret, nxt.reward)
 
   def train_step(state: TrainState):
@@ -155,6 +268,13 @@ def make(cfg: TrainConfig) -> Trainer:
         nonfinite=state.learner.nonfinite.astype(jnp.float32),
         env_steps=state.env_steps.astype(jnp.float32),
         episodes=state.episodes.astype(jnp.float32))
+    if model_based:
+      metrics.update(
+          imagined=state.mb.imagined.astype(jnp.float32),
+          fictional_updates=state.mb.fictional_updates.astype(jnp.float32),
+          refits=state.mb.refits.astype(jnp.float32))
+      if cfg.model == "nn":
+        metrics["model_loss"] = state.mb.dynamics.loss
     return state, metrics
 
   def evaluate(state: TrainState, key: jax.Array) -> jax.Array:

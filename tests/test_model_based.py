@@ -1,0 +1,145 @@
+"""Algorithm 2 inside the compiled step: imagination rollouts under the fitted, true and
+NN models on a real (small) task compile once, keep their bookkeeping straight, switch
+off on schedule, and the true model reproduces real transitions."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxnaf import envs, imagination, trainer
+from jaxnaf.config import HParams, TrainConfig
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _allow_brax_broadcasting():
+  with jax.numpy_rank_promotion("allow"):
+    yield
+
+
+T, N_EP, M, L, I, OFF = 20, 2, 8, 3, 1, 5
+
+
+def config(model):
+  return TrainConfig(env="inverted_pendulum", horizon=T, buffer_capacity=1000, batch_size=8,
+                     hidden=(16, 16), updates_per_step=I, eval_episodes=1, model=model,
+                     rollout_length=L, rollout_every=M, refit_episodes=N_EP,
+                     imagination_episodes=OFF, fictional_capacity=400, model_hidden=(16, 16),
+                     model_buffer=500)
+
+
+class Compiled:
+  def __init__(self, cfg):
+    self.tr = trainer.make(cfg)
+    self.traces = 0
+
+    def counted(state):
+      self.traces += 1
+      return self.tr.train_step(state)
+    self.step = jax.jit(counted)
+    self.init = jax.jit(self.tr.init)
+
+
+@pytest.fixture(scope="module", params=["fitted", "true", "nn"])
+def run(request):
+  """10 chunks of one episode (T steps) each, the metrics of every chunk."""
+  c = Compiled(config(request.param))
+  state = c.init(jax.random.PRNGKey(0), HParams())
+  starts, ms = [], []
+  for _ in range(10):
+    starts.append(jax.device_get(state))
+    state, m = c.step(state)
+    ms.append(jax.device_get(m))
+  return request.param, c, starts, state, ms
+
+
+def test_compiles_once_even_for_new_hparams(run):
+  _, c, _, state, _ = run
+  c.step(state._replace(hp=HParams(lr=3e-4, noise_scale=0.1, model_lr=1e-4).as_arrays()))
+  assert c.traces == 1
+
+
+def test_bookkeeping(run):
+  model, c, starts, state, ms = run
+  mb = jax.device_get(state.mb)
+  episodes = int(state.episodes)
+  assert episodes >= 10  # one per chunk at least (the pendulum also terminates early)
+  assert int(mb.refits) == episodes // N_EP
+  assert bool(mb.ready)
+  # B_old holds the last full batch: every episode a prefix of valid steps, none empty.
+  w = mb.B_old.w
+  assert np.all(np.diff(w, axis=1) <= 0) and np.all(w[:, 0] == 1)
+  # Imagination ran, then stopped once OFF episodes were done; fictional updates come
+  # in blocks of I * l per env step and stop with it.
+  assert int(mb.imagined) > 0 and int(mb.fictional.size) == min(int(mb.imagined), 400)
+  assert int(mb.fictional_updates) > 0 and int(mb.fictional_updates) % (I * L) == 0
+  for s, m in zip(starts, ms):
+    if int(s.episodes) >= OFF:
+      assert m["imagined"] == float(s.mb.imagined)
+      assert m["fictional_updates"] == float(s.mb.fictional_updates)
+  # Every update, real or fictional, is counted once.
+  assert int(state.learner.updates) + int(state.learner.nonfinite) == (
+      int(mb.fictional_updates) + _real_updates(c, ms))
+
+
+def _real_updates(c, ms):
+  """I updates per env step once R holds `warmup` transitions."""
+  steps = int(ms[-1]["env_steps"])
+  return I * max(0, steps - c.tr.cfg.warmup + 1)
+
+
+def test_fictional_transitions_are_consistent(run):
+  """Stored imagined transitions: time indices in range, finite, and (true model on this
+  task, whose observation is the state) exactly one simulator step apart."""
+  model, c, _, state, _ = run
+  task = c.tr.task
+  f = jax.device_get(state.mb.fictional)
+  n = int(f.size)
+  d = jax.tree.map(lambda a: np.asarray(a[:n]), f.data)
+  assert np.all((d.t >= 0) & (d.t < T))
+  assert np.all(np.isfinite(d.x)) and np.all(np.isfinite(d.x_next)) and np.all(d.r == 1.0)
+  np.testing.assert_array_equal(d.terminal, (np.abs(d.x_next[:, 1]) > 0.2).astype(np.float32))
+  if model == "true":
+    sim = jax.jit(jax.vmap(lambda x, u: task.model.simulate(x, trainer.to_env(task, u))))
+    np.testing.assert_allclose(sim(d.x[:64], d.u[:64]), d.x_next[:64], atol=1e-5)
+  if model == "fitted":
+    dyn = jax.device_get(state.mb.dynamics)
+    assert np.all(np.isfinite(dyn.F)) and np.linalg.eigvalsh(dyn.N).min() > 0
+  if model == "nn":
+    assert np.isfinite(jax.device_get(state.mb.dynamics.loss))
+
+
+def test_true_model_rollout_reproduces_real_steps():
+  """From a real state, imagination under the simulator restarted from x with the same
+  actions gives the real next observations and rewards."""
+  task = envs.make("reacher")
+  spec = task.model
+  u = jnp.array([0.7, -0.4])
+
+  def real_and_imagined(key):
+    s = task.reset(key)
+    x0 = spec.state(s)
+    real = []
+    for _ in range(3):
+      s = task.step(s, u)
+      real.append((s.obs, s.reward))
+    out, valid = imagination.rollout(
+        lambda k, x, a, t: spec.simulate(x, a), lambda obs: jnp.broadcast_to(u, (1, 2)), spec,
+        lambda a: a, x0[None], jnp.zeros(1, jnp.int32), key, 3, task.horizon, 0.0,
+        -jnp.ones(2), jnp.ones(2))
+    return real, out, valid
+
+  real, out, valid = jax.jit(real_and_imagined)(jax.random.PRNGKey(3))
+  assert bool(jnp.all(valid))
+  np.testing.assert_allclose(out.x_next, jnp.stack([o for o, _ in real]), atol=1e-5)
+  np.testing.assert_allclose(out.r, jnp.stack([r for _, r in real]), atol=1e-5)
+  np.testing.assert_array_equal(out.t, [0, 1, 2])
+
+
+def test_model_on_a_task_without_a_spec_is_refused():
+  with pytest.raises(ValueError, match=r"^model: env 'ant' has no known reward function"):
+    TrainConfig(env="ant", model="fitted").validate()
+  with pytest.raises(ValueError, match=r"^model: unknown model 'gp'"):
+    TrainConfig(env="reacher", model="gp").validate()
+  with pytest.raises(ValueError, match=r"^fictional_capacity:"):
+    TrainConfig(env="reacher", model="true", fictional_capacity=100).validate()
