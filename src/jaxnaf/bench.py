@@ -5,6 +5,9 @@ Measures side by side, on the current machine:
 - env: raw env steps/s of the same task in a `lax.scan` (random actions, no learning);
 - update: learner updates/s alone (a scan of updates on a filled replay buffer);
 - compile: seconds to lower and compile the training step.
+With `--model fitted|true|nn` the training step runs Algorithm 2 (imagination rollouts);
+the timed chunks come after the first refit, so every one of them imagines and does the
+I * l fictional updates per step; updates/s then counts real and fictional updates.
 Each figure is the median over `--repeats` timed calls after compilation.
 
 XLA's CPU threading is set before JAX starts (see `jaxnaf.runtime`); `--threads` picks it,
@@ -40,13 +43,15 @@ def _measure(args) -> dict:
   cfg = TrainConfig(env=args.env, backend=args.backend, algo=args.algo, horizon=args.horizon,
                     buffer_capacity=args.buffer, batch_size=args.batch_size,
                     updates_per_step=args.updates_per_step, shared_trunk=args.shared_trunk,
-                    hidden=tuple(args.hidden))
+                    hidden=tuple(args.hidden), model=args.model,
+                    rollout_length=args.rollout_length, refit_episodes=args.refit_episodes)
   tr = trainer.make(cfg)
   task = tr.task
   hp = HParams()
   out = {"config": {k: getattr(cfg, k) for k in ("env", "backend", "algo", "horizon",
                                                   "batch_size", "updates_per_step",
-                                                  "shared_trunk", "hidden")},
+                                                  "shared_trunk", "hidden", "model",
+                                                  "rollout_length", "refit_episodes")},
          "steps_per_chunk": tr.steps_per_chunk}
 
   def timed(fn, *a):
@@ -62,16 +67,25 @@ def _measure(args) -> dict:
   step = jax.jit(tr.train_step, donate_argnums=0).lower(state).compile()
   out["compile_s"] = time.perf_counter() - t0
 
-  # Fill past the warm-up once so every timed chunk runs I updates per step.
-  state, _ = step(state)
+  # Fill past the warm-up once so every timed chunk runs I updates per step; with a model,
+  # also past the first refit (n episodes), so every timed chunk imagines.
+  warm = 1 if cfg.model == "none" else -(-cfg.refit_episodes * task.horizon
+                                         // tr.steps_per_chunk) + 1
+  for _ in range(warm):
+    state, _ = step(state)
   holder = [state]
 
   def run_chunk():
     holder[0], m = step(holder[0])
     return m
+  u0 = int(holder[0].learner.updates)
   out["train_chunk_s"] = timed(run_chunk)
+  per_chunk = (int(holder[0].learner.updates) - u0) / args.repeats
   out["train_env_steps_per_s"] = tr.steps_per_chunk / out["train_chunk_s"]
-  out["train_updates_per_s"] = out["train_env_steps_per_s"] * cfg.updates_per_step
+  out["train_updates_per_s"] = per_chunk / out["train_chunk_s"]
+  if cfg.model != "none":
+    out["updates_per_env_step"] = per_chunk / tr.steps_per_chunk
+    out["imagined_per_env_step"] = float(holder[0].mb.imagined) / float(holder[0].env_steps)
 
   n_env = tr.steps_per_chunk
 
@@ -174,7 +188,8 @@ def _measure_sweep(args, sizes) -> list[dict]:
   cfg = TrainConfig(env=args.env, backend=args.backend, algo=args.algo, horizon=args.horizon,
                     buffer_capacity=args.buffer, batch_size=args.batch_size,
                     updates_per_step=args.updates_per_step, shared_trunk=args.shared_trunk,
-                    hidden=tuple(args.hidden))
+                    hidden=tuple(args.hidden), model=args.model,
+                    rollout_length=args.rollout_length, refit_episodes=args.refit_episodes)
   tr = trainer.make(cfg)
   out = []
   for n in sizes:
@@ -288,6 +303,10 @@ def main(argv=None) -> int:
   p.add_argument("--updates-per-step", type=int, default=5)
   p.add_argument("--hidden", type=int, nargs="+", default=[200, 200])
   p.add_argument("--shared-trunk", action="store_true")
+  p.add_argument("--model", default="none", choices=["none", "fitted", "true", "nn"],
+                 help="imagination rollouts under this model (Algorithm 2)")
+  p.add_argument("--rollout-length", type=int, default=10)
+  p.add_argument("--refit-episodes", type=int, default=5)
   p.add_argument("--buffer", type=int, default=1_000_000)
   p.add_argument("--updates", type=int, default=1000, help="updates per timed update scan")
   p.add_argument("--repeats", type=int, default=3)

@@ -14,11 +14,11 @@ import os
 import sys
 import time
 
-from jaxnaf.config import ALGOS, BACKENDS, EXPLORATIONS, HParams, TrainConfig
+from jaxnaf.config import ALGOS, BACKENDS, EXPLORATIONS, MODELS, HParams, TrainConfig
 
 # Per-task training length when --episodes is not given (episodes of T steps).
 DEFAULT_EPISODES = {"inverted_pendulum": 60, "inverted_double_pendulum": 100, "reacher": 400,
-                    "pusher": 300}
+                    "reacher_single": 200, "pusher": 300}
 DEFAULT_EPISODES_OTHER = 200
 
 HELP = {
@@ -39,6 +39,21 @@ HELP = {
                    "N(0, c P(x)^-1) innovations, NAF only)",
     "pinv_start_step": "pinv: env steps of plain OU noise before P^-1 innovations start",
     "l_diag_bound": "NAF: bound on L's diagonal pre-activation before exp",
+    "model": "model-based acceleration (Algorithm 2): imagination rollouts under the fitted "
+             "time-varying linear-Gaussian model, the true simulator, or a global NN model",
+    "rollout_length": "l: steps per imagination rollout (the paper: 10 on reacher, 5 on "
+                      "gripper/cheetah)",
+    "rollout_every": "m: every m env steps, m rollouts start from B_old (0 = batch size, "
+                     "as in Algorithm 2)",
+    "refit_episodes": "n: episodes per buffer B; when B is full the model is refitted on it "
+                      "and B_old <- B",
+    "imagination_episodes": "switch imagination (and the fictional updates) off after this "
+                            "many episodes (0 = never)",
+    "fictional_capacity": "fictional buffer R_f capacity (transitions)",
+    "prior_strength": "fitted model: weight of the pooled normal-inverse-Wishart prior, in "
+                      "samples (0 = no prior)",
+    "model_hidden": "nn model: hidden layer widths",
+    "model_buffer": "nn model: capacity of its buffer of real state transitions",
     "eval_every": "episodes between test episodes with the deterministic policy mu(x)",
     "eval_episodes": "test episodes per evaluation",
     "seed": "PRNG seed",
@@ -53,8 +68,10 @@ HELP = {
     "weight_decay": "L2 penalty on the Q-network's weights",
     "mu_reg": "penalty mu_reg * mean(pre^2) on mu's pre-tanh activation: keeps the policy "
               "out of tanh saturation, where its gradient vanishes",
+    "model_lr": "Adam learning rate of the nn dynamics model",
 }
-CHOICES = {"backend": BACKENDS, "algo": ALGOS, "exploration": EXPLORATIONS}
+CHOICES = {"backend": BACKENDS, "algo": ALGOS, "exploration": EXPLORATIONS, "model": MODELS}
+TUPLES = ("hidden", "model_hidden")
 
 
 class UsageError(Exception):
@@ -77,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     kw = {"help": HELP[f.name], "default": f.default}
     if f.type in ("bool", bool):
       kw["action"] = argparse.BooleanOptionalAction
-    elif f.name == "hidden":
+    elif f.name in TUPLES:
       kw["type"] = lambda s: tuple(int(v) for v in s.split(",") if v)
       kw["default"] = ",".join(str(h) for h in f.default)
     else:
@@ -102,8 +119,9 @@ def parse(argv) -> tuple[argparse.Namespace, TrainConfig, HParams]:
   p = build_parser()
   args = p.parse_args(argv)
   cfg_kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)}
-  if isinstance(cfg_kw["hidden"], str):
-    cfg_kw["hidden"] = tuple(int(v) for v in cfg_kw["hidden"].split(",") if v)
+  for name in TUPLES:
+    if isinstance(cfg_kw[name], str):
+      cfg_kw[name] = tuple(int(v) for v in cfg_kw[name].split(",") if v)
   cfg = TrainConfig(**cfg_kw)
   hp = HParams(**{k: getattr(args, k) for k in HParams._fields})
   return args, cfg, hp
@@ -113,10 +131,12 @@ def list_envs() -> None:
   from jaxnaf import envs
   from jaxnaf.envs.brax_envs import BRAX_TASKS
 
-  print(f"{'env':26s} {'backends':34s} {'T':>5s}  terminates")
+  models = set(envs.model_names())
+  print(f"{'env':26s} {'backends':34s} {'T':>5s}  terminates  --model")
   for name in envs.names():
     _, backends, horizon, term = BRAX_TASKS[name]
-    print(f"{name:26s} {','.join(backends):34s} {horizon:5d}  {'yes' if term else 'no'}")
+    print(f"{name:26s} {','.join(backends):34s} {horizon:5d}  {'yes' if term else 'no ':10s}"
+          f"  {'fitted,true,nn' if name in models else '-'}")
 
 
 def run(args, cfg: TrainConfig, hp: HParams) -> dict:
@@ -170,7 +190,11 @@ def run(args, cfg: TrainConfig, hp: HParams) -> dict:
       "final_test_return": rets[-1], "best_test_return": best,
       "episodes_to_within_5pct_of_best": at, "env_steps_per_s": m["env_steps_per_s"],
       "wall_s": m["wall_s"], "skipped_updates": m["nonfinite"], "run_dir": run_dir,
+      "model": cfg.model,
   }
+  if cfg.model != "none":
+    summary.update(imagined=m["imagined"], fictional_updates=m["fictional_updates"],
+                   refits=m["refits"])
   log.finish(summary, evals)
   return summary
 

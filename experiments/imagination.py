@@ -1,0 +1,184 @@
+"""NAF with and without imagination rollouts (Algorithm 2): no model, fitted time-varying
+linear models, the true simulator, a global NN model; several seeds per variant.
+
+The seeds of one variant run as one compiled program, `vmap`ped (one chunk = one episode
+for all seeds at once), on whatever device JAX has: the GPU where there is one. Every
+`--eval-every` episodes each seed runs test episodes with its deterministic mu(x). Writes,
+into --out:
+  runs/VARIANT-seedS.csv  per-run curve: episode, env steps, train return, test return
+  results.csv / .md       best test return and episodes to within 5% of it (the paper's
+                          Table 1 metric) per run, mean and 95% CI over seeds per variant
+  curves.png              test return vs episode: mean over seeds, 95% CI band
+
+    python experiments/imagination.py --env reacher_single --variants none,fitted,true,nn \
+        --seeds 0,1,2,3,4 --episodes 100 --out experiments/results/imagination_reacher_single
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import os
+import sys
+import time
+
+# The paper's statements this experiment checks (section 6.3, Figure 2; see
+# shared paper/ALGORITHM.md section 6): fitted models + imagination gave 2-5x data
+# efficiency on single-target reacher and gripper; NN models gave no gain; with true
+# dynamics, imagination cut episodes to the best by about 1.5-3x (reacher 740 -> 450).
+PAPER = {
+    "none": "baseline",
+    "fitted": "2-5x fewer episodes than none (single-target reacher, gripper)",
+    "true": "~1.6x fewer (3-joint reacher: 740 -> 450 episodes)",
+    "nn": "no gain over none",
+}
+
+
+def run_variant(env, model, seeds, episodes, eval_every, extra) -> tuple[list, float]:
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+
+  from jaxnaf import trainer
+  from jaxnaf.config import HParams, TrainConfig
+
+  cfg = TrainConfig(env=env, model=model, eval_every=eval_every, **extra)
+  tr = trainer.make(cfg)
+  if tr.task.terminates:
+    raise SystemExit(f"{env}: episodes end early; this script counts one episode per chunk")
+  keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+  hp = HParams()
+  with jax.numpy_rank_promotion("allow"):
+    init = jax.jit(jax.vmap(tr.init, in_axes=(0, None)))
+    state = init(keys, hp.as_arrays())
+    t0 = time.perf_counter()
+    step = jax.jit(jax.vmap(tr.train_step), donate_argnums=0).lower(state).compile()
+    evaluate = jax.jit(jax.vmap(tr.evaluate)).lower(state, keys).compile()
+  compile_s = time.perf_counter() - t0
+  print(f"{model}: compiled in {compile_s:.0f} s", flush=True)
+  rows = []  # (seed, episode, env_steps, train_return, test_return)
+  t0 = time.perf_counter()
+  for ep in range(1, episodes + 1):
+    state, m = step(state)
+    test = [np.nan] * len(seeds)
+    if ep % eval_every == 0 or ep == episodes:
+      ek = jax.vmap(lambda k: jax.random.fold_in(k, ep))(keys)
+      test = np.asarray(evaluate(state, ek)).mean(-1)
+    m = jax.device_get(m)
+    for i, s in enumerate(seeds):
+      rows.append((s, ep, float(m["env_steps"][i]), float(m["train_return"][i]),
+                   float(test[i])))
+    if ep % (5 * eval_every) == 0:
+      print(f"{model}: episode {ep}, test {np.nanmean(test):.2f}, "
+            f"{time.perf_counter() - t0:.0f} s", flush=True)
+  return rows, time.perf_counter() - t0
+
+
+def summarise(rows_by_variant, out, args) -> None:
+  import numpy as np
+
+  from jaxnaf.trainer import paper_metric
+
+  os.makedirs(os.path.join(out, "runs"), exist_ok=True)
+  table = []
+  for variant, (rows, wall) in rows_by_variant.items():
+    for seed in sorted({r[0] for r in rows}):
+      mine = [r for r in rows if r[0] == seed]
+      with open(os.path.join(out, "runs", f"{variant}-seed{seed}.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["episode", "env_steps", "train_return", "test_return"])
+        w.writerows([r[1:] for r in mine])
+      ev = [(r[1], r[4]) for r in mine if np.isfinite(r[4])]
+      best, at = paper_metric([e for e, _ in ev], [v for _, v in ev])
+      table.append({"variant": variant, "seed": seed, "best_test_return": best,
+                    "episodes_to_within_5pct": at, "final_test_return": ev[-1][1],
+                    "wall_s_all_seeds": wall})
+  with open(os.path.join(out, "results.csv"), "w", newline="") as f:
+    w = csv.DictWriter(f, fieldnames=list(table[0]))
+    w.writeheader()
+    w.writerows(table)
+
+  def ci(v):
+    v = np.asarray(v, float)
+    return v.mean(), (1.96 * v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else 0.0)
+
+  lines = [f"# NAF with imagination rollouts on {args.env}", "",
+           f"Seeds {args.seeds}; {args.episodes} episodes per run; test every "
+           f"{args.eval_every} episodes (mean of the test episodes, deterministic mu). "
+           f"Command: `python experiments/imagination.py {' '.join(sys.argv[1:])}`", "",
+           "| variant | best test return (mean ± 95% CI) | episodes to within 5% of best | "
+           "final test return | wall s (all seeds) | the paper |", "|---|---|---|---|---|---|"]
+  for variant in rows_by_variant:
+    sel = [r for r in table if r["variant"] == variant]
+    b, bc = ci([r["best_test_return"] for r in sel])
+    e, ec = ci([r["episodes_to_within_5pct"] for r in sel])
+    fin, fc = ci([r["final_test_return"] for r in sel])
+    lines.append(f"| {variant} | {b:.2f} ± {bc:.2f} | {e:.0f} ± {ec:.0f} | {fin:.2f} ± {fc:.2f} "
+                 f"| {sel[0]['wall_s_all_seeds']:.0f} | {PAPER.get(variant, '')} |")
+  lines += ["", "Per run:", "", "| variant | seed | best | episodes to within 5% | final |",
+            "|---|---|---|---|---|"]
+  lines += [f"| {r['variant']} | {r['seed']} | {r['best_test_return']:.2f} | "
+            f"{r['episodes_to_within_5pct']:.0f} | {r['final_test_return']:.2f} |" for r in table]
+  with open(os.path.join(out, "results.md"), "w") as f:
+    f.write("\n".join(lines) + "\n")
+
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  fig, ax = plt.subplots(figsize=(6.5, 4))
+  for i, (variant, (rows, _)) in enumerate(rows_by_variant.items()):
+    seeds = sorted({r[0] for r in rows})
+    eps = sorted({r[1] for r in rows if np.isfinite(r[4])})
+    y = np.array([[r[4] for r in rows if r[0] == s and r[1] in eps] for s in seeds])
+    mean = y.mean(0)
+    half = 1.96 * y.std(0, ddof=1) / np.sqrt(len(seeds)) if len(seeds) > 1 else 0 * mean
+    ax.plot(eps, mean, color=f"C{i}", label=f"{variant} ({len(seeds)} seeds)")
+    ax.fill_between(eps, mean - half, mean + half, color=f"C{i}", alpha=0.2)
+  ax.set_xlabel("episode")
+  ax.set_ylabel("test return (deterministic policy)")
+  ax.set_title(f"NAF + imagination rollouts, {args.env} (95% CI)")
+  ax.grid(alpha=0.3)
+  ax.legend()
+  fig.tight_layout()
+  fig.savefig(os.path.join(out, "curves.png"), dpi=110)
+  plt.close(fig)
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--env", default="reacher_single")
+  p.add_argument("--variants", default="none,fitted,true,nn")
+  p.add_argument("--seeds", default="0,1,2,3,4")
+  p.add_argument("--episodes", type=int, default=100)
+  p.add_argument("--eval-every", type=int, default=5)
+  p.add_argument("--config", default="{}",
+                 help="JSON of more TrainConfig fields, e.g. '{\"hidden\": [32, 32]}'")
+  p.add_argument("--out", required=True)
+  args = p.parse_args(argv)
+
+  from jaxnaf.config import TrainConfig
+
+  extra = json.loads(args.config)
+  fields = {f.name for f in dataclasses.fields(TrainConfig)}
+  for k, v in list(extra.items()):
+    if k not in fields:
+      raise SystemExit(f"--config: unknown TrainConfig field {k!r}")
+    if isinstance(v, list):
+      extra[k] = tuple(v)
+  seeds = [int(s) for s in args.seeds.split(",")]
+  results = {}
+  for variant in args.variants.split(","):
+    results[variant] = run_variant(args.env, variant, seeds, args.episodes, args.eval_every,
+                                   extra)
+    summarise(results, args.out, args)  # after each variant: a partial run keeps results
+  print(open(os.path.join(args.out, "results.md")).read())
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
