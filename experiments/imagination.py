@@ -21,6 +21,7 @@ import csv
 import dataclasses
 import json
 import os
+import shlex
 import sys
 import time
 
@@ -107,7 +108,7 @@ def summarise(rows_by_variant, out, args) -> None:
   lines = [f"# NAF with imagination rollouts on {args.env}", "",
            f"Seeds {args.seeds}; {args.episodes} episodes per run; test every "
            f"{args.eval_every} episodes (mean of the test episodes, deterministic mu). "
-           f"Command: `python experiments/imagination.py {' '.join(sys.argv[1:])}`", "",
+           f"Command: `python experiments/imagination.py {shlex.join(sys.argv[1:])}`", "",
            "| variant | best test return (mean ± 95% CI) | episodes to within 5% of best | "
            "final test return | wall s (all seeds) | the paper |", "|---|---|---|---|---|---|"]
   for variant in rows_by_variant:
