@@ -59,7 +59,7 @@ def run_variant(env, model, seeds, episodes, eval_every, extra) -> tuple[list, f
     evaluate = jax.jit(jax.vmap(tr.evaluate)).lower(state, keys).compile()
   compile_s = time.perf_counter() - t0
   print(f"{model}: compiled in {compile_s:.0f} s", flush=True)
-  rows = []  # (seed, episode, env_steps, train_return, test_return)
+  rows = []  # (seed, episode, env_steps, train_return, test_return, imagined, fictional updates)
   t0 = time.perf_counter()
   for ep in range(1, episodes + 1):
     state, m = step(state)
@@ -70,7 +70,8 @@ def run_variant(env, model, seeds, episodes, eval_every, extra) -> tuple[list, f
     m = jax.device_get(m)
     for i, s in enumerate(seeds):
       rows.append((s, ep, float(m["env_steps"][i]), float(m["train_return"][i]),
-                   float(test[i])))
+                   float(test[i]), float(m.get("imagined", np.zeros(len(seeds)))[i]),
+                   float(m.get("fictional_updates", np.zeros(len(seeds)))[i])))
     if ep % (5 * eval_every) == 0:
       print(f"{model}: episode {ep}, test {np.nanmean(test):.2f}, "
             f"{time.perf_counter() - t0:.0f} s", flush=True)
@@ -89,12 +90,14 @@ def summarise(rows_by_variant, out, args) -> None:
       mine = [r for r in rows if r[0] == seed]
       with open(os.path.join(out, "runs", f"{variant}-seed{seed}.csv"), "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["episode", "env_steps", "train_return", "test_return"])
+        w.writerow(["episode", "env_steps", "train_return", "test_return", "imagined",
+                    "fictional_updates"])
         w.writerows([r[1:] for r in mine])
       ev = [(r[1], r[4]) for r in mine if np.isfinite(r[4])]
       best, at = paper_metric([e for e, _ in ev], [v for _, v in ev])
       table.append({"variant": variant, "seed": seed, "best_test_return": best,
                     "episodes_to_within_5pct": at, "final_test_return": ev[-1][1],
+                    "imagined": mine[-1][5], "fictional_updates": mine[-1][6],
                     "wall_s_all_seeds": wall})
   with open(os.path.join(out, "results.csv"), "w", newline="") as f:
     w = csv.DictWriter(f, fieldnames=list(table[0]))

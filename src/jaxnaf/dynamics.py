@@ -102,6 +102,18 @@ def fit_step(y: jax.Array, w: jax.Array, prior: Prior, dx: int, du: int, reg: fl
   return F, f, N
 
 
+def floor_eigenvalues(N: jax.Array, reg: float) -> jax.Array:
+  """N with eigenvalues raised to at least max(reg, 1e-6 lambda_max): [..., d, d].
+
+  The Schur complement loses definiteness to rounding in float32 (a constant state
+  coordinate leaves an eigenvalue of ~reg), and a failed Cholesky would make every
+  sampled state NaN.
+  """
+  lam, V = jnp.linalg.eigh(N)
+  floor = jnp.maximum(reg, 1e-6 * lam[..., -1:])
+  return _sym((V * jnp.maximum(lam, floor)[..., None, :]) @ jnp.swapaxes(V, -1, -2))
+
+
 def fit(x: jax.Array, u: jax.Array, x_next: jax.Array, w: jax.Array, prior: Prior,
         reg: float = 1e-6) -> LinearGaussian:
   """Fits every t at once. x, x_next: [N, T, dx]; u: [N, T, du]; w: [N, T] in {0, 1}."""
@@ -109,6 +121,7 @@ def fit(x: jax.Array, u: jax.Array, x_next: jax.Array, w: jax.Array, prior: Prio
   y = jnp.concatenate([x, u, x_next], -1)  # [N, T, D]
   F, f, N = jax.vmap(lambda yt, wt: fit_step(yt, wt, prior, dx, du, reg),
                      in_axes=(1, 1))(y, w)
+  N = floor_eigenvalues(N, reg)
   chol_N = jnp.linalg.cholesky(N)
   _, x0_mu, x0_cov = moments(x[:, 0], w[:, 0])
   x0_sigma = jnp.diag(jnp.maximum(jnp.diag(x0_cov), 1e-6))

@@ -8,7 +8,8 @@ A rollout starts from m transitions drawn from B_old, acts with the current poli
 exploration noise, steps the time index and the model l times, and returns observation
 transitions for the fictional buffer R_f with rewards from the task's known reward
 function. A branch stops at a termination, at the horizon T, or where the model's state
-goes non-finite; later steps of that branch are marked invalid and never stored.
+goes non-finite or (for learned models) leaves the region the data cover; later steps of
+that branch are marked invalid and never stored.
 
 The model is any `step(key, x, u, t) -> x_next` (x: [dx], u: [du] normalised, t: [] int):
 the fitted time-varying linear-Gaussian model, the simulator restarted from x (the 'true'
@@ -59,11 +60,30 @@ def sample_starts(b: EpisodeBuffer, key: jax.Array, m: int):
   return b.x.reshape(n * T, -1)[flat], (flat % T).astype(jnp.int32)
 
 
+def data_box(b: EpisodeBuffer, margin: float = 0.5):
+  """Per-coordinate [lo, hi] of the states B holds, widened by margin * range: [dx] each.
+
+  A learned model is trusted only near its data: an imagined branch that leaves this box
+  stops (a fitted linear model extrapolated far off its samples makes transitions that
+  only teach Q the model's errors).
+  """
+  x = jnp.concatenate([b.x, b.x_next], 1).reshape(-1, b.x.shape[-1])
+  w = jnp.concatenate([b.w, b.w], 1).reshape(-1)[:, None] > 0
+  lo = jnp.min(jnp.where(w, x, jnp.inf), 0)
+  hi = jnp.max(jnp.where(w, x, -jnp.inf), 0)
+  # The absolute term keeps coordinates that never moved (reacher's target) from stopping
+  # every branch at the model's noise floor.
+  pad = margin * (hi - lo) + 1e-2 * (1.0 + 0.5 * (jnp.abs(lo) + jnp.abs(hi)))
+  return lo - pad, hi + pad
+
+
 def rollout(step: Callable, policy: Callable, spec, to_env: Callable, x0: jax.Array,
-            t0: jax.Array, key: jax.Array, length: int, T: int, noise_std, low, high):
+            t0: jax.Array, key: jax.Array, length: int, T: int, noise_std, low, high,
+            box=None):
   """Simulates `length` steps from each start. x0: [m, dx], t0: [m].
 
   policy: obs [m, do] -> mu [m, du]. Actions are clip(mu + noise_std * eps, low, high).
+  box: optional (lo, hi) [dx] (`data_box`); a branch whose state leaves it stops.
   Returns (Transition with leaves [length * m, ...] in observation space, valid [length * m]).
   """
   m = x0.shape[0]
@@ -78,6 +98,8 @@ def rollout(step: Callable, policy: Callable, spec, to_env: Callable, x0: jax.Ar
     r = jax.vmap(spec.reward)(x, jax.vmap(to_env)(u), x_next)
     terminal = jax.vmap(spec.terminal)(x_next)
     finite = jnp.all(jnp.isfinite(x_next), -1) & jnp.isfinite(r)
+    if box is not None:
+      finite &= jnp.all((x_next >= box[0][None]) & (x_next <= box[1][None]), -1)
     valid = alive & (t < T) & finite
     obs_next = jax.vmap(spec.obs)(x_next)
     out = Transition(obs, u, r, obs_next, terminal, t)

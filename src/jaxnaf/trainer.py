@@ -179,10 +179,11 @@ def make(cfg: TrainConfig) -> Trainer:
     """m rollouts of l steps from B_old under the current policy -> R_f."""
     k_start, k_roll = jax.random.split(key)
     x0, t0 = imagination.sample_starts(mb.B_old, k_start, cfg.rollouts)
+    box = None if cfg.model == "true" else imagination.data_box(mb.B_old)
     out, valid = imagination.rollout(
         lambda k, x, u, t: model_step(mb, k, x, u, t),
         lambda obs: learner.policy(learner_state, obs), spec, lambda u: to_env(task, u),
-        x0, t0, k_roll, cfg.rollout_length, T, noise_std(hp), low, high)
+        x0, t0, k_roll, cfg.rollout_length, T, noise_std(hp), low, high, box)
     return mb._replace(fictional=replay.add_batch(mb.fictional, out, valid),
                        imagined=mb.imagined + jnp.sum(valid).astype(jnp.int32))
 
