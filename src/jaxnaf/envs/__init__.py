@@ -12,6 +12,7 @@ import functools
 from collections.abc import Callable
 from typing import Any
 
+import jax
 import numpy as np
 
 from jaxnaf.envs.brax_envs import BRAX_TASKS, make_brax
@@ -47,11 +48,14 @@ def make(name: str, backend: str = "mjx", horizon: int = 0) -> Task:
   # Unlimited actuators get [-1, 1], the range every Brax policy assumes.
   low = np.where(limited, ctrl[:, 0], -1.0).astype(np.float32)
   high = np.where(limited, ctrl[:, 1], 1.0).astype(np.float32)
+  # Brax's `observation_size` runs reset op by op (hundreds of small compiles, ~30 s for
+  # the MJX pendulum); its shape alone comes from tracing.
+  obs = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
   return Task(
       name=name,
       backend=backend,
       horizon=horizon or default_t,
-      obs_size=int(env.observation_size),
+      obs_size=int(obs.shape[-1]),
       action_size=int(env.action_size),
       action_low=low,
       action_high=high,
