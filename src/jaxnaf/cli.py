@@ -2,15 +2,25 @@
 
 Python only drives: it parses options, compiles `train_step` once, calls it chunk by
 chunk, runs test episodes, and writes the run directory (config.json, metrics.csv,
-curve.png, summary.json). It is NOT a jittable function; nothing here runs per env step.
+curve.png, summary.json, checkpoints/). It is NOT a jittable function; nothing here runs
+per env step.
+
+Checkpoints (`jaxnaf.checkpoint`) hold the whole TrainState and the driver's progress:
+every --checkpoint-every chunks, at the end, and when SIGINT or SIGTERM arrives (the
+current chunk finishes first; exit code 128 + signal: 130, 143). `--resume RUN_DIR`
+continues from the latest one exactly as if never stopped: same state, PRNG streams,
+metrics.csv rows and evaluation schedule. Exit codes: 0 done, 1 the state went non-finite
+(nothing bad saved), 2 bad input, 130/143 stopped by a signal (resumable).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import os
+import signal
 import sys
 import time
 
@@ -90,6 +100,14 @@ def build_parser() -> argparse.ArgumentParser:
     hp_group.add_argument(_flag(name), dest=name, type=float, default=default, help=HELP[name])
   run = p.add_argument_group("run")
   run.add_argument("--run-dir", default="", help="output directory (default runs/ENV-ALGO-TIME)")
+  run.add_argument("--resume", default="", metavar="RUN_DIR",
+                   help="continue the run in RUN_DIR from its latest checkpoint, with the "
+                        "configuration in RUN_DIR/config.json (only --episodes may differ: "
+                        "a larger value extends the run)")
+  run.add_argument("--checkpoint-every", type=int, default=10, metavar="K",
+                   help="checkpoint every K chunks (0 = only at the end and on SIGINT/SIGTERM)")
+  run.add_argument("--keep-checkpoints", type=int, default=3, metavar="N",
+                   help="checkpoints kept, the latest N (0 = all)")
   run.add_argument("--threads", default="1",
                    help="XLA CPU threading: 1 = pin to one core (fastest at these sizes), "
                         "auto = XLA's default, N = pin to N cores")
@@ -109,6 +127,90 @@ def parse(argv) -> tuple[argparse.Namespace, TrainConfig, HParams]:
   return args, cfg, hp
 
 
+def given(argv) -> set[str]:
+  """The static and hyperparameter options given explicitly in argv (as field names)."""
+  names = [f.name for f in dataclasses.fields(TrainConfig)] + list(HParams._fields)
+  # argparse fills in a default only where the namespace lacks the attribute.
+  unset = object()
+  args = build_parser().parse_args(argv, namespace=argparse.Namespace(**dict.fromkeys(names, unset)))
+  return {n for n in names if getattr(args, n) is not unset}
+
+
+def resumed_config(args, argv, cfg: TrainConfig, hp: HParams) -> tuple[TrainConfig, HParams]:
+  """The run's (config, hparams) from RUN_DIR/config.json, `episodes` as given.
+
+  Any other option given explicitly must agree with the run: a resumed run is the same
+  program with the same hyperparameters (they live in the checkpointed state).
+  """
+  run_dir = args.resume
+  if args.run_dir and os.path.abspath(args.run_dir) != os.path.abspath(run_dir):
+    raise UsageError("run-dir: --resume continues RUN_DIR in place; leave out --run-dir")
+  if not os.path.isdir(run_dir):
+    raise UsageError(f"resume: no run directory {run_dir!r}")
+  path = os.path.join(run_dir, "config.json")
+  if not os.path.isfile(path):
+    raise UsageError(f"resume: {run_dir} has no config.json (not a jaxnaf-train run directory)")
+  try:
+    with open(path) as f:
+      saved = json.load(f)
+    kw = dict(saved["config"])
+    kw["hidden"] = tuple(kw["hidden"])
+    run_cfg, run_hp = TrainConfig(**kw), HParams(**saved["hparams"])
+  except (OSError, ValueError, KeyError, TypeError) as e:
+    raise UsageError(f"resume: {path} is unreadable ({type(e).__name__}: {e})")
+  fields = {f.name for f in dataclasses.fields(TrainConfig)}
+  explicit = given(argv)
+  differ = []
+  for name in sorted(explicit - {"episodes"}):
+    ours, run = (cfg, run_cfg) if name in fields else (hp, run_hp)
+    if getattr(ours, name) != getattr(run, name):
+      differ.append(f"{name} {_show(getattr(ours, name))} (the run's is "
+                    f"{_show(getattr(run, name))})")
+  if differ:
+    raise UsageError(f"resume: {', '.join(differ)}: a resumed run keeps the configuration "
+                     f"in {path}; only --episodes may change")
+  if "episodes" in explicit:
+    run_cfg = dataclasses.replace(run_cfg, episodes=cfg.episodes)
+  return run_cfg, run_hp
+
+
+def _show(v) -> str:
+  return ",".join(map(str, v)) if isinstance(v, tuple) else str(v)
+
+
+class StopSignals:
+  """SIGINT / SIGTERM set `signum` instead of killing the process, so the driver can
+  finish the chunk in flight and checkpoint; a second signal acts as usual at once."""
+
+  SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+  def __init__(self):
+    self.signum = None
+    self._previous = {}
+
+  def __enter__(self):
+    for sig in self.SIGNALS:
+      self._previous[sig] = signal.signal(sig, self._handle)
+    return self
+
+  def _handle(self, signum, frame):
+    self.signum = signum
+    signal.signal(signum, self._previous[signum])
+
+  def __exit__(self, *exc):
+    for sig, handler in self._previous.items():
+      signal.signal(sig, handler)
+
+
+def compile_fns(tr, state):
+  """(train_step donating its state, evaluate), compiled for `state`'s shapes."""
+  import jax
+
+  step = jax.jit(tr.train_step, donate_argnums=0).lower(state).compile()
+  evaluate = jax.jit(tr.evaluate).lower(state, jax.random.PRNGKey(0)).compile()
+  return step, evaluate
+
+
 def list_envs() -> None:
   from jaxnaf import envs
   from jaxnaf.envs.brax_envs import BRAX_TASKS
@@ -119,49 +221,109 @@ def list_envs() -> None:
     print(f"{name:26s} {','.join(backends):34s} {horizon:5d}  {'yes' if term else 'no'}")
 
 
-def run(args, cfg: TrainConfig, hp: HParams) -> dict:
+def run(args, cfg: TrainConfig, hp: HParams) -> int:
+  """Trains (with args.resume: continues) one run; returns the exit code."""
+  with StopSignals() as stop:  # from here on a signal ends the run at a chunk boundary
+    return _train(args, cfg, hp, stop)
+
+
+def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals) -> int:
   import jax
   import numpy as np
 
-  from jaxnaf import trainer
+  from jaxnaf import checkpoint, trainer
   from jaxnaf.runlog import RunLogger
 
-  tr = trainer.make(cfg)
-  T = tr.task.horizon
+  resume = bool(args.resume)
+  run_dir = args.resume or args.run_dir or os.path.join(
+      "runs", f"{cfg.env}-{cfg.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
+  saved_steps = checkpoint.steps(run_dir)
+  if not resume and saved_steps:
+    raise UsageError(f"run-dir: {run_dir} already holds a run's checkpoints; continue it "
+                     f"with --resume {run_dir} or choose another --run-dir")
+  if resume and not saved_steps:
+    raise UsageError(f"resume: no checkpoint in {checkpoint.directory(run_dir)}")
   episodes = cfg.episodes or DEFAULT_EPISODES.get(cfg.env, DEFAULT_EPISODES_OTHER)
   n_chunks = math.ceil(episodes / cfg.episodes_per_chunk)
-  run_dir = args.run_dir or os.path.join(
-      "runs", f"{cfg.env}-{cfg.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
-  log = RunLogger(run_dir, cfg, hp, quiet=args.quiet, total_steps=n_chunks * tr.steps_per_chunk)
+  key = jax.random.PRNGKey(cfg.seed)
+  static, hparams = dataclasses.asdict(cfg), {k: float(v) for k, v in hp._asdict().items()}
+  # The driver's progress, checkpointed with the state: metrics.csv holds `chunk` rows.
+  progress = {"chunk": 0, "next_eval": 0, "evals": [], "wall_s": 0.0}
+  mngr = checkpoint.manager(run_dir, keep=args.keep_checkpoints)
+  if resume:  # checked before building anything: a mismatch or a finished run is quick
+    meta = checkpoint.read_meta(mngr, saved_steps[-1])
+    checkpoint.check_config(meta, static, hparams, checkpoint.path(mngr, saved_steps[-1]))
+    if meta["progress"]["chunk"] >= n_chunks:
+      print(f"jaxnaf-train: {run_dir} is complete ({meta['progress']['chunk']} chunks of "
+            f"{cfg.episodes_per_chunk} episodes); a larger --episodes extends it", flush=True)
+      return 0
+  tr = trainer.make(cfg)
+  T = tr.task.horizon
+  if resume:
+    template = jax.eval_shape(tr.init, key, hp)
+    state, meta = checkpoint.restore(mngr, saved_steps[-1], template, static, hparams)
+    progress = meta["progress"]
+  chunk = progress["chunk"]
+  log = RunLogger(run_dir, cfg, hp, quiet=args.quiet, total_steps=n_chunks * tr.steps_per_chunk,
+                  resume_rows=chunk if resume else None,
+                  completed_steps=chunk * tr.steps_per_chunk)
   log.info(f"{cfg.env} ({tr.task.backend}, T={T}, obs {tr.task.obs_size}, act "
            f"{tr.task.action_size}) {cfg.algo}: {n_chunks * cfg.episodes_per_chunk} episodes "
-           f"of {T} steps -> {run_dir}")
+           f"of {T} steps -> {run_dir}" + (f" (resumed at chunk {chunk})" if resume else ""))
 
   t0 = time.perf_counter()
-  state = jax.jit(tr.init)(jax.random.PRNGKey(cfg.seed), hp)
-  step = jax.jit(tr.train_step, donate_argnums=0).lower(state).compile()
-  evaluate = jax.jit(tr.evaluate).lower(state, jax.random.PRNGKey(0)).compile()
+  if not resume:
+    state = jax.jit(tr.init)(key, hp)
+  step, evaluate = compile_fns(tr, state)
   log.info(f"compiled in {time.perf_counter() - t0:.1f} s")
   eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
 
-  evals = []  # (episodes, env_steps, test return)
-  next_eval = 0
-  t_start = time.perf_counter()
-  for chunk in range(n_chunks):
+  evals = [tuple(e) for e in progress["evals"]]  # (episodes, env_steps, test return)
+  next_eval = progress["next_eval"]
+  t_start = time.perf_counter() - progress["wall_s"]  # wall_s counts every session's training
+
+  def save(chunks_done):
+    checkpoint.save(mngr, chunks_done, state, static, hparams, {
+        "chunk": chunks_done, "next_eval": next_eval, "evals": evals,
+        "wall_s": time.perf_counter() - t_start})
+
+  m = None
+  while chunk < n_chunks and stop.signum is None:
     state, m = step(state)
+    try:
+      checkpoint.check_finite(state)
+    except checkpoint.NonFiniteError as e:
+      log.close()
+      last = mngr.latest_step()
+      raise checkpoint.NonFiniteError(
+          f"{e} after chunk {chunk + 1}; not saved; last good checkpoint: "
+          + (checkpoint.path(mngr, last) if last is not None else "none")) from None
     m = {k: float(v) for k, v in jax.device_get(m).items()}
     done_eps = (chunk + 1) * cfg.episodes_per_chunk
     if done_eps >= next_eval or chunk == n_chunks - 1:
       test = np.asarray(evaluate(state, jax.random.fold_in(eval_key, chunk)))
       m["test_return"] = float(test.mean())
       evals.append((m["episodes"], m["env_steps"], m["test_return"]))
-      next_eval = done_eps + cfg.eval_every
+      if done_eps >= next_eval:  # the extra test at the end leaves the schedule as it is
+        next_eval = done_eps + cfg.eval_every
     if m["nonfinite"] > 0 and not all(map(math.isfinite, (m["loss"], m["q"]))):
       log.info(f"warning: non-finite loss at chunk {chunk}")
     elapsed = time.perf_counter() - t_start
     m["wall_s"] = elapsed
     m["env_steps_per_s"] = m["env_steps"] / elapsed
     log.chunk(m)
+    chunk += 1
+    if args.checkpoint_every and chunk % args.checkpoint_every == 0 and chunk < n_chunks:
+      save(chunk)
+  if chunk not in mngr.all_steps():
+    save(chunk)  # the final checkpoint: the end, or the chunk a signal let finish
+  if chunk < n_chunks:
+    log.close()
+    name = signal.Signals(stop.signum).name
+    print(f"jaxnaf-train: stopped by {name} after chunk {chunk} of {n_chunks}; checkpoint "
+          f"{checkpoint.path(mngr, chunk)}; continue with: jaxnaf-train --resume {run_dir}",
+          file=sys.stderr, flush=True)
+    return 128 + stop.signum
 
   eps, steps, rets = zip(*evals)
   best, at = trainer.paper_metric(eps, rets)
@@ -172,7 +334,7 @@ def run(args, cfg: TrainConfig, hp: HParams) -> dict:
       "wall_s": m["wall_s"], "skipped_updates": m["nonfinite"], "run_dir": run_dir,
   }
   log.finish(summary, evals)
-  return summary
+  return 0
 
 
 def main(argv=None) -> int:
@@ -182,18 +344,29 @@ def main(argv=None) -> int:
     if args.list_envs:
       list_envs()
       return 0
+    for name in ("checkpoint_every", "keep_checkpoints"):
+      if getattr(args, name) < 0:
+        raise UsageError(f"{name}: must be >= 0, got {getattr(args, name)}")
+    if args.resume:
+      cfg, hp = resumed_config(args, argv, cfg, hp)
     from jaxnaf import runtime
     runtime.configure_threads(args.threads)
     cfg.validate()
     hp.validate()
-    run(args, cfg, hp)
-  except (ValueError, UsageError) as e:
+    return run(args, cfg, hp)
+  except (ValueError, UsageError) as e:  # checkpoint.CheckpointError is a ValueError
     print(f"jaxnaf-train: error: {e}", file=sys.stderr)
     return 2
-  except KeyboardInterrupt:
+  except RuntimeError as e:
+    from jaxnaf.checkpoint import NonFiniteError
+
+    if not isinstance(e, NonFiniteError):
+      raise
+    print(f"jaxnaf-train: error: {e}", file=sys.stderr)
+    return 1
+  except KeyboardInterrupt:  # a second SIGINT: the last checkpoint stays
     print("jaxnaf-train: interrupted", file=sys.stderr)
     return 130
-  return 0
 
 
 if __name__ == "__main__":

@@ -21,20 +21,39 @@ def versions() -> dict:
 
 
 class RunLogger:
-  """Writes one run directory; shows a progress bar unless quiet."""
+  """Writes one run directory; shows a progress bar unless quiet.
 
-  def __init__(self, run_dir: str, cfg, hp, quiet: bool = False, total_steps: int = 0):
+  resume_rows: continue a run whose checkpoint holds this many chunks: metrics.csv keeps
+  its header and first resume_rows rows (later ones were written after that checkpoint)
+  and is appended to; config.json keeps its contents, takes the config's `episodes` (a
+  run may be extended) and records the resume under "resumed".
+  """
+
+  def __init__(self, run_dir: str, cfg, hp, quiet: bool = False, total_steps: int = 0,
+               resume_rows: int | None = None, completed_steps: int = 0):
     os.makedirs(run_dir, exist_ok=True)
     self.run_dir = run_dir
     self.quiet = quiet
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-      json.dump({"config": dataclasses.asdict(cfg),
-                 "hparams": {k: float(v) for k, v in hp._asdict().items()},
-                 "versions": versions()}, f, indent=2)
+    config_path = os.path.join(run_dir, "config.json")
+    if resume_rows is None:
+      record = {"config": dataclasses.asdict(cfg),
+                "hparams": {k: float(v) for k, v in hp._asdict().items()},
+                "versions": versions()}
+    else:
+      with open(config_path) as f:
+        record = json.load(f)
+      record["config"]["episodes"] = cfg.episodes
+      record.setdefault("resumed", []).append({"at_chunk": resume_rows, "versions": versions()})
+    tmp = config_path + ".tmp"
+    with open(tmp, "w") as f:
+      json.dump(record, f, indent=2)
+    os.replace(tmp, config_path)  # a crash mid-write must not lose the run's config
     self._csv_path = os.path.join(run_dir, "metrics.csv")
     self._csv = None
     self._writer = None
     self._progress = None
+    if resume_rows is not None and os.path.exists(self._csv_path):
+      self._reopen(resume_rows)
     if not quiet:
       from rich.progress import (
         BarColumn,
@@ -49,9 +68,31 @@ class RunLogger:
                      "test {task.fields[test]}"),
           TimeRemainingColumn(), transient=False)
       self._task = self._progress.add_task("train", total=total_steps, rate=0.0, ret="-",
-                                           test="-")
+                                           test="-", completed=completed_steps)
       self._progress.start()
     self._last_test = "-"
+
+  def _reopen(self, rows: int) -> None:
+    """metrics.csv cut to its header and first `rows` rows, opened for appending."""
+    with open(self._csv_path, newline="") as f:
+      lines = f.readlines()
+    if not lines:
+      return
+    if len(lines) > rows + 1:
+      with open(self._csv_path, "w", newline="") as f:
+        f.writelines(lines[:rows + 1])
+    self._fields = next(csv.reader(lines[:1]))
+    self._csv = open(self._csv_path, "a", newline="")
+    self._writer = csv.DictWriter(self._csv, fieldnames=self._fields, extrasaction="ignore")
+
+  def close(self) -> None:
+    """Stops the progress bar and closes metrics.csv (an interrupted run: no summary)."""
+    if self._progress is not None:
+      self._progress.stop()
+      self._progress = None
+    if self._csv is not None:
+      self._csv.close()
+      self._csv = None
 
   def info(self, msg: str) -> None:
     if self._progress is not None:
@@ -77,10 +118,7 @@ class RunLogger:
                             ret="-" if ret != ret else f"{ret:.1f}", test=self._last_test)
 
   def finish(self, summary: dict, evals) -> None:
-    if self._progress is not None:
-      self._progress.stop()
-    if self._csv is not None:
-      self._csv.close()
+    self.close()
     with open(os.path.join(self.run_dir, "summary.json"), "w") as f:
       json.dump(summary, f, indent=2)
     self.plot(evals)
