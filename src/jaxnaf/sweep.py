@@ -244,14 +244,19 @@ class History(NamedTuple):
 
 
 def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
-        on_chunk: Callable | None = None, state: TrainState | None = None):
+        on_chunk: Callable | None = None, state: TrainState | None = None,
+        check_finite: bool = False):
   """Trains every member for n_chunks chunks, testing as jaxnaf-train does (every
   eval_every episodes and after the last chunk). Returns (state, History).
 
   on_chunk(chunk, metrics [N] numpy dict, test_returns [N] or None) is called per chunk.
   The History holds the N real members only (padding dropped); the state keeps them all.
+  check_finite: after each chunk, raise checkpoint.NonFiniteError naming the first state
+  leaf holding NaN or inf and the members it holds them for.
   """
   import time
+
+  from jaxnaf import checkpoint
 
   cfg = sw.trainer.cfg
   eval_every = cfg.eval_every if eval_every is None else eval_every
@@ -267,6 +272,11 @@ def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
   valid = np.asarray(sw.members.valid)
   for chunk in range(n_chunks):
     state, m = step(state)
+    if check_finite:
+      try:
+        checkpoint.check_finite(state, batched=True, n_valid=int(valid.sum()))
+      except checkpoint.NonFiniteError as e:
+        raise checkpoint.NonFiniteError(f"{e} after chunk {chunk + 1}") from None
     m = {k: np.asarray(v)[valid] for k, v in jax.device_get(m).items()}
     done_eps = (chunk + 1) * cfg.episodes_per_chunk
     test = None

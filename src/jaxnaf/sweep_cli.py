@@ -251,7 +251,7 @@ def run(args, pl: Plan) -> list[dict]:
   import jax
   import numpy as np
 
-  from jaxnaf import sweep
+  from jaxnaf import checkpoint, sweep
   from jaxnaf.runlog import versions
 
   cfg0 = pl.configs[0]
@@ -317,7 +317,12 @@ def run(args, pl: Plan) -> list[dict]:
     jax.block_until_ready(sw.evaluate(state, 0))
     compile_s = time.perf_counter() - exe_t0
     t_run[0] = time.perf_counter()
-    state, hist = sweep.run(sw, n_chunks, on_chunk=on_chunk, state=state)
+    try:
+      state, hist = sweep.run(sw, n_chunks, on_chunk=on_chunk, state=state, check_finite=True)
+    except checkpoint.NonFiniteError as e:
+      if progress is not None:
+        progress.stop()
+      raise checkpoint.NonFiniteError(f"{tag}: {e}") from None
     best, at = sweep.member_summary(hist)
     if args.save_params:
       leaves = jax.device_get(jax.tree.leaves(state.learner.params))
@@ -467,6 +472,13 @@ def main(argv=None) -> int:
   except (ValueError, UsageError, cli.UsageError) as e:
     print(f"{PROG}: error: {e}", file=sys.stderr)
     return 2
+  except RuntimeError as e:
+    from jaxnaf.checkpoint import NonFiniteError
+
+    if not isinstance(e, NonFiniteError):
+      raise
+    print(f"{PROG}: error: {e}", file=sys.stderr)  # a diverged member: exit 1, as jaxnaf-train
+    return 1
   except KeyboardInterrupt:
     print(f"{PROG}: interrupted", file=sys.stderr)
     return 130
