@@ -258,20 +258,23 @@ class Toy(NamedTuple):
   params: dict
   env_steps: jax.Array
   episodes: jax.Array
+  lr: jax.Array
 
 
 def _toy_trainer(cfg):
-  """A physics-free Trainer whose params turn NaN in chunk 4 (a diverging run)."""
+  """A physics-free Trainer whose params turn NaN in chunk 4 where lr > 2e-3 (diverging)."""
   from jaxnaf import trainer
 
   T = cfg.horizon
 
   def init(key, hp):
-    return Toy({"q": {"w": jnp.ones(3)}}, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+    return Toy({"q": {"w": jnp.ones(3)}}, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32),
+               jnp.asarray(hp.lr, jnp.float32))
 
   def train_step(s):
-    s = Toy({"q": {"w": jnp.where(s.episodes >= 3, jnp.nan, s.params["q"]["w"] + 1.0)}},
-            s.env_steps + T, s.episodes + 1)
+    bad = (s.episodes >= 3) & (s.lr > 2e-3)
+    s = Toy({"q": {"w": jnp.where(bad, jnp.nan, s.params["q"]["w"] + 1.0)}},
+            s.env_steps + T, s.episodes + 1, s.lr)
     one = jnp.ones(())
     return s, dict(loss=one, q=one, nonfinite=0 * one, train_return=one,
                    episodes=s.episodes.astype(jnp.float32),
@@ -288,7 +291,7 @@ def test_nonfinite_state_stops_naming_the_leaf(tmp_path, capsys, monkeypatch):
   monkeypatch.setattr(trainer, "make", _toy_trainer)
   run_dir = tmp_path / "nan"
   rc, _, lines = _main(capsys, *TINY, "--episodes", "10", "--checkpoint-every", "1",
-                       "--run-dir", str(run_dir))
+                       "--lr", "0.01", "--run-dir", str(run_dir))
   assert rc == 1 and len(lines) == 1, lines
   assert lines[0] == ("jaxnaf-train: error: non-finite values in state.params['q']['w'] "
                       "after chunk 4; not saved; last good checkpoint: "
@@ -296,6 +299,19 @@ def test_nonfinite_state_stops_naming_the_leaf(tmp_path, capsys, monkeypatch):
   assert checkpoint.steps(str(run_dir)) == [1, 2, 3]  # the bad state was not saved
   assert len(_rows(run_dir)) == 3
   assert not (run_dir / "summary.json").exists()
+
+
+def test_nonfinite_sweep_member_is_named():
+  from jaxnaf import sweep
+
+  cfg = TrainConfig(env="inverted_pendulum", horizon=20)
+  members = sweep.members(sweep.grid(lr=[1e-3, 1e-2, 1e-4]), seeds=[0])
+  sw = sweep.make(_toy_trainer(cfg), members, mesh=None)
+  sweep.run(sw, 5)  # unchecked, the sweep runs on
+  with pytest.raises(checkpoint.NonFiniteError,
+                     match=r"^non-finite values in state\.params\['q'\]\['w'\] of member 1 "
+                           r"after chunk 4$"):
+    sweep.run(sw, 5, check_finite=True)
 
 
 class Fake(NamedTuple):

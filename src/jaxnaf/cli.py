@@ -22,6 +22,7 @@ import math
 import os
 import signal
 import sys
+import threading
 import time
 
 from jaxnaf.config import ALGOS, BACKENDS, EXPLORATIONS, HParams, TrainConfig
@@ -132,7 +133,7 @@ def given(argv) -> set[str]:
   names = [f.name for f in dataclasses.fields(TrainConfig)] + list(HParams._fields)
   # argparse fills in a default only where the namespace lacks the attribute.
   unset = object()
-  args = build_parser().parse_args(argv, namespace=argparse.Namespace(**dict.fromkeys(names, unset)))
+  args = build_parser().parse_args(argv, argparse.Namespace(**dict.fromkeys(names, unset)))
   return {n for n in names if getattr(args, n) is not unset}
 
 
@@ -140,7 +141,8 @@ def resumed_config(args, argv, cfg: TrainConfig, hp: HParams) -> tuple[TrainConf
   """The run's (config, hparams) from RUN_DIR/config.json, `episodes` as given.
 
   Any other option given explicitly must agree with the run: a resumed run is the same
-  program with the same hyperparameters (they live in the checkpointed state).
+  program with the same hyperparameters (they live in the checkpointed state). Only the
+  fields in checkpoint.EXTENDABLE (episodes: the training length) may change.
   """
   run_dir = args.resume
   if args.run_dir and os.path.abspath(args.run_dir) != os.path.abspath(run_dir):
@@ -158,10 +160,12 @@ def resumed_config(args, argv, cfg: TrainConfig, hp: HParams) -> tuple[TrainConf
     run_cfg, run_hp = TrainConfig(**kw), HParams(**saved["hparams"])
   except (OSError, ValueError, KeyError, TypeError) as e:
     raise UsageError(f"resume: {path} is unreadable ({type(e).__name__}: {e})")
+  from jaxnaf.checkpoint import EXTENDABLE
+
   fields = {f.name for f in dataclasses.fields(TrainConfig)}
   explicit = given(argv)
   differ = []
-  for name in sorted(explicit - {"episodes"}):
+  for name in sorted(explicit - set(EXTENDABLE)):
     ours, run = (cfg, run_cfg) if name in fields else (hp, run_hp)
     if getattr(ours, name) != getattr(run, name):
       differ.append(f"{name} {_show(getattr(ours, name))} (the run's is "
@@ -169,9 +173,8 @@ def resumed_config(args, argv, cfg: TrainConfig, hp: HParams) -> tuple[TrainConf
   if differ:
     raise UsageError(f"resume: {', '.join(differ)}: a resumed run keeps the configuration "
                      f"in {path}; only --episodes may change")
-  if "episodes" in explicit:
-    run_cfg = dataclasses.replace(run_cfg, episodes=cfg.episodes)
-  return run_cfg, run_hp
+  extended = {k: getattr(cfg, k) for k in explicit & set(EXTENDABLE)}  # e.g. more episodes
+  return dataclasses.replace(run_cfg, **extended), run_hp
 
 
 def _show(v) -> str:
@@ -189,8 +192,9 @@ class StopSignals:
     self._previous = {}
 
   def __enter__(self):
-    for sig in self.SIGNALS:
-      self._previous[sig] = signal.signal(sig, self._handle)
+    if threading.current_thread() is threading.main_thread():  # only it may set handlers
+      for sig in self.SIGNALS:
+        self._previous[sig] = signal.signal(sig, self._handle)
     return self
 
   def _handle(self, signum, frame):
@@ -251,8 +255,12 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals) -> int:
   progress = {"chunk": 0, "next_eval": 0, "evals": [], "wall_s": 0.0}
   mngr = checkpoint.manager(run_dir, keep=args.keep_checkpoints)
   if resume:  # checked before building anything: a mismatch or a finished run is quick
+    where = checkpoint.path(mngr, saved_steps[-1])
     meta = checkpoint.read_meta(mngr, saved_steps[-1])
-    checkpoint.check_config(meta, static, hparams, checkpoint.path(mngr, saved_steps[-1]))
+    checkpoint.check_config(meta, static, hparams, where)
+    if not isinstance(meta.get("progress"), dict) or set(progress) - set(meta["progress"]):
+      raise checkpoint.CheckpointError(f"checkpoint {where} lacks the driver's progress "
+                                       f"({', '.join(progress)})")
     if meta["progress"]["chunk"] >= n_chunks:
       print(f"jaxnaf-train: {run_dir} is complete ({meta['progress']['chunk']} chunks of "
             f"{cfg.episodes_per_chunk} episodes); a larger --episodes extends it", flush=True)
