@@ -78,6 +78,24 @@ def run_variant(env, model, seeds, episodes, eval_every, extra) -> tuple[list, f
   return rows, time.perf_counter() - t0
 
 
+def load_runs(out, variants) -> dict:
+  """{variant: (rows, wall_s)} from the per-run CSVs and walls that runs/ holds."""
+  import glob
+
+  result = {}
+  for variant in variants:
+    rows = []
+    for path in sorted(glob.glob(os.path.join(out, "runs", f"{variant}-seed*.csv"))):
+      seed = int(path.rsplit("seed", 1)[1][:-4])
+      for r in csv.DictReader(open(path)):
+        rows.append((seed, int(r["episode"]), float(r["env_steps"]), float(r["train_return"]),
+                     float(r["test_return"]), float(r["imagined"]),
+                     float(r["fictional_updates"])))
+    wall = json.load(open(os.path.join(out, "runs", f"{variant}.json")))["wall_s"]
+    result[variant] = (rows, wall)
+  return result
+
+
 def summarise(rows_by_variant, out, args) -> None:
   import numpy as np
 
@@ -93,6 +111,8 @@ def summarise(rows_by_variant, out, args) -> None:
         w.writerow(["episode", "env_steps", "train_return", "test_return", "imagined",
                     "fictional_updates"])
         w.writerows([r[1:] for r in mine])
+    with open(os.path.join(out, "runs", f"{variant}.json"), "w") as f:
+      json.dump({"wall_s": wall}, f)
       ev = [(r[1], r[4]) for r in mine if np.isfinite(r[4])]
       best, at = paper_metric([e for e, _ in ev], [v for _, v in ev])
       table.append({"variant": variant, "seed": seed, "best_test_return": best,
@@ -162,8 +182,20 @@ def main(argv=None) -> int:
   p.add_argument("--eval-every", type=int, default=5)
   p.add_argument("--config", default="{}",
                  help="JSON of more TrainConfig fields, e.g. '{\"hidden\": [32, 32]}'")
+  p.add_argument("--threads", default="auto",
+                 help="CPU threading (jaxnaf.runtime): 1 pins this process to the idlest core")
+  p.add_argument("--summarise-only", action="store_true",
+                 help="rebuild results.* and curves.png from --out/runs (after variants ran "
+                      "in separate processes into the same --out)")
   p.add_argument("--out", required=True)
   args = p.parse_args(argv)
+  if args.summarise_only:
+    summarise(load_runs(args.out, args.variants.split(",")), args.out, args)
+    print(open(os.path.join(args.out, "results.md")).read())
+    return 0
+  from jaxnaf import runtime
+
+  runtime.configure_threads(args.threads)
 
   from jaxnaf.config import TrainConfig
 
