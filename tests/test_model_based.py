@@ -1,6 +1,7 @@
 """Algorithm 2 inside the compiled step: imagination rollouts under the fitted, true and
 NN models on a real (small) task compile once, keep their bookkeeping straight, switch
-off on schedule, and the true model reproduces real transitions."""
+off on schedule, and the true model reproduces real transitions; iLQG-guided episodes
+(with the fitted model) mix in at the configured rate."""
 
 import jax
 import jax.numpy as jnp
@@ -25,7 +26,7 @@ def config(model):
                      hidden=(16, 16), updates_per_step=I, eval_episodes=1, model=model,
                      rollout_length=L, rollout_every=M, refit_episodes=N_EP,
                      imagination_episodes=OFF, fictional_capacity=400, model_hidden=(16, 16),
-                     model_buffer=500)
+                     model_buffer=500, ilqg_mix=0.5 if model == "fitted" else 0.0)
 
 
 class Compiled:
@@ -109,6 +110,24 @@ def test_fictional_transitions_are_consistent(run):
     assert np.isfinite(jax.device_get(state.mb.dynamics.loss))
 
 
+def test_ilqg_episodes_mix_in(run):
+  model, c, starts, state, ms = run
+  if model != "fitted":
+    assert "ilqg_episodes" not in ms[-1]
+    return
+  mb = jax.device_get(state.mb)
+  n_ilqg, episodes = int(mb.ilqg_episodes), int(state.episodes)
+  assert 0 < n_ilqg < episodes  # p = 0.5 of the episodes after the first refit
+  for leaf in mb.controller:
+    assert np.all(np.isfinite(leaf))
+  assert mb.controller.K.shape == (T, 1, c.tr.task.model.state_size)
+  # No iLQG episode before the first controller exists.
+  for s in starts:
+    if int(s.mb.refits) == 0:
+      assert not bool(s.mb.use_ilqg)
+  assert ms[-1]["ilqg_iterations"] >= 1
+
+
 def test_true_model_rollout_reproduces_real_steps():
   """From a real state, imagination under the simulator restarted from x with the same
   actions gives the real next observations and rewards."""
@@ -143,3 +162,9 @@ def test_model_on_a_task_without_a_spec_is_refused():
     TrainConfig(env="reacher", model="gp").validate()
   with pytest.raises(ValueError, match=r"^fictional_capacity:"):
     TrainConfig(env="reacher", model="true", fictional_capacity=100).validate()
+  with pytest.raises(ValueError, match=r"^ilqg_mix: iLQG plans on the fitted"):
+    TrainConfig(env="reacher", model="nn", ilqg_mix=0.5).validate()
+  with pytest.raises(ValueError, match=r"^ilqg_mix: is a probability"):
+    TrainConfig(env="reacher", model="fitted", ilqg_mix=1.5).validate()
+  with pytest.raises(ValueError, match=r"^kl_step:"):
+    TrainConfig(env="reacher", model="fitted", ilqg_mix=0.5, kl_step=0.0).validate()

@@ -65,6 +65,11 @@ HELP = {
                       "samples (0 = no prior)",
     "model_hidden": "nn model: hidden layer widths",
     "model_buffer": "nn model: capacity of its buffer of real state transitions",
+    "imagine": "imagination rollouts with the model (--no-imagine: the fitted model serves "
+               "iLQG only)",
+    "ilqg_mix": "iLQG-guided exploration (needs --model fitted): the fraction of episodes "
+                "that act with the iLQG controller, 1 - p in Algorithm 2 (0 = off)",
+    "kl_step": "iLQG trust region: sum_t KL(new || previous controller) = kl_step * T",
     "eval_every": "episodes between test episodes with the deterministic policy mu(x)",
     "eval_episodes": "test episodes per evaluation",
     "seed": "PRNG seed",

@@ -52,6 +52,11 @@ class TrainConfig:
   prior_strength: float = 1.0  # weight of the pooled NIW prior, in samples
   model_hidden: tuple[int, ...] = (200, 200)  # nn model's widths
   model_buffer: int = 100_000  # nn model: real state transitions it trains on
+  imagine: bool = True  # imagination rollouts; off: the fitted model serves iLQG only
+  # iLQG-guided exploration (needs model = fitted): after each refit one KL-constrained
+  # iLQG step; an episode acts with that controller with probability ilqg_mix (= 1 - p).
+  ilqg_mix: float = 0.0
+  kl_step: float = 0.2  # the trust region: sum_t KL(new || old) = kl_step * T
   eval_every: int = 5  # episodes between test episodes with the deterministic mu(x)
   eval_episodes: int = 5
   seed: int = 0
@@ -115,6 +120,13 @@ class TrainConfig:
         bad("prior_strength", f"must be finite and >= 0, got {self.prior_strength}")
       if not self.model_hidden or any(h < 1 for h in self.model_hidden):
         bad("model_hidden", f"needs positive layer widths, got {self.model_hidden}")
+    if not (0.0 <= self.ilqg_mix <= 1.0):
+      bad("ilqg_mix", f"is a probability, in [0, 1]; got {self.ilqg_mix}")
+    if self.ilqg_mix > 0 and self.model != "fitted":
+      bad("ilqg_mix", "iLQG plans on the fitted time-varying linear models: needs "
+          "--model fitted")
+    if not (self.kl_step > 0 and math.isfinite(self.kl_step)):
+      bad("kl_step", f"must be finite and > 0, got {self.kl_step}")
     if self.shared_trunk and self.algo != "naf":
       bad("shared_trunk", "applies to NAF's V, mu and L heads only")
     return self

@@ -79,10 +79,11 @@ def act(ctrl: Controller, key: jax.Array, x: jax.Array, t: jax.Array) -> jax.Arr
 # --- the cost's quadratic expansion -------------------------------------------------
 
 
-def quadratic_cost(cost_t: Callable, xu: jax.Array, ts: jax.Array):
+def quadratic_cost(cost_t: Callable, xu: jax.Array, ts: jax.Array, w: jax.Array | None = None):
   """Averages the second-order expansion of cost_t(xu, t) over samples, per t.
 
-  cost_t: (xu [dx+du], t [] int) -> [].  xu: [N, T, dx+du] samples, ts: [T].
+  cost_t: (xu [dx+du], t [] int) -> [].  xu: [N, T, dx+du] samples, ts: [T];
+  w: optional [N, T] sample weights (0 where an episode had ended).
   Returns C: [T, dxu, dxu] and c: [T, dxu] with cost ~ 1/2 xu^T C xu + c^T xu + const,
   in absolute coordinates (the expansion point folded in).
   """
@@ -92,8 +93,13 @@ def quadratic_cost(cost_t: Callable, xu: jax.Array, ts: jax.Array):
     return H, g - H @ z
 
   H, c = jax.vmap(jax.vmap(at, in_axes=(0, 0)), in_axes=(0, None))(xu, ts)
-  H = H.mean(0)
-  return 0.5 * (H + jnp.swapaxes(H, -1, -2)), c.mean(0)
+  if w is None:
+    w = jnp.ones(xu.shape[:2], xu.dtype)
+  wn = w / jnp.maximum(jnp.sum(w, 0, keepdims=True), 1e-12)  # [N, T]
+  # Where a sample is invalid its expansion may be anything (even NaN): mask, then weigh.
+  H = jnp.sum(jnp.where(w[..., None, None] > 0, H, 0.0) * wn[..., None, None], 0)
+  c = jnp.sum(jnp.where(w[..., None] > 0, c, 0.0) * wn[..., None], 0)
+  return 0.5 * (H + jnp.swapaxes(H, -1, -2)), c
 
 
 # --- backward pass ------------------------------------------------------------------

@@ -14,7 +14,9 @@ fixed number of env steps, so the program's shape never depends on episode lengt
 With `cfg.model != "none"` the same scan runs Algorithm 2: every env step also stores the
 state transition in B; every m steps, once a model exists, m imagination rollouts of l
 steps from B_old go to R_f; I * l updates from R_f follow the I from R; when B holds n
-episodes the fitted model is refitted on it and B_old <- B.
+episodes the fitted model is refitted on it and B_old <- B. With `cfg.ilqg_mix > 0` each
+refit is followed by one KL-constrained iLQG step on the new model (`ilqg.py`), and each
+episode acts with that controller with probability ilqg_mix, else with mu + noise.
 """
 
 from __future__ import annotations
@@ -27,7 +29,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnaf import ddpg, dynamics, envs, exploration, imagination, naf, nn_dynamics, replay
+from jaxnaf import (
+  ddpg,
+  dynamics,
+  envs,
+  exploration,
+  ilqg,
+  imagination,
+  naf,
+  nn_dynamics,
+  replay,
+)
 from jaxnaf.config import HParams, TrainConfig
 from jaxnaf.learner import Learner, LearnerState
 from jaxnaf.replay import Transition
@@ -44,6 +56,12 @@ class ModelBasedState(NamedTuple):
   refits: jax.Array  # [] int32
   imagined: jax.Array  # [] int32: fictional transitions stored
   fictional_updates: jax.Array  # [] int32
+  controller: Any  # ilqg.Controller (with ilqg_mix > 0), else ()
+  eta: jax.Array  # [] iLQG's dual variable, carried from refit to refit
+  use_ilqg: jax.Array  # [] bool: the current episode acts with the iLQG controller
+  ilqg_episodes: jax.Array  # [] int32: episodes that did
+  ilqg_kl: jax.Array  # [] sum_t KL of the last iLQG step
+  ilqg_iterations: jax.Array  # [] int32: dual-search iterations of the last step
 
 
 class TrainState(NamedTuple):
@@ -101,6 +119,7 @@ def make(cfg: TrainConfig) -> Trainer:
     raise ValueError(f"model: env {cfg.env!r} has no model spec for model-based training")
   dx = spec.state_size if model_based else 0
   n_ep = cfg.refit_episodes
+  use_ilqg = cfg.ilqg_mix > 0
 
   def mb_init(key) -> ModelBasedState:
     b = imagination.buffer_init(n_ep, T, dx, du)
@@ -111,8 +130,10 @@ def make(cfg: TrainConfig) -> Trainer:
            "true": lambda: (),
            "nn": lambda: nn_dynamics.init(key, dx, du, cfg.model_hidden, cfg.model_buffer)}
     zero = jnp.zeros((), jnp.int32)
+    ctrl = ilqg.initial_controller(T, dx, du, 1.0) if use_ilqg else ()
     return ModelBasedState(b, b, replay.init(cfg.fictional_capacity, example),
-                           dyn[cfg.model](), jnp.zeros((), bool), zero, zero, zero)
+                           dyn[cfg.model](), jnp.zeros((), bool), zero, zero, zero,
+                           ctrl, jnp.ones(()), jnp.zeros((), bool), zero, jnp.zeros(()), zero)
 
   def init(key: jax.Array, hp: HParams) -> TrainState:
     k_learner, k_env, key = jax.random.split(key, 3)
@@ -145,7 +166,12 @@ def make(cfg: TrainConfig) -> Trainer:
     else:
       mu = learner.policy(state.learner, x)
       n, noise = exploration.step(cfg.exploration, state.noise, key, state.hp)
-    return exploration.act(mu[0], n, state.hp.noise_scale, low, high), noise
+    u = exploration.act(mu[0], n, state.hp.noise_scale, low, high)
+    if use_ilqg:  # this episode's behaviour: mu + noise, or the iLQG controller
+      u_ilqg = ilqg.act(state.mb.controller, jax.random.fold_in(key, 3),
+                        spec.state(state.env_state), state.t)
+      u = jnp.where(state.mb.use_ilqg, jnp.clip(u_ilqg, low, high), u)
+    return u, noise
 
   def updates(learner_state, buffer, key, hp, n=cfg.updates_per_step):
     """n minibatch updates from `buffer` (a scan, so the n steps compile once)."""
@@ -187,8 +213,35 @@ def make(cfg: TrainConfig) -> Trainer:
     return mb._replace(fictional=replay.add_batch(mb.fictional, out, valid),
                        imagined=mb.imagined + jnp.sum(valid).astype(jnp.int32))
 
-  def refit(mb: ModelBasedState) -> ModelBasedState:
-    """B is full: M <- fit(B) (prior pooled over B and B_old); B_old <- B; B <- empty."""
+  def linearised_policy(learner_state, b: imagination.EpisodeBuffer, variance):
+    """The first iLQG step's 'previous' controller: mu(obs(x)) linearised at each step's
+    mean state of B, u = K_t x + k_t + N(0, variance I). The trust region then starts the
+    controller near the policy, not at an arbitrary zero-gain one."""
+    xbar = jnp.sum(b.x * b.w[..., None], 0) / jnp.maximum(jnp.sum(b.w, 0), 1.0)[:, None]
+    mu = lambda x: learner.policy(learner_state, spec.obs(x)[None])[0]  # noqa: E731
+    K = jax.vmap(jax.jacfwd(mu))(xbar)  # [T, du, dx]
+    k = jax.vmap(mu)(xbar) - jnp.einsum("tij,tj->ti", K, xbar)
+    return ilqg.controller_from(K, k, variance * jnp.broadcast_to(jnp.eye(du), (T, du, du)))
+
+  def plan(mb: ModelBasedState, dyn, b, learner_state, hp) -> ModelBasedState:
+    """One iLQG step on the new model: cost = -reward through the mean dynamics."""
+    def cost_t(xu, t):
+      x_next = dyn.F[t] @ xu + dyn.f[t]
+      return -spec.reward(xu[:dx], to_env(task, xu[dx:]), x_next)
+
+    C, c = ilqg.quadratic_cost(cost_t, jnp.concatenate([b.x, b.u], -1), jnp.arange(T), b.w)
+    first = linearised_policy(learner_state, b, jnp.maximum(noise_std(hp) ** 2, 1e-4))
+    prev = jax.tree.map(lambda a, f: jnp.where(mb.refits == 0, f, a), mb.controller, first)
+    ctrl, info = ilqg.step(dyn, C, c, prev, mb.eta, cfg.kl_step)
+    ok = jax.tree.reduce(lambda a, v: a & jnp.all(jnp.isfinite(v)), ctrl, jnp.ones((), bool))
+    # A failed step (non-finite) keeps the previous controller rather than act on NaN.
+    ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), ctrl, prev)
+    return mb._replace(controller=ctrl, eta=jnp.where(ok, info.eta, mb.eta),
+                       ilqg_kl=info.kl, ilqg_iterations=info.iterations)
+
+  def refit(mb: ModelBasedState, learner_state, hp) -> ModelBasedState:
+    """B is full: M <- fit(B) (prior pooled over B and B_old); B_old <- B; B <- empty;
+    then, with iLQG, one iLQG step on M."""
     b, dyn = mb.B, mb.dynamics
     if cfg.model == "fitted":
       y = jnp.concatenate([jnp.concatenate([e.x, e.u, e.x_next], -1).reshape(-1, 2 * dx + du)
@@ -196,6 +249,8 @@ def make(cfg: TrainConfig) -> Trainer:
       w = jnp.concatenate([b.w.reshape(-1), mb.B_old.w.reshape(-1)])
       prior = dynamics.pooled_prior(y, w, cfg.prior_strength)
       dyn = dynamics.fit(b.x, b.u, b.x_next, b.w, prior)
+    if use_ilqg:
+      mb = plan(mb, dyn, b, learner_state, hp)
     return mb._replace(B=imagination.buffer_clear(b), B_old=b, dynamics=dyn,
                        ready=jnp.ones((), bool), refits=mb.refits + 1)
 
@@ -212,7 +267,7 @@ def make(cfg: TrainConfig) -> Trainer:
                          lambda d: d, dyn)
       mb = mb._replace(dynamics=dyn)
     on = ((state.episodes < cfg.imagination_episodes) if cfg.imagination_episodes
-          else jnp.ones((), bool))
+          else jnp.ones((), bool)) & cfg.imagine
     go = mb.ready & on & (state.env_steps % cfg.rollouts == 0)
     mb = jax.lax.cond(go, imagine, lambda mb, *_: mb, mb, state.learner, k_imag, state.hp)
     return mb, on
@@ -244,7 +299,13 @@ def make(cfg: TrainConfig) -> Trainer:
       go = imagination_on & (mb.fictional.size >= cfg.batch_size)
       learner_state, mb = jax.lax.cond(go, fictional_updates, lambda ls, mb, *_: (ls, mb),
                                        learner_state, mb, k_fict, state.hp)
-      mb = jax.lax.cond(end & ((state.episodes + 1) % n_ep == 0), refit, lambda mb: mb, mb)
+      mb = jax.lax.cond(end & ((state.episodes + 1) % n_ep == 0), refit,
+                        lambda mb, *_: mb, mb, learner_state, state.hp)
+      if use_ilqg:  # the next episode's behaviour, drawn when this one ends
+        draw = jax.random.uniform(jax.random.fold_in(k_reset, 5)) < cfg.ilqg_mix
+        mb = mb._replace(
+            ilqg_episodes=mb.ilqg_episodes + (end & mb.use_ilqg).astype(jnp.int32),
+            use_ilqg=jnp.where(end, draw & (mb.refits > 0), mb.use_ilqg))
     ret = state.episode_return + nxt.reward
     env_state = jax.lax.cond(end, lambda: task.reset(k_reset), lambda: nxt)
     state = state._replace(
@@ -276,6 +337,10 @@ def make(cfg: TrainConfig) -> Trainer:
           refits=state.mb.refits.astype(jnp.float32))
       if cfg.model == "nn":
         metrics["model_loss"] = state.mb.dynamics.loss
+      if use_ilqg:
+        metrics.update(ilqg_episodes=state.mb.ilqg_episodes.astype(jnp.float32),
+                       ilqg_kl=state.mb.ilqg_kl, ilqg_eta=state.mb.eta,
+                       ilqg_iterations=state.mb.ilqg_iterations.astype(jnp.float32))
     return state, metrics
 
   def evaluate(state: TrainState, key: jax.Array) -> jax.Array:
