@@ -89,8 +89,8 @@ def load_runs(out, variants) -> dict:
       seed = int(path.rsplit("seed", 1)[1][:-4])
       for r in csv.DictReader(open(path)):
         rows.append((seed, int(r["episode"]), float(r["env_steps"]), float(r["train_return"]),
-                     float(r["test_return"]), float(r["imagined"]),
-                     float(r["fictional_updates"])))
+                     float(r["test_return"]), float(r.get("imagined", "nan")),
+                     float(r.get("fictional_updates", "nan"))))
     wall = json.load(open(os.path.join(out, "runs", f"{variant}.json")))["wall_s"]
     result[variant] = (rows, wall)
   return result
@@ -111,14 +111,14 @@ def summarise(rows_by_variant, out, args) -> None:
         w.writerow(["episode", "env_steps", "train_return", "test_return", "imagined",
                     "fictional_updates"])
         w.writerows([r[1:] for r in mine])
-    with open(os.path.join(out, "runs", f"{variant}.json"), "w") as f:
-      json.dump({"wall_s": wall}, f)
       ev = [(r[1], r[4]) for r in mine if np.isfinite(r[4])]
       best, at = paper_metric([e for e, _ in ev], [v for _, v in ev])
       table.append({"variant": variant, "seed": seed, "best_test_return": best,
                     "episodes_to_within_5pct": at, "final_test_return": ev[-1][1],
                     "imagined": mine[-1][5], "fictional_updates": mine[-1][6],
                     "wall_s_all_seeds": wall})
+    with open(os.path.join(out, "runs", f"{variant}.json"), "w") as f:
+      json.dump({"wall_s": wall}, f)
   with open(os.path.join(out, "results.csv"), "w", newline="") as f:
     w = csv.DictWriter(f, fieldnames=list(table[0]))
     w.writeheader()
