@@ -119,28 +119,47 @@ def summarise(rows_by_variant, out, args) -> None:
                     "wall_s_all_seeds": wall})
     with open(os.path.join(out, "runs", f"{variant}.json"), "w") as f:
       json.dump({"wall_s": wall}, f)
+  def ci(v):
+    v = np.asarray(v, float)
+    return v.mean(), (1.96 * v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else 0.0)
+
+  # A common bar as well: the first test at or above the no-model runs' mean best (within
+  # 5%), since "within 5% of its own best" flatters a run whose best is poor.
+  bar = None
+  if "none" in rows_by_variant:
+    bar = np.mean([r["best_test_return"] for r in table if r["variant"] == "none"])
+    bar = bar - 0.05 * abs(bar)
+    for r in table:
+      ev = [(e[1], e[4]) for e in rows_by_variant[r["variant"]][0]
+            if e[0] == r["seed"] and np.isfinite(e[4])]
+      hit = [ep for ep, v in ev if v >= bar]
+      r["episodes_to_bar"] = float(hit[0]) if hit else float("nan")
   with open(os.path.join(out, "results.csv"), "w", newline="") as f:
     w = csv.DictWriter(f, fieldnames=list(table[0]))
     w.writeheader()
     w.writerows(table)
-
-  def ci(v):
-    v = np.asarray(v, float)
-    return v.mean(), (1.96 * v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else 0.0)
 
   lines = [f"# NAF with imagination rollouts on {args.env}", "",
            f"Seeds {args.seeds}; {args.episodes} episodes per run; test every "
            f"{args.eval_every} episodes (mean of the test episodes, deterministic mu). "
            f"Command: `python experiments/imagination.py {shlex.join(sys.argv[1:])}`", "",
            "| variant | best test return (mean ± 95% CI) | episodes to within 5% of best | "
-           "final test return | wall s (all seeds) | the paper |", "|---|---|---|---|---|---|"]
+           + (f"episodes to {bar:.2f} (runs that got there) | " if bar is not None else "")
+           + "final test return | wall s (all seeds) | the paper |",
+           "|---|---|---|---|---|---|" + ("---|" if bar is not None else "")]
   for variant in rows_by_variant:
     sel = [r for r in table if r["variant"] == variant]
     b, bc = ci([r["best_test_return"] for r in sel])
     e, ec = ci([r["episodes_to_within_5pct"] for r in sel])
     fin, fc = ci([r["final_test_return"] for r in sel])
-    lines.append(f"| {variant} | {b:.2f} ± {bc:.2f} | {e:.0f} ± {ec:.0f} | {fin:.2f} ± {fc:.2f} "
-                 f"| {sel[0]['wall_s_all_seeds']:.0f} | {PAPER.get(variant, '')} |")
+    to_bar = ""
+    if bar is not None:
+      hits = [r["episodes_to_bar"] for r in sel if np.isfinite(r["episodes_to_bar"])]
+      to_bar = (f"{np.mean(hits):.0f} ({len(hits)}/{len(sel)}) | " if hits
+                else f"- (0/{len(sel)}) | ")
+    lines.append(f"| {variant} | {b:.2f} ± {bc:.2f} | {e:.0f} ± {ec:.0f} | {to_bar}"
+                 f"{fin:.2f} ± {fc:.2f} | {sel[0]['wall_s_all_seeds']:.0f} | "
+                 f"{PAPER.get(variant, '')} |")
   lines += ["", "Per run:", "", "| variant | seed | best | episodes to within 5% | final |",
             "|---|---|---|---|---|"]
   lines += [f"| {r['variant']} | {r['seed']} | {r['best_test_return']:.2f} | "
