@@ -231,7 +231,9 @@ def step(model, C, c, prev: Controller, eta0, kl_step, max_iterations: int = 50,
   def body(carry):
     i, eta, lo, hi, _, _, _ = carry
     eta, ctrl, kl = evaluate(eta)
-    con = kl - eps
+    # A non-finite KL (the state marginals blew up under an unstable model) means the step
+    # went too far: treat it as too large, so eta rises.
+    con = jnp.where(jnp.isfinite(kl), kl - eps, jnp.inf)
     done = jnp.abs(con) < 0.1 * eps
     # KL too small: eta too large, so it is an upper bound; and the reverse.
     hi = jnp.where(con < 0, eta, hi)

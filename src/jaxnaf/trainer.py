@@ -62,6 +62,7 @@ class ModelBasedState(NamedTuple):
   ilqg_episodes: jax.Array  # [] int32: episodes that did
   ilqg_kl: jax.Array  # [] sum_t KL of the last iLQG step
   ilqg_iterations: jax.Array  # [] int32: dual-search iterations of the last step
+  ilqg_failures: jax.Array  # [] int32: steps that came out non-finite (controller kept)
 
 
 class TrainState(NamedTuple):
@@ -133,7 +134,8 @@ def make(cfg: TrainConfig) -> Trainer:
     ctrl = ilqg.initial_controller(T, dx, du, 1.0) if use_ilqg else ()
     return ModelBasedState(b, b, replay.init(cfg.fictional_capacity, example),
                            dyn[cfg.model](), jnp.zeros((), bool), zero, zero, zero,
-                           ctrl, jnp.ones(()), jnp.zeros((), bool), zero, jnp.zeros(()), zero)
+                           ctrl, jnp.ones(()), jnp.zeros((), bool), zero, jnp.zeros(()), zero,
+                           zero)
 
   def init(key: jax.Array, hp: HParams) -> TrainState:
     k_learner, k_env, key = jax.random.split(key, 3)
@@ -233,11 +235,14 @@ def make(cfg: TrainConfig) -> Trainer:
     first = linearised_policy(learner_state, b, jnp.maximum(noise_std(hp) ** 2, 1e-4))
     prev = jax.tree.map(lambda a, f: jnp.where(mb.refits == 0, f, a), mb.controller, first)
     ctrl, info = ilqg.step(dyn, C, c, prev, mb.eta, cfg.kl_step)
-    ok = jax.tree.reduce(lambda a, v: a & jnp.all(jnp.isfinite(v)), ctrl, jnp.ones((), bool))
+    ok = jax.tree.reduce(lambda a, v: a & jnp.all(jnp.isfinite(v)), ctrl,
+                         jnp.isfinite(info.kl) & jnp.isfinite(info.eta))
     # A failed step (non-finite) keeps the previous controller rather than act on NaN.
     ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), ctrl, prev)
     return mb._replace(controller=ctrl, eta=jnp.where(ok, info.eta, mb.eta),
-                       ilqg_kl=info.kl, ilqg_iterations=info.iterations)
+                       ilqg_kl=jnp.where(ok, info.kl, mb.ilqg_kl),
+                       ilqg_iterations=info.iterations,
+                       ilqg_failures=mb.ilqg_failures + (~ok).astype(jnp.int32))
 
   def refit(mb: ModelBasedState, learner_state, hp) -> ModelBasedState:
     """B is full: M <- fit(B) (prior pooled over B and B_old); B_old <- B; B <- empty;
@@ -340,7 +345,8 @@ def make(cfg: TrainConfig) -> Trainer:
       if use_ilqg:
         metrics.update(ilqg_episodes=state.mb.ilqg_episodes.astype(jnp.float32),
                        ilqg_kl=state.mb.ilqg_kl, ilqg_eta=state.mb.eta,
-                       ilqg_iterations=state.mb.ilqg_iterations.astype(jnp.float32))
+                       ilqg_iterations=state.mb.ilqg_iterations.astype(jnp.float32),
+                       ilqg_failures=state.mb.ilqg_failures.astype(jnp.float32))
     return state, metrics
 
   def evaluate(state: TrainState, key: jax.Array) -> jax.Array:
