@@ -46,6 +46,15 @@ def _tip(ps, body: int, offset):
   return ps.x.take(body).do(base.Transform.create(pos=jnp.asarray(offset))).pos
 
 
+def _forward_reward(env, i: int):
+  """Forward velocity of state coordinate i minus the control cost (cheetah, swimmer)."""
+  def reward(x, u, x_next):
+    x_velocity = (x_next[i] - x[i]) / env.dt
+    return (env._forward_reward_weight * x_velocity
+            - env._ctrl_cost_weight * jnp.sum(jnp.square(u)))
+  return reward
+
+
 def _reacher(env):
   from brax import math
 
@@ -114,12 +123,7 @@ def _halfcheetah(env):
       q = q[1:]
     return jnp.concatenate([q, qd])
 
-  def reward(x, u, x_next):
-    x_velocity = (x_next[2 * nq] - x[2 * nq]) / env.dt
-    return (env._forward_reward_weight * x_velocity
-            - env._ctrl_cost_weight * jnp.sum(jnp.square(u)))
-
-  return features, 1, obs, reward, _never
+  return features, 1, obs, _forward_reward(env, 2 * nq), _never
 
 
 def _hopper(env):
@@ -169,12 +173,7 @@ def _swimmer(env):
       q = q[2:]
     return jnp.concatenate([q, qd])
 
-  def reward(x, u, x_next):
-    x_velocity = (x_next[0] - x[0]) / env.dt
-    return (env._forward_reward_weight * x_velocity
-            - env._ctrl_cost_weight * jnp.sum(jnp.square(u)))
-
-  return None, 0, obs, reward, _never
+  return None, 0, obs, _forward_reward(env, 0), _never
 
 
 SPECS = {
