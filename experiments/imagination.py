@@ -1,5 +1,7 @@
 """NAF with and without imagination rollouts (Algorithm 2): no model, fitted time-varying
-linear models, the true simulator, a global NN model; several seeds per variant.
+linear models, the true simulator, a global NN model; several seeds per variant. With
+`--define`, variants are any TrainConfig settings, e.g. the paper's Table 2 layout of iLQG
+mixing with and without imagination.
 
 The seeds of one variant run as one compiled program, `vmap`ped (one chunk = one episode
 for all seeds at once), on whatever device JAX has: the GPU where there is one. Every
@@ -12,6 +14,10 @@ into --out:
 
     python experiments/imagination.py --env reacher_single --variants none,fitted,true,nn \
         --seeds 0,1,2,3,4 --episodes 100 --out experiments/results/imagination_reacher_single
+
+A variant is a model name (none, fitted, true, nn) or a label given by `--define
+LABEL=JSON` (TrainConfig fields; "model" defaults to "none"), e.g. iLQG-0.5 without
+imagination: --define 'ilqg-0.5={"model": "fitted", "ilqg_mix": 0.5, "imagine": false}'.
 """
 
 from __future__ import annotations
@@ -34,10 +40,18 @@ PAPER = {
     "fitted": "2-5x fewer episodes than none (single-target reacher, gripper)",
     "true": "~1.6x fewer (3-joint reacher: 740 -> 450 episodes)",
     "nn": "no gain over none",
+    # Figure 2a (true dynamics) and section 6.2: iLQG-guided off-policy exploration alone
+    # "does not significantly improve data-efficiency"; imagination rollouts always do;
+    # iLQG rollouts + imagination slightly better than on-policy + imagination on reacher.
+    "ilqg-0.5": "little gain over none (section 6.2)",
+    "ilqg-1": "little gain over none (section 6.2)",
+    "imr": "clear gain over none",
+    "imr+ilqg-0.5": "slightly better than imr (reacher, true dynamics)",
+    "imr+ilqg-1": "slightly better than imr (reacher, true dynamics)",
 }
 
 
-def run_variant(env, model, seeds, episodes, eval_every, extra) -> tuple[list, float]:
+def run_variant(env, label, seeds, episodes, eval_every, extra) -> tuple[list, float]:
   import jax
   import jax.numpy as jnp
   import numpy as np
@@ -45,7 +59,7 @@ def run_variant(env, model, seeds, episodes, eval_every, extra) -> tuple[list, f
   from jaxnaf import trainer
   from jaxnaf.config import HParams, TrainConfig
 
-  cfg = TrainConfig(env=env, model=model, eval_every=eval_every, **extra)
+  cfg = TrainConfig(env=env, eval_every=eval_every, **extra).validate()
   tr = trainer.make(cfg)
   if tr.task.terminates:
     raise SystemExit(f"{env}: episodes end early; this script counts one episode per chunk")
@@ -58,7 +72,7 @@ def run_variant(env, model, seeds, episodes, eval_every, extra) -> tuple[list, f
     step = jax.jit(jax.vmap(tr.train_step), donate_argnums=0).lower(state).compile()
     evaluate = jax.jit(jax.vmap(tr.evaluate)).lower(state, keys).compile()
   compile_s = time.perf_counter() - t0
-  print(f"{model}: compiled in {compile_s:.0f} s", flush=True)
+  print(f"{label}: compiled in {compile_s:.0f} s", flush=True)
   rows = []  # (seed, episode, env_steps, train_return, test_return, imagined, fictional updates)
   t0 = time.perf_counter()
   for ep in range(1, episodes + 1):
@@ -73,7 +87,7 @@ def run_variant(env, model, seeds, episodes, eval_every, extra) -> tuple[list, f
                    float(test[i]), float(m.get("imagined", np.zeros(len(seeds)))[i]),
                    float(m.get("fictional_updates", np.zeros(len(seeds)))[i])))
     if ep % (5 * eval_every) == 0:
-      print(f"{model}: episode {ep}, test {np.nanmean(test):.2f}, "
+      print(f"{label}: episode {ep}, test {np.nanmean(test):.2f}, "
             f"{time.perf_counter() - t0:.0f} s", flush=True)
   return rows, time.perf_counter() - t0
 
@@ -200,7 +214,11 @@ def main(argv=None) -> int:
   p.add_argument("--episodes", type=int, default=100)
   p.add_argument("--eval-every", type=int, default=5)
   p.add_argument("--config", default="{}",
-                 help="JSON of more TrainConfig fields, e.g. '{\"hidden\": [32, 32]}'")
+                 help="JSON of more TrainConfig fields for every variant, e.g. "
+                      "'{\"hidden\": [32, 32]}'")
+  p.add_argument("--define", action="append", default=[], metavar="LABEL=JSON",
+                 help="a variant LABEL with these TrainConfig fields (over --config); "
+                      "repeatable")
   p.add_argument("--threads", default="auto",
                  help="CPU threading (jaxnaf.runtime): 1 pins this process to the idlest core")
   p.add_argument("--summarise-only", action="store_true",
@@ -218,16 +236,37 @@ def main(argv=None) -> int:
 
   from jaxnaf.config import TrainConfig
 
-  extra = json.loads(args.config)
   fields = {f.name for f in dataclasses.fields(TrainConfig)}
-  for k, v in list(extra.items()):
-    if k not in fields:
-      raise SystemExit(f"--config: unknown TrainConfig field {k!r}")
-    if isinstance(v, list):
-      extra[k] = tuple(v)
+
+  def config(text, flag):
+    try:
+      extra = json.loads(text)
+    except json.JSONDecodeError as e:
+      raise SystemExit(f"{flag}: not JSON ({e}): {text!r}") from None
+    for k, v in list(extra.items()):
+      if k not in fields or k == "env":
+        raise SystemExit(f"{flag}: unknown TrainConfig field {k!r}")
+      if isinstance(v, list):
+        extra[k] = tuple(v)
+    return extra
+
+  common = config(args.config, "--config")
+  defined = {}
+  for d in args.define:
+    label, sep, text = d.partition("=")
+    if not sep or not label:
+      raise SystemExit(f"--define: expected LABEL=JSON, got {d!r}")
+    defined[label] = {"model": "none", **common, **config(text, f"--define {label}")}
   seeds = [int(s) for s in args.seeds.split(",")]
   results = {}
   for variant in args.variants.split(","):
+    if variant in defined:
+      extra = defined[variant]
+    elif variant in ("none", "fitted", "true", "nn"):
+      extra = {**common, "model": variant}
+    else:
+      raise SystemExit(f"--variants: {variant!r} is neither a model (none, fitted, true, nn) "
+                       f"nor a --define label ({', '.join(defined) or 'none given'})")
     results[variant] = run_variant(args.env, variant, seeds, args.episodes, args.eval_every,
                                    extra)
     summarise(results, args.out, args)  # after each variant: a partial run keeps results
