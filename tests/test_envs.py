@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from jaxnaf import envs
-from jaxnaf.envs.brax_envs import BRAX_TASKS
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -22,7 +21,7 @@ STEPS = 3
 @pytest.mark.parametrize("name", envs.names())
 def test_task_resets_and_steps_under_jit_and_vmap(name):
   task = envs.make(name)
-  assert task.backend in BRAX_TASKS[name][1]
+  assert task.backend in envs.backends(name)
   assert task.action_low.shape == task.action_high.shape == (task.action_size,)
   assert np.all(task.action_low < task.action_high)
 
@@ -48,7 +47,7 @@ def test_task_resets_and_steps_under_jit_and_vmap(name):
     assert not np.allclose(obs0[0], obs0[1])
 
 
-FIXED_START = {"reacher_single"}
+FIXED_START = {"reacher_single", "reacher3_single"}
 
 
 def test_unknown_env_lists_valid_names():

@@ -239,14 +239,16 @@ def compile_fns(tr, state):
 
 
 def list_envs() -> None:
+  """Every task with its backends, observation and action sizes and default horizon T."""
   from jaxnaf import envs
-  from jaxnaf.envs.brax_envs import BRAX_TASKS
 
   models = set(envs.model_names())
-  print(f"{'env':26s} {'backends':34s} {'T':>5s}  terminates  --model")
+  print(f"{'env':26s} {'backends':34s} {'obs':>4s} {'act':>4s} {'T':>5s}  terminates  --model")
   for name in envs.names():
-    _, backends, horizon, term = BRAX_TASKS[name]
-    print(f"{name:26s} {','.join(backends):34s} {horizon:5d}  {'yes' if term else 'no ':10s}"
+    backends = envs.backends(name)
+    task = envs.make(name, backends[0])
+    print(f"{name:26s} {','.join(backends):34s} {task.obs_size:4d} {task.action_size:4d} "
+          f"{task.horizon:5d}  {'yes' if task.terminates else 'no ':10s}"
           f"  {'fitted,true,nn' if name in models else '-'}")
 
 

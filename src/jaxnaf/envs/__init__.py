@@ -5,6 +5,9 @@ A `Task` gives pure `reset(key) -> State` and `step(State, u) -> State` (brax's 
 the action bounds, and the horizon T of one episode. Tasks that support model-based
 training also carry a `ModelSpec` (`envs/models.py`): the state vector x, the observation
 and the reward as functions of it, and the simulator restarted from x.
+
+Two families: Brax's environments (`brax_envs.py`) and the paper's task suite written for
+MJX (`suite/`: cart-pole swing-up, 3-link reachers, peg insertion, swimmer).
 """
 
 from __future__ import annotations
@@ -22,7 +25,16 @@ from jaxnaf.envs.models import ModelSpec, make_spec
 
 
 def names() -> list[str]:
-  return sorted(BRAX_TASKS)
+  from jaxnaf.envs.suite import TASKS
+
+  return sorted([*BRAX_TASKS, *TASKS])
+
+
+def backends(name: str) -> tuple[str, ...]:
+  """The physics backends task `name` runs on (the suite's tasks: MJX only)."""
+  from jaxnaf.envs.suite import TASKS
+
+  return ("mjx",) if name in TASKS else BRAX_TASKS[name][1]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -44,22 +56,31 @@ class Task:
 def model_names() -> list[str]:
   """Tasks with a known reward function and state vector (model-based training)."""
   from jaxnaf.envs.models import SPECS
+  from jaxnaf.envs.suite import TASKS
 
-  return sorted(SPECS)
+  return sorted([*SPECS, *TASKS])
 
 
 @functools.cache
 def make(name: str, backend: str = "mjx", horizon: int = 0) -> Task:
   """Builds the task `name`; `horizon` 0 keeps its default T."""
-  if name not in BRAX_TASKS:
+  from jaxnaf.envs import suite
+
+  if name not in BRAX_TASKS and name not in suite.TASKS:
     raise ValueError(f"env: unknown environment {name!r}; valid: {', '.join(names())}")
-  env, backend, default_t, terminates = make_brax(name, backend)
+  if name in suite.TASKS:
+    if backend != "mjx":
+      raise ValueError(f"backend: env {name!r} runs on mjx, not {backend!r}")
+    env = suite.make_suite(name)
+    default_t, terminates, spec = env.task.horizon, False, suite.make_suite_spec(env)
+  else:
+    env, backend, default_t, terminates = make_brax(name, backend)
+    spec = make_spec(name, env)
   ctrl = np.asarray(env.sys.mj_model.actuator_ctrlrange, np.float32)
   limited = np.asarray(env.sys.mj_model.actuator_ctrllimited, bool)
   # Unlimited actuators, and envs that rescale their input themselves, get [-1, 1].
   low = np.where(limited & (name not in UNIT_ACTION), ctrl[:, 0], -1.0).astype(np.float32)
   high = np.where(limited & (name not in UNIT_ACTION), ctrl[:, 1], 1.0).astype(np.float32)
-  spec = make_spec(name, env)
   # Brax's `observation_size` runs reset op by op (hundreds of small compiles, ~30 s for
   # the MJX pendulum); its shape alone comes from tracing.
   obs = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs

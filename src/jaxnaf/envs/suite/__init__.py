@@ -1,0 +1,23 @@
+"""The paper's task suite as MJX environments (see `base.py` for the shared env).
+
+Each module documents its task: MJCF, state vector x, observation, reward, initial-state
+distribution and horizon T.
+"""
+
+from __future__ import annotations
+
+from jaxnaf.envs.suite import cartpole, reacher3
+from jaxnaf.envs.suite.base import SuiteEnv, TaskDef, make_suite_spec
+
+TASKS: dict[str, TaskDef] = {
+    "cartpole_swingup": cartpole.TASK,
+    "reacher3": reacher3.TASK,
+    "reacher3_single": reacher3.TASK_SINGLE,
+}
+
+
+def make_suite(name: str) -> SuiteEnv:
+  return SuiteEnv(TASKS[name])
+
+
+__all__ = ["TASKS", "SuiteEnv", "TaskDef", "make_suite", "make_suite_spec"]

@@ -1,0 +1,95 @@
+"""One MJX `PipelineEnv` for the task suite, driven by a `TaskDef`.
+
+A task is an MJCF plus pure functions of the state vector x = [q, qd, c], where c holds
+the episode's constants (a random target; empty where the task has none). The env computes
+its observation and reward from x with the very functions the `ModelSpec` carries, so the
+model-based learner's o(x) and r(x, u, x') are the env's by construction; `c` lives in
+`State.info["c"]` and never changes within an episode. No suite task terminates early.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import PipelineEnv, State
+from brax.io import mjcf
+
+from jaxnaf.envs.models import ModelSpec
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TaskDef:
+  xml: str  # MJCF; actuators ctrlrange -1..1, scale in gear
+  n_frames: int  # physics steps per env step (dt = n_frames * timestep)
+  horizon: int  # T
+  init: Callable  # key -> (q [nq], qd [nqd], c [nc]): the initial-state distribution
+  obs: Callable  # x [dx] -> o [do]
+  reward: Callable  # (x [dx], u [du], x_next [dx]) -> r []
+  nc: int = 0  # size of the episode constants c
+  fixed_start: bool = False  # init ignores its key
+
+
+def dist(d, eps: float = 1e-4):
+  """sqrt(||d||^2 + eps): the distance, smoothed at 0 (eps = (1 cm)^2 by default)."""
+  return jnp.sqrt(jnp.sum(jnp.square(d)) + eps)
+
+
+def planar_chain(q, lengths):
+  """Joint positions of a planar chain from the origin: [n+1, 2] (last row: the tip).
+
+  q [n] relative hinge angles about z; link i lies along its body's x axis.
+  """
+  phi = jnp.cumsum(q)
+  steps = jnp.asarray(lengths)[:, None] * jnp.stack([jnp.cos(phi), jnp.sin(phi)], -1)
+  return jnp.concatenate([jnp.zeros((1, 2), q.dtype), jnp.cumsum(steps, 0)], 0)
+
+
+class SuiteEnv(PipelineEnv):
+  """A `TaskDef` as a Brax env on the MJX backend."""
+
+  def __init__(self, task: TaskDef):
+    sys = mjcf.loads(task.xml)
+    super().__init__(sys=sys, backend="mjx", n_frames=task.n_frames)
+    self.task = task
+
+  def state_vector(self, state: State):
+    """x [dx] = [q, qd, c] of a Brax state."""
+    ps = state.pipeline_state
+    return jnp.concatenate([ps.q, ps.qd, state.info["c"]])
+
+  def reset(self, rng) -> State:
+    q, qd, c = self.task.init(rng)
+    ps = self.pipeline_init(q, qd)
+    x = jnp.concatenate([q, qd, c])
+    zero = jnp.zeros(())
+    return State(ps, self.task.obs(x), zero, zero, {}, {"c": c})
+
+  def step(self, state: State, action) -> State:
+    ps = self.pipeline_step(state.pipeline_state, action)
+    x = self.state_vector(state)
+    x_next = jnp.concatenate([ps.q, ps.qd, state.info["c"]])
+    return state.replace(pipeline_state=ps, obs=self.task.obs(x_next),
+                         reward=self.task.reward(x, action, x_next))
+
+
+def make_suite_spec(env: SuiteEnv) -> ModelSpec:
+  """The suite task's `ModelSpec`; `simulate` restarts MJX at (q, qd) and keeps c."""
+  nq, nqd = env.sys.q_size(), env.sys.qd_size()
+
+  def simulate(x, u):
+    ps = env.pipeline_step(env.pipeline_init(x[:nq], x[nq:nq + nqd]), u)
+    return jnp.concatenate([ps.q, ps.qd, x[nq + nqd:]])
+
+  return ModelSpec(
+      state_size=nq + nqd + env.task.nc,
+      state=env.state_vector,
+      obs=env.task.obs, reward=env.task.reward,
+      terminal=lambda x: jnp.zeros((), x.dtype), simulate=simulate)
+
+
+def uniform(key, shape, scale):
+  """U(-scale, scale)."""
+  return jax.random.uniform(key, shape, minval=-scale, maxval=scale)
