@@ -1,0 +1,231 @@
+"""The MJX task suite: every task steps under jit and vmap; its ModelSpec reproduces the
+env's observation, reward and next state; the geometry the rewards read (tips, nose)
+equals MuJoCo's own kinematics; and a scripted controller reaches each task's documented
+success condition where a uniform-random agent does not."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from jaxnaf import envs
+from jaxnaf.envs import suite
+from jaxnaf.envs.suite import cartpole, peg, reacher3, swimmer6
+
+NAMES = sorted(suite.TASKS)
+STEPS = 30  # random-action transitions per reset key
+KEYS = 2
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _allow_brax_broadcasting():
+  with jax.numpy_rank_promotion("allow"):
+    yield
+
+
+def random_action(task, key):
+  return jax.random.uniform(key, (task.action_size,), minval=task.action_low,
+                            maxval=task.action_high)
+
+
+@functools.cache
+def random_rollouts(name):
+  """KEYS resets and STEPS random-action steps each, one compile: env values beside the
+  spec's functions of x."""
+  task = envs.make(name)
+  spec = task.model
+
+  def rollout(key):
+    k_reset, k_u = jax.random.split(key)
+    s0 = task.reset(k_reset)
+
+    def f(s, k):
+      u = random_action(task, k)
+      x = spec.state(s)
+      nxt = task.step(s, u)
+      x_next = spec.state(nxt)
+      return nxt, dict(obs=nxt.obs, obs_fn=spec.obs(x_next), r=nxt.reward,
+                       r_fn=spec.reward(x, u, x_next), done=nxt.done,
+                       x_next=x_next, x_sim=spec.simulate(x, u))
+
+    _, rows = jax.lax.scan(f, s0, jax.random.split(k_u, STEPS))
+    return dict(obs0=s0.obs, x0=spec.state(s0), obs0_fn=spec.obs(spec.state(s0)), **rows)
+
+  keys = jax.random.split(jax.random.PRNGKey(0), KEYS)
+  with jax.numpy_rank_promotion("allow"):
+    return jax.device_get(jax.jit(jax.vmap(rollout))(keys))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_resets_and_steps_under_jit_and_vmap(name):
+  task = envs.make(name)
+  rows = random_rollouts(name)
+  assert name in envs.names() and name in envs.model_names()
+  assert task.backend == "mjx" and not task.terminates
+  assert np.all(task.action_low == -1) and np.all(task.action_high == 1)
+  assert rows["obs0"].shape == (KEYS, task.obs_size)
+  assert rows["obs"].shape == (KEYS, STEPS, task.obs_size)
+  assert rows["r"].shape == (KEYS, STEPS)
+  assert np.all(np.isfinite(rows["obs"])) and np.all(np.isfinite(rows["r"]))
+  assert np.all(rows["done"] == 0)
+  if suite.TASKS[name].fixed_start:
+    np.testing.assert_array_equal(rows["x0"][0], rows["x0"][1])
+  else:
+    assert not np.allclose(rows["x0"][0], rows["x0"][1])
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_spec_matches_the_environment(name):
+  spec = envs.make(name).model
+  rows = random_rollouts(name)
+  assert rows["x0"].shape == (KEYS, spec.state_size)
+  np.testing.assert_allclose(rows["obs0_fn"], rows["obs0"], rtol=1e-6, atol=1e-6)
+  np.testing.assert_allclose(rows["obs_fn"], rows["obs"], rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(rows["r_fn"], rows["r"], rtol=1e-5, atol=1e-5)
+  # peg's contacts restart the constraint solver cold, hence the looser tolerance there.
+  np.testing.assert_allclose(rows["x_sim"], rows["x_next"], rtol=1e-4,
+                             atol=2e-3 if name == "peg" else 1e-4)
+  assert np.std(rows["r"]) > 0 and np.std(rows["x_next"], axis=(0, 1)).max() > 1e-3
+
+
+def _mj(name, q):
+  m = envs.make(name)  # noqa: F841  (the model below is the one the env compiled)
+  model = suite.make_suite(name).sys.mj_model
+  data = mujoco.MjData(model)
+  data.qpos[:] = q
+  mujoco.mj_kinematics(model, data)
+  return model, data
+
+
+@pytest.mark.parametrize("name,tip", [("reacher3", reacher3.tip), ("peg", peg.tip)])
+def test_tip_is_mujocos_tip_site(name, tip):
+  rng = np.random.default_rng(0)
+  for _ in range(5):
+    q = rng.uniform(-np.pi, np.pi, 3)
+    model, data = _mj(name, q)
+    site = data.site_xpos[model.site("tip").id][:2]
+    np.testing.assert_allclose(np.asarray(tip(jnp.asarray(np.r_[q, 0, 0, 0]))), site, atol=1e-6)
+
+
+def test_cartpole_tip_and_swimmer_nose_are_mujocos():
+  q = np.array([0.3, 2.0])
+  model, data = _mj("cartpole_swingup", q)
+  b = model.body("pole").id
+  p = data.xpos[b] + data.xmat[b].reshape(3, 3) @ np.array([0, 0, cartpole.L])
+  np.testing.assert_allclose(np.asarray(cartpole.tip(jnp.asarray(np.r_[q, 0, 0]))),
+                             [p[0], p[2] - 1.0], atol=1e-6)
+  q = np.r_[0.2, -0.1, 0.7, np.linspace(-0.5, 0.5, 6)]
+  model, data = _mj("swimmer6", q)
+  np.testing.assert_allclose(data.site_xpos[model.site("nose").id][:2], q[:2], atol=1e-7)
+
+
+# --- scripted controllers ---------------------------------------------------------------
+
+
+def reach_policy(tip_fn, target_fn):
+  """Damped least squares on the tip: qd* = J^T (J J^T + lam I)^-1 k e, u = Kv (qd* - qd)."""
+  def policy(x, t):
+    q, qd = x[:3], x[3:6]
+    e = target_fn(x, t) - tip_fn(x)
+    J = jax.jacfwd(lambda q: tip_fn(jnp.concatenate([q, x[3:]])))(q)
+    qd_star = J.T @ jnp.linalg.solve(J @ J.T + 1e-3 * jnp.eye(2), 8.0 * e)
+    return jnp.clip(1.0 * (jnp.clip(qd_star, -8, 8) - qd), -1, 1)
+  return policy
+
+
+def peg_policy(x, t):
+  """Peg held vertical: over the slot (t < 30), then down it; IK + joint PD."""
+  hx, hy = peg.HOLE
+  y = jnp.where(t < 30, 0.03, jnp.maximum(hy - 0.005, 0.03 - (t - 30) * 0.004))
+  q_star = peg.ik(jnp.stack([hx, y]), -jnp.pi / 2)
+  return jnp.clip(10.0 * (q_star - x[:3]) - 1.0 * x[3:6], -1, 1)
+
+
+def cartpole_policy():
+  """Energy pumping (Astrom-Furuta) until the pole is near upright, then LQR."""
+  M, m, lc, I_p, g, F, dt = 1.0, 0.1, 0.5, 0.1 / 3, 9.81, 10.0, 0.02
+  H = np.array([[M + m, m * lc], [m * lc, I_p]])
+  Hi = np.linalg.inv(H)
+  Ac = np.zeros((4, 4))
+  Ac[:2, 2:] = np.eye(2)
+  Ac[2:, 1] = Hi @ np.array([0.0, m * g * lc])
+  Bc = np.zeros((4, 1))
+  Bc[2:, 0] = Hi @ np.array([F, 0.0])
+  A, B = np.eye(4) + dt * Ac, dt * Bc
+  Q, R = np.diag([1.0, 10.0, 0.1, 0.1]), np.array([[0.1]])
+  P = Q
+  for _ in range(2000):  # discrete Riccati iteration
+    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    P = Q + A.T @ P @ (A - B @ K)
+  K = jnp.asarray(K[0], jnp.float32)
+
+  def policy(x, t):
+    th = jnp.arctan2(jnp.sin(x[1]), jnp.cos(x[1]))
+    xs = jnp.stack([x[0], th, x[2], x[3]])
+    E = 0.5 * I_p * x[3] ** 2 + m * g * lc * (jnp.cos(th) - 1.0)
+    pump = 20.0 * E * x[3] * jnp.cos(th) - 0.5 * x[0] - 0.5 * x[2]
+    u = jnp.where(jnp.cos(th) > 0.85, -K @ xs, pump)
+    return jnp.clip(u, -1, 1)[None]
+  return policy
+
+
+def swimmer_policy(x, t):
+  """A travelling wave of joint angles (head to tail) until the nose is near the target."""
+  q, qd = x[3:swimmer6.NQ], x[swimmer6.NQ + 3:]
+  phase = 2 * jnp.pi * 1.0 * t * 0.02 - 0.7 * jnp.arange(swimmer6.N_JOINTS)
+  near = jnp.sum(jnp.square(x[:2] - jnp.asarray(swimmer6.TARGET))) < 0.06**2
+  q_star = jnp.where(near, 0.0, 0.8 * jnp.sin(phase))
+  return jnp.clip(5.0 * (q_star - q) - 0.5 * qd, -1, 1)
+
+
+def distance(name):
+  return {
+      "cartpole_swingup": lambda x: jnp.sqrt(jnp.sum(jnp.square(cartpole.tip(x) - jnp.array([0.0, 1.0])))),
+      "reacher3": lambda x: jnp.linalg.norm(reacher3.tip(x) - x[6:8]),
+      "reacher3_single": lambda x: jnp.linalg.norm(reacher3.tip(x) - x[6:8]),
+      "peg": lambda x: jnp.linalg.norm(peg.tip(x) - jnp.asarray(peg.HOLE)),
+      "swimmer6": lambda x: jnp.linalg.norm(x[:2] - jnp.asarray(swimmer6.TARGET)),
+  }[name]
+
+
+POLICIES = {
+    "cartpole_swingup": (cartpole_policy, 250, 0.1),  # tip within 10 cm, last 50 steps
+    "reacher3": (lambda: reach_policy(reacher3.tip, lambda x, t: x[6:8]), 100, reacher3.RADIUS),
+    "reacher3_single": (lambda: reach_policy(reacher3.tip, lambda x, t: x[6:8]), 100,
+                        reacher3.RADIUS),
+    "peg": (lambda: peg_policy, 100, 0.01),
+    "swimmer6": (lambda: swimmer_policy, 250, 0.1),
+}
+HOLD = {"cartpole_swingup": 50}  # steps at the end that must all be within the threshold
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_scripted_controller_succeeds_where_random_does_not(name):
+  task = envs.make(name)
+  spec = task.model
+  make_policy, T, threshold = POLICIES[name]
+  policy, d = make_policy(), distance(name)
+
+  def rollout(key, scripted):
+    k_reset, k_u = jax.random.split(key)
+
+    def f(s, inp):
+      t, k = inp
+      x = spec.state(s)
+      u = jnp.where(scripted, policy(x, t), random_action(task, k))
+      s = task.step(s, u)
+      return s, d(spec.state(s))
+
+    return jax.lax.scan(f, task.reset(k_reset), (jnp.arange(T), jax.random.split(k_u, T)))[1]
+
+  keys = jax.random.split(jax.random.PRNGKey(3), 3)
+  run = jax.jit(jax.vmap(jax.vmap(rollout, (0, None)), (None, 0)))
+  dists = np.asarray(run(keys, jnp.array([True, False])))  # [2, keys, T]
+  hold = HOLD.get(name, 1)
+  scripted, rand = dists[0, :, -hold:].max(-1), dists[1, :, -hold:].max(-1)
+  print(name, "scripted", scripted, "random", rand)
+  assert np.all(scripted < threshold), (scripted, threshold)
+  assert np.all(rand > threshold), (rand, threshold)
