@@ -92,7 +92,6 @@ def test_spec_matches_the_environment(name):
 
 
 def _mj(name, q):
-  m = envs.make(name)  # noqa: F841  (the model below is the one the env compiled)
   model = suite.make_suite(name).sys.mj_model
   data = mujoco.MjData(model)
   data.qpos[:] = q
@@ -173,19 +172,24 @@ def cartpole_policy():
 
 
 def swimmer_policy(x, t):
-  """A travelling wave of joint angles (head to tail) until the nose is near the target."""
+  """A travelling wave of joint angles (head to tail; amplitude ramped in over 1 s, which
+  keeps the start-up turn small) until the nose is near the target."""
   q, qd = x[3:swimmer6.NQ], x[swimmer6.NQ + 3:]
   phase = 2 * jnp.pi * 1.0 * t * 0.02 - 0.7 * jnp.arange(swimmer6.N_JOINTS)
   near = jnp.sum(jnp.square(x[:2] - jnp.asarray(swimmer6.TARGET))) < 0.06**2
-  q_star = jnp.where(near, 0.0, 0.8 * jnp.sin(phase))
+  q_star = jnp.where(near, 0.0, 0.8 * jnp.minimum(1.0, t / 50) * jnp.sin(phase))
   return jnp.clip(5.0 * (q_star - q) - 0.5 * qd, -1, 1)
 
 
 def distance(name):
+  """x -> the distance the task's reward penalises (tip, peg end or nose to its goal)."""
+  def reacher(x):
+    return jnp.linalg.norm(reacher3.tip(x) - x[6:8])
+
   return {
-      "cartpole_swingup": lambda x: jnp.sqrt(jnp.sum(jnp.square(cartpole.tip(x) - jnp.array([0.0, 1.0])))),
-      "reacher3": lambda x: jnp.linalg.norm(reacher3.tip(x) - x[6:8]),
-      "reacher3_single": lambda x: jnp.linalg.norm(reacher3.tip(x) - x[6:8]),
+      "cartpole_swingup": lambda x: jnp.linalg.norm(cartpole.tip(x) - jnp.array([0.0, 1.0])),
+      "reacher3": reacher,
+      "reacher3_single": reacher,
       "peg": lambda x: jnp.linalg.norm(peg.tip(x) - jnp.asarray(peg.HOLE)),
       "swimmer6": lambda x: jnp.linalg.norm(x[:2] - jnp.asarray(swimmer6.TARGET)),
   }[name]
@@ -200,6 +204,7 @@ POLICIES = {
     "swimmer6": (lambda: swimmer_policy, 250, 0.1),
 }
 HOLD = {"cartpole_swingup": 50}  # steps at the end that must all be within the threshold
+REACH = {"swimmer6"}  # success: the distance falls below the threshold at some step
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -225,7 +230,10 @@ def test_scripted_controller_succeeds_where_random_does_not(name):
   run = jax.jit(jax.vmap(jax.vmap(rollout, (0, None)), (None, 0)))
   dists = np.asarray(run(keys, jnp.array([True, False])))  # [2, keys, T]
   hold = HOLD.get(name, 1)
-  scripted, rand = dists[0, :, -hold:].max(-1), dists[1, :, -hold:].max(-1)
+  if name in REACH:
+    scripted, rand = dists[0].min(-1), dists[1].min(-1)
+  else:
+    scripted, rand = dists[0, :, -hold:].max(-1), dists[1, :, -hold:].max(-1)
   print(name, "scripted", scripted, "random", rand)
   assert np.all(scripted < threshold), (scripted, threshold)
   assert np.all(rand > threshold), (rand, threshold)

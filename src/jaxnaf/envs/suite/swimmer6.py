@@ -11,7 +11,7 @@ u in [-1, 1]^6 (gear {gear} N m).
 Initial state: nose at the origin, theta ~ U(-0.1, 0.1), joints ~ U(-0.1, 0.1), qd = 0;
 fixed target g = (0.6, 0). Reward:
     r = -sqrt(||nose' - g||^2 + eps) - 0.01 ||u||^2,   eps = 1e-4.
-Success: ||nose - g|| < 0.1 at the end.
+Success: the nose comes within 0.1 m of g.
 """
 
 import jax

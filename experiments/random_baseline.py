@@ -1,0 +1,106 @@
+"""Episode return of a uniform-random agent: the floor every learning curve should clear.
+
+For each task, N episodes of T steps (the task's default horizon) with u ~ U(low, high)
+each step, all episodes vmapped in one compiled scan; an episode that terminates early
+(`done`) stops accumulating reward there, as the trainer's evaluation does. Prints a
+Markdown table (mean +- std of the return over episodes, mean length) and writes
+--out.md and --out.json with the command line.
+
+    python experiments/random_baseline.py --envs cartpole_swingup,reacher3 --episodes 100 \
+        --out experiments/results/random_baseline
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import sys
+import time
+
+
+def random_returns(task, key, episodes: int):
+  """Returns ([N] returns, [N] lengths) of N uniform-random episodes of task.horizon steps."""
+  import jax
+  import jax.numpy as jnp
+
+  low, high = jnp.asarray(task.action_low), jnp.asarray(task.action_high)
+
+  def episode(key):
+    k_reset, k_u = jax.random.split(key)
+
+    def f(carry, k):
+      s, alive, ret, length = carry
+      s = task.step(s, jax.random.uniform(k, low.shape, minval=low, maxval=high))
+      ret, length = ret + alive * s.reward, length + alive
+      if task.terminates:
+        alive = alive * (1.0 - s.done)
+      return (s, alive, ret, length), ()
+
+    init = (task.reset(k_reset), jnp.ones(()), jnp.zeros(()), jnp.zeros(()))
+    (_, _, ret, length), _ = jax.lax.scan(f, init, jax.random.split(k_u, task.horizon))
+    return ret, length
+
+  with jax.numpy_rank_promotion("allow"):
+    return jax.jit(jax.vmap(episode))(jax.random.split(key, episodes))
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--envs", default="", help="comma-separated task names (default: all)")
+  p.add_argument("--episodes", type=int, default=100, help="N: episodes per task")
+  p.add_argument("--episodes-for", default="",
+                 help="per-task N overrides, e.g. ant=10,walker2d=10")
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--out", default="experiments/results/random_baseline",
+                 help="path without extension: writes .md and .json")
+  args = p.parse_args(argv)
+
+  import jax
+  import numpy as np
+
+  from jaxnaf import envs
+
+  names = [n for n in args.envs.split(",") if n] or envs.names()
+  overrides = {k: int(v) for k, v in (kv.split("=") for kv in args.episodes_for.split(",") if kv)}
+  command = "python experiments/random_baseline.py " + shlex.join(argv if argv is not None
+                                                                  else sys.argv[1:])
+  rows = []
+  for name in names:
+    task = envs.make(name)
+    n = overrides.get(name, args.episodes)
+    t0 = time.time()
+    ret, length = jax.device_get(random_returns(task, jax.random.PRNGKey(args.seed), n))
+    rows.append(dict(env=name, backend=task.backend, horizon=task.horizon, episodes=n,
+                     mean=float(np.mean(ret)), std=float(np.std(ret)),
+                     mean_length=float(np.mean(length)), seconds=round(time.time() - t0, 1)))
+    print(f"{name}: {rows[-1]['mean']:.2f} +- {rows[-1]['std']:.2f} ({n} episodes, "
+          f"{rows[-1]['seconds']} s)", file=sys.stderr, flush=True)
+
+  lines = [
+      "# Uniform-random agent: episode return",
+      "",
+      f"`{command}`",
+      "",
+      "u ~ U(low, high) each step; return = sum of rewards over T steps (up to the first "
+      "`done` where the task terminates). Mean +- std over the episodes.",
+      "",
+      "| env | backend | T | episodes | return (mean +- std) | mean length |",
+      "|---|---|---:|---:|---:|---:|",
+  ]
+  lines += [f"| {r['env']} | {r['backend']} | {r['horizon']} | {r['episodes']} | "
+            f"{r['mean']:.2f} +- {r['std']:.2f} | {r['mean_length']:.1f} |" for r in rows]
+  text = "\n".join(lines) + "\n"
+  print(text)
+  os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+  with open(args.out + ".md", "w") as f:
+    f.write(text)
+  with open(args.out + ".json", "w") as f:
+    json.dump(dict(command=command, seed=args.seed, results=rows), f, indent=1)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
