@@ -3,8 +3,10 @@ linear models, the true simulator, a global NN model; several seeds per variant.
 `--define`, variants are any TrainConfig settings, e.g. the paper's Table 2 layout of iLQG
 mixing with and without imagination.
 
-The seeds of one variant run as one compiled program, `vmap`ped (one chunk = one episode
-for all seeds at once), on whatever device JAX has: the GPU where there is one. Every
+The seeds of one variant run as one compiled program (one chunk = one episode for all
+seeds at once), on whatever device JAX has: `vmap`ped on a GPU, looped on a CPU
+(`--member-batch`, as in `jaxnaf.sweep`: under vmap each `lax.cond` runs both branches,
+so every step would pay for the imagination rollouts that are due every m-th step). Every
 `--eval-every` episodes each seed runs test episodes with its deterministic mu(x). Writes,
 into --out:
   runs/VARIANT-seedS.csv  per-run curve: episode, env steps, train return, test return
@@ -51,12 +53,13 @@ PAPER = {
 }
 
 
-def run_variant(env, label, seeds, episodes, eval_every, extra) -> tuple[list, float]:
+def run_variant(env, label, seeds, episodes, eval_every, extra,
+                member_batch="auto") -> tuple[list, float]:
   import jax
   import jax.numpy as jnp
   import numpy as np
 
-  from jaxnaf import trainer
+  from jaxnaf import sweep, trainer
   from jaxnaf.config import HParams, TrainConfig
 
   cfg = TrainConfig(env=env, eval_every=eval_every, **extra).validate()
@@ -69,7 +72,11 @@ def run_variant(env, label, seeds, episodes, eval_every, extra) -> tuple[list, f
     init = jax.jit(jax.vmap(tr.init, in_axes=(0, None)))
     state = init(keys, hp.as_arrays())
     t0 = time.perf_counter()
-    step = jax.jit(jax.vmap(tr.train_step), donate_argnums=0).lower(state).compile()
+    n = len(seeds)
+    b = {"auto": sweep.default_member_batch(n), "all": n}.get(member_batch, member_batch)
+    over = (jax.vmap(tr.train_step) if b == n else
+            lambda s: jax.lax.map(tr.train_step, s, batch_size=None if b == 1 else b))
+    step = jax.jit(over, donate_argnums=0).lower(state).compile()
     evaluate = jax.jit(jax.vmap(tr.evaluate)).lower(state, keys).compile()
   compile_s = time.perf_counter() - t0
   print(f"{label}: compiled in {compile_s:.0f} s", flush=True)
@@ -219,6 +226,9 @@ def main(argv=None) -> int:
   p.add_argument("--define", action="append", default=[], metavar="LABEL=JSON",
                  help="a variant LABEL with these TrainConfig fields (over --config); "
                       "repeatable")
+  p.add_argument("--member-batch", default="auto",
+                 help="seeds trained at once, vmapped (the rest looped): auto (all on a GPU, "
+                      "1 on a CPU), all, or N")
   p.add_argument("--threads", default="auto",
                  help="CPU threading (jaxnaf.runtime): 1 pins this process to the idlest core")
   p.add_argument("--summarise-only", action="store_true",
@@ -267,8 +277,9 @@ def main(argv=None) -> int:
     else:
       raise SystemExit(f"--variants: {variant!r} is neither a model (none, fitted, true, nn) "
                        f"nor a --define label ({', '.join(defined) or 'none given'})")
+    mb = args.member_batch if args.member_batch in ("auto", "all") else int(args.member_batch)
     results[variant] = run_variant(args.env, variant, seeds, args.episodes, args.eval_every,
-                                   extra)
+                                   extra, mb)
     summarise(results, args.out, args)  # after each variant: a partial run keeps results
   print(open(os.path.join(args.out, "results.md")).read())
   return 0

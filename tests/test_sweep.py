@@ -270,3 +270,25 @@ def test_mean_ci():
   assert m == 2.0 and h == pytest.approx(4.302653 / np.sqrt(3), rel=1e-5)  # t_{.975, 2}
   assert sweep.mean_ci([4.0])[0] == 4.0 and np.isnan(sweep.mean_ci([4.0])[1])
   assert sweep.mean_ci([np.nan, 1.0, 3.0])[0] == 2.0
+
+
+def test_vmapped_and_grouped_members_match_the_loop(swept):
+  """member_batch only changes how members are batched: all 4 vmapped, or in groups of 2,
+  trains what the CPU default (a loop over members) trains."""
+  sw, state, hist = swept
+  assert sw.member_batch == 1  # "auto" on a CPU device
+  for b in (4, 2):
+    other = sweep.make(sw.trainer, sw.members, mesh=None, member_batch=b)
+    assert other.member_batch == b
+    s2, h2 = sweep.run(other, CHUNKS)
+    for a, c in zip(jax.tree.leaves(state.learner.params), jax.tree.leaves(s2.learner.params)):
+      np.testing.assert_allclose(a, c, **PARAMS_TOL)
+    np.testing.assert_allclose(hist.test_returns, h2.test_returns, rtol=1e-5)
+    np.testing.assert_array_equal(state.env_steps, s2.env_steps)
+    np.testing.assert_array_equal(state.learner.updates, s2.learner.updates)
+
+
+@pytest.mark.parametrize("b", [0, 3, 5, "many"])
+def test_bad_member_batch_is_named(swept, b):
+  with pytest.raises(ValueError, match=r"^member_batch: expected 'auto' or an int in \[1, 4\]"):
+    sweep.make(swept[0].trainer, swept[0].members, mesh=None, member_batch=b)

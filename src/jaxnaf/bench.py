@@ -14,11 +14,12 @@ XLA's CPU threading is set before JAX starts (see `jaxnaf.runtime`); `--threads`
 so thread settings can be compared in one command: `--threads 1,2`.
 
 `--sweep-sizes 1,4,16,64` measures sweeps instead (`jaxnaf.sweep`): for each size N, the
-compile time of the vmapped training step and the aggregate and per-member env-steps/s,
+compile time of the sweep's training step and the aggregate and per-member env-steps/s,
 for each CPU layout in `--layouts` (each in its own process): dev2 = one single-threaded
 XLA device per core with the sweep sharded over them, pin1 = one device pinned to one
-core, auto = one device with XLA's default threading. The first layout runs every size,
-the others `--compare-sizes`.
+core, auto = one device with XLA's default threading; each device loops over its members
+(the CPU default), or with a "-vmap" suffix vmaps them all. The first layout runs every
+size, the others `--compare-sizes`.
 """
 
 from __future__ import annotations
@@ -161,8 +162,10 @@ def update_matmul_flops(cfg, task) -> float:
 
 
 # name: (forced CPU host devices, runtime.configure_threads setting)
-LAYOUTS = {"dev2": (2, "flags1"), "pin1": (1, "1"), "auto": (1, "auto"),
-           "dev2auto": (2, "auto")}
+# name: (forced CPU devices, threads, member batch: "auto" = a loop on CPU, "vmap" = all)
+LAYOUTS = {"dev2": (2, "flags1", "auto"), "pin1": (1, "1", "auto"), "auto": (1, "auto", "auto"),
+           "dev2auto": (2, "auto", "auto"), "dev2-vmap": (2, "flags1", "vmap"),
+           "pin1-vmap": (1, "1", "vmap")}
 
 
 def _update_flops(tr, state, hp) -> float:
@@ -198,7 +201,7 @@ def _measure_sweep(args, sizes) -> list[dict]:
     lrs = [1e-4, 1e-3, 1e-2]
     m = sweep.members([HParams()], range(n))
     m = m._replace(hp=m.hp._replace(lr=np.asarray([lrs[i % 3] for i in range(n)], np.float32)))
-    sw = sweep.make(tr, m)
+    sw = sweep.make(tr, m, member_batch=_member_batch(args.member_batch, n))
     state = sw.init()
     jax.block_until_ready(state)
     t0 = time.perf_counter()
@@ -214,6 +217,7 @@ def _measure_sweep(args, sizes) -> list[dict]:
       times.append(time.perf_counter() - t0)
     chunk_s = float(np.median(times))
     res = {"members": n, "padded_members": sw.members.n, "devices": sw.devices,
+           "member_batch": sw.member_batch,
            "compile_s": compile_s, "chunk_s": chunk_s,
            "aggregate_env_steps_per_s": n * tr.steps_per_chunk / chunk_s,
            "per_member_env_steps_per_s": tr.steps_per_chunk / chunk_s}
@@ -228,6 +232,15 @@ def _measure_sweep(args, sizes) -> list[dict]:
   return out
 
 
+def _member_batch(setting: str, n: int):
+  """--member-batch: auto, vmap (all of a device's members at once) or an int."""
+  import jax
+
+  if setting == "vmap":
+    return max(1, -(-n // len(jax.devices())))
+  return setting if setting == "auto" else min(int(setting), n)
+
+
 def _sweep_main(args, argv) -> int:
   layouts = args.layouts.split(",")
   for name in layouts:
@@ -239,13 +252,13 @@ def _sweep_main(args, argv) -> int:
   compare = [int(v) for v in args.compare_sizes.split(",")]
   results = []
   for i, name in enumerate(layouts):
-    devices, threads = LAYOUTS[name]
+    devices, threads, member_batch = LAYOUTS[name]
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
                         f" --xla_force_host_platform_device_count={devices}").strip()
     use = sizes if i == 0 else compare
     cmd = [sys.executable, "-m", "jaxnaf.bench", *argv, "--worker", "--threads", threads,
-           "--sweep-sizes", ",".join(map(str, use))]
+           "--sweep-sizes", ",".join(map(str, use)), "--member-batch", member_batch]
     print(f"layout {name} ({devices} device(s), threads {threads}): sizes {use}", flush=True)
     proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=env)
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("JSON ")]
@@ -320,6 +333,7 @@ def main(argv=None) -> int:
                  help="sweep mode: CPU layouts to compare (" + ", ".join(LAYOUTS) + ")")
   p.add_argument("--compare-sizes", default="1,16",
                  help="sweep mode: sizes measured for the layouts after the first")
+  p.add_argument("--member-batch", default="auto", help=argparse.SUPPRESS)  # set per layout
   p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
   args = p.parse_args(argv)
 

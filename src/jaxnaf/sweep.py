@@ -26,6 +26,15 @@ padding is marked in `Members.valid` and dropped from results) or, with `pad=Fal
 refused. Several hosts: call `jax.distributed.initialize()` before anything else on every
 host; `jax.devices()` then lists all hosts' devices, and `make_mesh(jax.devices())` lays the
 sweep over all of them (each host holds and feeds its own members' shards).
+
+Members per device: `vmap` or a loop. `member_batch` b runs a device's members b at a
+time, `jax.lax.map(..., batch_size=b)` (b members vmapped, groups looped; inside
+`shard_map` when sharded, so each device loops over its own shard). On a GPU, vmap over
+all of them (b = N) is what fills the device. On a CPU it is the slowest choice: vmapped
+members make every matmul a batched one over N members' weights, which no longer stay in
+cache (2x200 updates: ~45x the one-member time at N = 16 on one core, against 16x for a
+loop), and vmap turns each `lax.cond` into a select that runs both branches (resets,
+imagination). So "auto" is b = 1 on CPU devices and b = N elsewhere.
 """
 
 from __future__ import annotations
@@ -164,18 +173,27 @@ class Sweep(NamedTuple):
   train_step: Callable  # TrainState -> (TrainState, metrics [N]); donates its input
   evaluate: Callable  # (TrainState, chunk) -> test returns [N, eval_episodes]
   compile: Callable  # TrainState -> the compiled train_step (compiled once, then cached)
+  member_batch: int  # members each device trains at once (vmapped); the rest looped
 
   @property
   def devices(self) -> int:
     return 1 if self.mesh is None else self.mesh.devices.size
 
 
+def default_member_batch(n_per_device: int, platform: str | None = None) -> int:
+  """"auto" member batch: 1 (a loop) on CPU, all of a device's members on accelerators."""
+  platform = platform or jax.devices()[0].platform
+  return 1 if platform == "cpu" else n_per_device
+
+
 def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members: bool = True,
-         donate: bool = True) -> Sweep:
-  """Compiles nothing yet; returns jitted, vmapped init / train_step / evaluate.
+         donate: bool = True, member_batch: int | str = "auto") -> Sweep:
+  """Compiles nothing yet; returns jitted init / train_step / evaluate over the members.
 
   mesh: "auto" lays the members over all local devices (none when there is one device);
   None runs unsharded on the default device; or a Mesh with a `sweep` axis.
+  member_batch: members each device trains at once (see the module docstring): an int in
+  [1, members per device], or "auto".
   """
   if isinstance(mesh, str):
     mesh = make_mesh(n_members=m.n) if len(jax.devices()) > 1 else None
@@ -194,6 +212,32 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
   else:
     sharding = None
     jit = jax.jit
+  per_device = m.n // (1 if mesh is None else mesh.shape[SWEEP_AXIS])
+  if member_batch == "auto":
+    member_batch = default_member_batch(per_device)
+  if (not isinstance(member_batch, int) or not 1 <= member_batch <= per_device
+      or per_device % member_batch):
+    raise ValueError(f"member_batch: expected 'auto' or an int in [1, {per_device}] that "
+                     f"divides the {per_device} members per device, got {member_batch!r}")
+
+  def over_members(f):
+    """f over the leading member axis of every argument: vmap, or lax.map in groups, per
+    device shard."""
+    b = member_batch
+    if b == per_device:
+      local = jax.vmap(f)
+    elif b == 1:  # lax.map's batch_size=1 would still vmap (size 1): conds into selects
+      local = lambda *a: jax.lax.map(lambda xs: f(*xs), a)  # noqa: E731
+    else:  # groups of b: [n, ...] -> [n / b, b, ...] (explicit: some leaves have size 0)
+      def local(*a):
+        group = lambda x: x.reshape((x.shape[0] // b, b) + x.shape[1:])  # noqa: E731
+        out = jax.lax.map(lambda xs: jax.vmap(f)(*xs), jax.tree.map(group, a))
+        return jax.tree.map(lambda x: x.reshape((x.shape[0] * b,) + x.shape[2:]), out)
+    if mesh is None or member_batch == per_device:
+      return local  # vmap needs no per-device view: jit partitions it by the shardings
+    spec = PartitionSpec(SWEEP_AXIS)
+    # check_vma off: the trainer is written per member; no collectives inside it.
+    return jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
 
   seeds = jnp.asarray(m.seeds, jnp.int32)
   hp = HParams(*(jnp.asarray(v, jnp.float32) for v in m.hp))
@@ -201,7 +245,7 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
     seeds, hp = jax.device_put((seeds, hp), sharding)
   keys_init = jit(jax.vmap(jax.random.PRNGKey))
   init_fn = jit(jax.vmap(tr.init))
-  step_fn = jit(jax.vmap(tr.train_step), donate_argnums=0 if donate else ())
+  step_fn = jit(over_members(tr.train_step), donate_argnums=0 if donate else ())
 
   def init() -> TrainState:
     return init_fn(keys_init(seeds), hp)
@@ -228,7 +272,7 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
       executables["step"] = step_fn.lower(state).compile()
     return executables["step"]
 
-  return Sweep(tr, m, mesh, init, step_fn, evaluate, compile_step)
+  return Sweep(tr, m, mesh, init, step_fn, evaluate, compile_step, member_batch)
 
 
 # --- driving it (impure: Python loop at chunk boundaries) ------------------------------

@@ -83,11 +83,28 @@ def build_parser() -> argparse.ArgumentParser:
   r.add_argument("--threads", default=DEFAULT_THREADS,
                  help="XLA CPU threading (jaxnaf.runtime): flags1 = single-threaded eigen "
                       "(one thread per device), 1 = pin the process to one core, auto")
+  r.add_argument("--member-batch", default="auto",
+                 help="members each device trains at once, vmapped (the rest looped): "
+                      "'auto' (1 on CPU: a loop, which keeps each member's weights in cache; "
+                      "all on GPU), 'all', or N")
   r.add_argument("--save-params", action="store_true",
                  help="write each program's final parameters, leaves [members, ...], to "
                       "params-P.npz (leaf order: jax.tree.leaves)")
   r.add_argument("--quiet", action="store_true", help="no progress bar")
   return p
+
+
+def _member_batch(text: str, n: int):
+  """--member-batch: 'auto', 'all' (every member of a device at once) or a positive int."""
+  if text == "auto":
+    return "auto"
+  if text == "all":
+    import jax
+
+    return -(-n // len(jax.devices()))
+  if not text.isdigit() or int(text) < 1:
+    raise UsageError(f"member-batch: expected auto, all or a positive integer, got {text!r}")
+  return int(text)
 
 
 def _split(name: str, text: str, sep: str = ",") -> list[str]:
@@ -291,7 +308,8 @@ def run(args, pl: Plan) -> list[dict]:
         " (" + " ".join(f"{k}={_fmt(v)}" for k, v in static_label.items()) + ")"
         if static_label else "")
     tr = trainer.make(cfg)
-    sw = sweep.make(tr, members, pad_members=args.pad)
+    sw = sweep.make(tr, members, pad_members=args.pad,
+                    member_batch=_member_batch(args.member_batch, members.n))
     if sw.members.n != members.n:
       say(f"{PROG}: {members.n} members padded to {sw.members.n} to split over "
           f"{sw.devices} devices (padding dropped from results)")
@@ -310,7 +328,9 @@ def run(args, pl: Plan) -> list[dict]:
     if progress is not None:
       progress.update(bar, prog=f"{tag}: compiling")
     say(f"{tag}: {cfg.env} {cfg.algo}, T={tr.task.horizon}, "
-        f"{members.n} members on {sw.devices} device(s)")
+        f"{members.n} members on {sw.devices} device(s), "
+        + ("all vmapped" if sw.member_batch == sw.members.n // sw.devices
+           else f"looped {sw.member_batch} at a time"))
     state = sw.init()
     exe_t0 = time.perf_counter()
     sw.compile(state)
