@@ -168,3 +168,42 @@ def test_model_on_a_task_without_a_spec_is_refused():
     TrainConfig(env="reacher", model="fitted", ilqg_mix=1.5).validate()
   with pytest.raises(ValueError, match=r"^kl_step:"):
     TrainConfig(env="reacher", model="fitted", ilqg_mix=0.5, kl_step=0.0).validate()
+
+
+def test_episode_scan_equals_the_flat_step_also_vmapped():
+  """On a fixed-length task the chunk scans episodes and does the refit, the iLQG step
+  and the reset once per episode: the same computation as the flat per-step scan (which
+  under vmap would run them, as selects, on every step)."""
+  cfg = TrainConfig(env="reacher_single", horizon=10, buffer_capacity=500, batch_size=8,
+                    hidden=(16, 16), updates_per_step=1, eval_episodes=1, model="fitted",
+                    rollout_length=2, rollout_every=5, refit_episodes=2, episodes_per_chunk=2,
+                    fictional_capacity=100, ilqg_mix=0.5)
+  flat, nested = trainer.make(cfg, episode_scan=False), trainer.make(cfg)
+  with pytest.raises(ValueError, match="episode_scan: env 'inverted_pendulum' ends"):
+    trainer.make(config("none"), episode_scan=True)
+  keys = jnp.stack([jax.random.PRNGKey(3), jax.random.PRNGKey(4)])
+  hp = HParams().as_arrays()
+  runs = {}
+  for name, tr, batched in (("flat", flat, False), ("nested", nested, False),
+                            ("nested_vmap", nested, True)):
+    f = jax.vmap(tr.train_step) if batched else tr.train_step
+    init = jax.vmap(tr.init, in_axes=(0, None)) if batched else tr.init
+    step = jax.jit(f)
+    state = init(keys if batched else keys[0], hp)
+    for _ in range(3):  # 6 episodes: 3 refits, iLQG episodes drawn after the first
+      state, m = step(state)
+    runs[name] = jax.tree.map(lambda a: a[0], state) if batched else state
+  a, b, c = runs["flat"], runs["nested"], runs["nested_vmap"]
+  assert int(b.mb.refits) == 3 and int(b.episodes) == 6 and int(b.t) == 0
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+    np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+  # Batched matmuls round apart, and the per-t dynamics fit (few samples) amplifies that:
+  # the vmapped member is compared on its parameters, loosely, and on every counter.
+  for y, z in zip(jax.tree.leaves(b.learner.params), jax.tree.leaves(c.learner.params)):
+    np.testing.assert_allclose(y, z, rtol=1e-2, atol=2e-3)
+  for f in ("refits", "imagined", "fictional_updates", "ilqg_episodes"):
+    assert int(getattr(c.mb, f)) == int(getattr(b.mb, f)), f
+  assert int(c.learner.updates) == int(b.learner.updates) > 0
+  for s in (b, c):
+    assert int(s.mb.ilqg_episodes) == int(a.mb.ilqg_episodes)
+    np.testing.assert_array_equal(s.env_state.obs, a.env_state.obs)

@@ -22,6 +22,7 @@ episode acts with that controller with probability ilqg_mix, else with mu + nois
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -106,7 +107,10 @@ def to_env(task: envs.Task, u: jax.Array) -> jax.Array:
   return low + (u + 1.0) * (high - low) / 2.0
 
 
-def make(cfg: TrainConfig) -> Trainer:
+def make(cfg: TrainConfig, episode_scan: bool | None = None) -> Trainer:
+  """episode_scan: scan whole episodes, their end-of-episode work outside the step (the
+  default, None, wherever episodes have a fixed length), or every step flat (False; the
+  same computation, kept for tasks that terminate early and for tests)."""
   cfg.validate()
   task = envs.make(cfg.env, cfg.backend, cfg.horizon)
   learner = make_learner(cfg, task)
@@ -121,6 +125,9 @@ def make(cfg: TrainConfig) -> Trainer:
   dx = spec.state_size if model_based else 0
   n_ep = cfg.refit_episodes
   use_ilqg = cfg.ilqg_mix > 0
+  by_episode = not task.terminates if episode_scan is None else episode_scan
+  if by_episode and task.terminates:
+    raise ValueError(f"episode_scan: env {cfg.env!r} ends episodes early; scan by step")
 
   def mb_init(key) -> ModelBasedState:
     b = imagination.buffer_init(n_ep, T, dx, du)
@@ -283,7 +290,9 @@ def make(cfg: TrainConfig) -> Trainer:
     learner_state, _ = updates(learner_state, mb.fictional, key, hp, n)
     return learner_state, mb._replace(fictional_updates=mb.fictional_updates + n)
 
-  def env_step(state: TrainState, _):
+  def env_step(state: TrainState, _, deferred: bool = False):
+    """One env step. deferred: leave the episode-end work (refit, iLQG draw, reset) to
+    `episode_end`, and return this step's reset key with the outputs."""
     key, k_noise, k_update, k_reset = jax.random.split(state.key, 4)
     x = state.env_state.obs
     u, noise = behaviour(state, k_noise)
@@ -304,26 +313,52 @@ def make(cfg: TrainConfig) -> Trainer:
       go = imagination_on & (mb.fictional.size >= cfg.batch_size)
       learner_state, mb = jax.lax.cond(go, fictional_updates, lambda ls, mb, *_: (ls, mb),
                                        learner_state, mb, k_fict, state.hp)
-      mb = jax.lax.cond(end & ((state.episodes + 1) % n_ep == 0), refit,
-                        lambda mb, *_: mb, mb, learner_state, state.hp)
-      if use_ilqg:  # the next episode's behaviour, drawn when this one ends
-        draw = jax.random.uniform(jax.random.fold_in(k_reset, 5)) < cfg.ilqg_mix
-        mb = mb._replace(
-            ilqg_episodes=mb.ilqg_episodes + (end & mb.use_ilqg).astype(jnp.int32),
-            use_ilqg=jnp.where(end, draw & (mb.refits > 0), mb.use_ilqg))
+      if not deferred:
+        mb = end_of_episode(mb, end, state.episodes + 1, learner_state, state.hp, k_reset)
     ret = state.episode_return + nxt.reward
-    env_state = jax.lax.cond(end, lambda: task.reset(k_reset), lambda: nxt)
+    env_state = nxt if deferred else jax.lax.cond(end, lambda: task.reset(k_reset),
+                                                  lambda: nxt)
     state = state._replace(
         learner=learner_state, replay=buffer, env_state=env_state,
         noise=jax.tree.map(lambda a: jnp.where(end, jnp.zeros_like(a), a), noise),
         t=jnp.where(end, 0, t_next), episode_return=jnp.where(end, 0.0, ret),
         env_steps=state.env_steps + 1, episodes=state.episodes + end.astype(jnp.int32),
         key=key, mb=mb)
-    return state, ({**m, "updated": ready.astype(jnp.float32)}, end, ret, nxt.reward)
+    out = ({**m, "updated": ready.astype(jnp.float32)}, end, ret, nxt.reward)
+    return state, (out + (k_reset,) if deferred else out)
+
+  def end_of_episode(mb: ModelBasedState, end, episodes, learner_state, hp, k_reset):
+    """Where an episode ends (`end`; `episodes` counts it): every n-th one refits, and
+    with iLQG the next episode's behaviour is drawn."""
+    mb = jax.lax.cond(end & (episodes % n_ep == 0), refit, lambda mb, *_: mb,
+                      mb, learner_state, hp)
+    if use_ilqg:
+      draw = jax.random.uniform(jax.random.fold_in(k_reset, 5)) < cfg.ilqg_mix
+      mb = mb._replace(
+          ilqg_episodes=mb.ilqg_episodes + (end & mb.use_ilqg).astype(jnp.int32),
+          use_ilqg=jnp.where(end, draw & (mb.refits > 0), mb.use_ilqg))
+    return mb
+
+  def episode(state: TrainState, _):
+    """T steps of a fixed-length episode, then its end: the same computation as T
+    `env_step`s, but the refit (with the iLQG step) and the reset run once per episode,
+    not inside every step. Under vmap a `lax.cond` becomes a select running both
+    branches, so in the step they would run on every step for every member."""
+    state, (m, end, ret, r, k_reset) = jax.lax.scan(
+        functools.partial(env_step, deferred=True), state, None, length=T)
+    mb = state.mb
+    if model_based:
+      mb = end_of_episode(mb, jnp.ones((), bool), state.episodes, state.learner, state.hp,
+                          k_reset[-1])
+    return state._replace(env_state=task.reset(k_reset[-1]), mb=mb), (m, end, ret, r)
 
   def train_step(state: TrainState):
     """Runs steps_per_chunk env steps; returns the new state and chunk metrics."""
-    state, (m, end, ret, r) = jax.lax.scan(env_step, state, None, length=steps_per_chunk)
+    if not by_episode:  # episodes end anywhere: the end-of-episode work is in the step
+      state, (m, end, ret, r) = jax.lax.scan(env_step, state, None, length=steps_per_chunk)
+    else:  # every episode is T steps and a chunk is whole episodes
+      state, out = jax.lax.scan(episode, state, None, length=cfg.episodes_per_chunk)
+      m, end, ret, r = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), out)
     n_upd = jnp.maximum(jnp.sum(m["updated"]), 1.0)
     n_end = jnp.sum(end)
     metrics = {k: jnp.sum(v * m["updated"]) / n_upd for k, v in m.items() if k != "updated"}
