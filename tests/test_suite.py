@@ -13,7 +13,8 @@ import pytest
 
 from jaxnaf import envs
 from jaxnaf.envs import suite
-from jaxnaf.envs.suite import cartpole, peg, reacher3, swimmer6
+from jaxnaf.envs.suite import canada2d, cartpole, peg, reacher3, swimmer6
+from jaxnaf.envs.suite.base import planar_chain
 
 NAMES = sorted(suite.TASKS)
 STEPS = 30  # random-action transitions per reset key
@@ -99,14 +100,15 @@ def _mj(name, q):
   return model, data
 
 
-@pytest.mark.parametrize("name,tip", [("reacher3", reacher3.tip), ("peg", peg.tip)])
+@pytest.mark.parametrize("name,tip", [("reacher3", reacher3.tip), ("peg", peg.tip),
+                                      ("canada2d", canada2d.tip)])
 def test_tip_is_mujocos_tip_site(name, tip):
   rng = np.random.default_rng(0)
   for _ in range(5):
-    q = rng.uniform(-np.pi, np.pi, 3)
-    model, data = _mj(name, q)
+    model, data = _mj(name, rng.uniform(-np.pi, np.pi, suite.make_suite(name).sys.nq))
     site = data.site_xpos[model.site("tip").id][:2]
-    np.testing.assert_allclose(np.asarray(tip(jnp.asarray(np.r_[q, 0, 0, 0]))), site, atol=1e-6)
+    x = np.r_[data.qpos, np.zeros(model.nv + suite.TASKS[name].nc)]
+    np.testing.assert_allclose(np.asarray(tip(jnp.asarray(x))), site, atol=1e-6)
 
 
 def test_cartpole_tip_and_swimmer_nose_are_mujocos():
@@ -124,15 +126,39 @@ def test_cartpole_tip_and_swimmer_nose_are_mujocos():
 # --- scripted controllers ---------------------------------------------------------------
 
 
-def reach_policy(tip_fn, target_fn):
-  """Damped least squares on the tip: qd* = J^T (J J^T + lam I)^-1 k e, u = Kv (qd* - qd)."""
+def reach_policy(tip_fn, target_fn, n: int = 3, nq: int = 3):
+  """Damped least squares on the tip: qd* = J^T (J J^T + lam I)^-1 k e, u = Kv (qd* - qd);
+  the arm's joints are the first n of the nq in x = [q (nq), qd (nq), ...]."""
   def policy(x, t):
-    q, qd = x[:3], x[3:6]
+    q, qd = x[:n], x[nq:nq + n]
     e = target_fn(x, t) - tip_fn(x)
-    J = jax.jacfwd(lambda q: tip_fn(jnp.concatenate([q, x[3:]])))(q)
+    J = jax.jacfwd(lambda q: tip_fn(x.at[:n].set(q)))(q)
     qd_star = J.T @ jnp.linalg.solve(J @ J.T + 1e-3 * jnp.eye(2), 8.0 * e)
     return jnp.clip(1.0 * (jnp.clip(qd_star, -8, 8) - qd), -1, 1)
   return policy
+
+
+def canada_policy(x, t):
+  """Push with the stick's point c nearest the puck: circle c around the puck (at 7 cm, so
+  the stick stays clear) to behind it on the target line, then drive c into the puck along
+  that line, more gently as the puck nears the target; Jacobian of the material point c."""
+  p, g = x[2:4], x[8:10]
+  l0, l1 = canada2d.LINKS
+  joints = planar_chain(x[:2], (l0, l1 + canada2d.STICK))
+  along = (joints[2] - joints[1]) / (l1 + canada2d.STICK)
+  s = jax.lax.stop_gradient(jnp.clip(jnp.dot(p - joints[1], along) - l1, 0.0, canada2d.STICK))
+  c = planar_chain(x[:2], (l0, l1 + s))[-1]
+  e = (g - p) / jnp.sqrt(jnp.sum(jnp.square(g - p)) + 1e-6)
+  alpha = jnp.arctan2(c[1] - p[1], c[0] - p[0])
+  dang = jnp.arctan2(-e[1], -e[0]) - alpha
+  dang = jnp.arctan2(jnp.sin(dang), jnp.cos(dang))
+  a = alpha + jnp.clip(dang, -0.5, 0.5)
+  around = p + 0.07 * jnp.stack([jnp.cos(a), jnp.sin(a)])
+  depth = 0.4 * jnp.minimum(jnp.linalg.norm(g - p), 0.05)
+  push = p - (canada2d.PUCK_R + canada2d.STICK_R - depth) * e
+  target = jnp.where(jnp.abs(dang) > 0.3, around, push)
+  return reach_policy(lambda x: planar_chain(x[:2], (l0, l1 + s))[-1],
+                      lambda x, t: target, n=2, nq=4)(x, t)
 
 
 def peg_policy(x, t):
@@ -144,7 +170,8 @@ def peg_policy(x, t):
 
 
 def cartpole_policy():
-  """Energy pumping (Astrom-Furuta) until the pole is near upright, then LQR."""
+  """Energy pumping (Astrom-Furuta) until the pole is near upright, then LQR. The pump
+  saturates, so the cart meets the rail's ends on the way; the centring terms bring it back."""
   M, m, lc, I_p, g, F, dt = 1.0, 0.1, 0.5, 0.1 / 3, 9.81, 10.0, 0.02
   H = np.array([[M + m, m * lc], [m * lc, I_p]])
   Hi = np.linalg.inv(H)
@@ -165,7 +192,7 @@ def cartpole_policy():
     th = jnp.arctan2(jnp.sin(x[1]), jnp.cos(x[1]))
     xs = jnp.stack([x[0], th, x[2], x[3]])
     E = 0.5 * I_p * x[3] ** 2 + m * g * lc * (jnp.cos(th) - 1.0)
-    pump = 20.0 * E * x[3] * jnp.cos(th) - 0.5 * x[0] - 0.5 * x[2]
+    pump = 20.0 * E * x[3] * jnp.cos(th) - 1.5 * x[0] - 2.0 * x[2]
     u = jnp.where(jnp.cos(th) > 0.85, -K @ xs, pump)
     return jnp.clip(u, -1, 1)[None]
   return policy
@@ -187,6 +214,7 @@ def distance(name):
     return jnp.linalg.norm(reacher3.tip(x) - x[6:8])
 
   return {
+      "canada2d": lambda x: jnp.linalg.norm(x[2:4] - x[8:10]),
       "cartpole_swingup": lambda x: jnp.linalg.norm(cartpole.tip(x) - jnp.array([0.0, 1.0])),
       "reacher3": reacher,
       "reacher3_single": reacher,
@@ -196,6 +224,7 @@ def distance(name):
 
 
 POLICIES = {
+    "canada2d": (lambda: canada_policy, 150, canada2d.SUCCESS),  # puck to target at T
     "cartpole_swingup": (cartpole_policy, 250, 0.1),  # tip within 10 cm, last 50 steps
     "reacher3": (lambda: reach_policy(reacher3.tip, lambda x, t: x[6:8]), 100, reacher3.RADIUS),
     "reacher3_single": (lambda: reach_policy(reacher3.tip, lambda x, t: x[6:8]), 100,
@@ -204,7 +233,9 @@ POLICIES = {
     "swimmer6": (lambda: swimmer_policy, 250, 0.1),
 }
 HOLD = {"cartpole_swingup": 50}  # steps at the end that must all be within the threshold
-REACH = {"swimmer6"}  # success: the distance falls below the threshold at some step
+REACH = {"swimmer6"}
+# Random actions never touch canada2d's puck: its spec is also checked on scripted pushes.
+CONTACT_SPEC = {"canada2d"}  # success: the distance falls below the threshold at some step
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -222,13 +253,22 @@ def test_scripted_controller_succeeds_where_random_does_not(name):
       x = spec.state(s)
       u = jnp.where(scripted, policy(x, t), random_action(task, k))
       s = task.step(s, u)
-      return s, d(spec.state(s))
+      if name not in CONTACT_SPEC:
+        return s, d(spec.state(s))
+      return s, (d(spec.state(s)), jnp.max(jnp.abs(spec.simulate(x, u) - spec.state(s))))
 
     return jax.lax.scan(f, task.reset(k_reset), (jnp.arange(T), jax.random.split(k_u, T)))[1]
 
-  keys = jax.random.split(jax.random.PRNGKey(3), 3)
-  run = jax.jit(jax.vmap(jax.vmap(rollout, (0, None)), (None, 0)))
-  dists = np.asarray(run(keys, jnp.array([True, False])))  # [2, keys, T]
+  # One episode at a time (lax.map): on CPU, MJX batched by vmap runs several times slower
+  # per episode than unbatched, and vmap is covered above.
+  keys = jnp.tile(jax.random.split(jax.random.PRNGKey(3), 3), (2, 1))
+  scripted = jnp.repeat(jnp.array([True, False]), 3)
+  run = jax.jit(lambda keys, scripted: jax.lax.map(lambda a: rollout(*a), (keys, scripted)))
+  out = run(keys, scripted)
+  if name in CONTACT_SPEC:  # the spec's restarts also match through the pushes
+    out, err = out
+    assert np.asarray(err).max() < 2e-3, np.asarray(err).max()
+  dists = np.asarray(out).reshape(2, 3, T)  # [scripted/random, keys, T]
   hold = HOLD.get(name, 1)
   if name in REACH:
     scripted, rand = dists[0].min(-1), dists[1].min(-1)

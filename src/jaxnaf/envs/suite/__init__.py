@@ -6,10 +6,11 @@ distribution and horizon T.
 
 from __future__ import annotations
 
-from jaxnaf.envs.suite import cartpole, peg, reacher3, swimmer6
+from jaxnaf.envs.suite import canada2d, cartpole, peg, reacher3, swimmer6
 from jaxnaf.envs.suite.base import SuiteEnv, TaskDef, make_suite_spec
 
 TASKS: dict[str, TaskDef] = {
+    "canada2d": canada2d.TASK,
     "cartpole_swingup": cartpole.TASK,
     "reacher3": reacher3.TASK,
     "reacher3_single": reacher3.TASK_SINGLE,

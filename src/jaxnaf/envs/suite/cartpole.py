@@ -1,7 +1,9 @@
 """cartpole_swingup: swing a hanging pole up and balance it over the rail's centre.
 
-Cart on an unbounded rail (slide x, gear 10 N), pole of length L = 1 on a hinge (theta = 0
-upright, pi hanging). dt = 0.02 (2 x 0.01 s), T = 250 (5 s).
+Cart on a rail of finite length (slide x limited to |x| <= RAIL = 1.8, dm_control's; the
+limit is a soft constraint, so the cart stops there without a contact), gear 10 N; pole of
+length L = 1 on a hinge (theta = 0 upright, pi hanging). dt = 0.02 (2 x 0.01 s), T = 250
+(5 s).
 
 x = [cart x, theta, xd, thetad] (dx 4); o = [cart x, cos theta, sin theta, xd, thetad] (5);
 u in [-1, 1] (du 1).
@@ -19,8 +21,9 @@ import jax.numpy as jnp
 from jaxnaf.envs.suite.base import TaskDef, dist
 
 L = 1.0
+RAIL = 1.8  # |cart x| limit
 
-XML = """
+XML = f"""
 <mujoco model="cartpole">
   <option timestep="0.01"/>
   <default>
@@ -28,7 +31,8 @@ XML = """
   </default>
   <worldbody>
     <body name="cart" pos="0 0 1">
-      <joint name="slider" type="slide" axis="1 0 0" damping="5e-4"/>
+      <joint name="slider" type="slide" axis="1 0 0" damping="5e-4" limited="true"
+             range="{-RAIL} {RAIL}" solreflimit="0.08 1"/>
       <geom name="cart" type="box" size="0.2 0.15 0.1" mass="1"/>
       <body name="pole">
         <joint name="hinge" type="hinge" axis="0 1 0" damping="2e-6"/>
