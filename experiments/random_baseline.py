@@ -1,10 +1,11 @@
 """Episode return of a uniform-random agent: the floor every learning curve should clear.
 
 For each task, N episodes of T steps (the task's default horizon) with u ~ U(low, high)
-each step, all episodes vmapped in one compiled scan; an episode that terminates early
-(`done`) stops accumulating reward there, as the trainer's evaluation does. Prints a
-Markdown table (mean +- std of the return over episodes, mean length) and writes
---out.md and --out.json with the command line.
+each step, all in one compiled program (vmapped; one after another on CPU); an episode
+that terminates early (`done`) stops accumulating reward there, as the trainer's
+evaluation does. Prints a Markdown table (mean +- std of the return over episodes, mean
+length) and writes --out.md and --out.json with the command line, rewritten after each
+task so that an interrupted run keeps the tasks it finished.
 
     python experiments/random_baseline.py --envs cartpole_swingup,reacher3 --episodes 100 \
         --out experiments/results/random_baseline
@@ -42,8 +43,39 @@ def random_returns(task, key, episodes: int):
     (_, _, ret, length), _ = jax.lax.scan(f, init, jax.random.split(k_u, task.horizon))
     return ret, length
 
+  # On CPU, MJX runs an episode several times faster unbatched than inside a vmap, so the
+  # episodes go one after another there (lax.map); accelerators batch them.
+  keys = jax.random.split(key, episodes)
+  batched = jax.vmap(episode) if jax.default_backend() != "cpu" else (
+      lambda keys: jax.lax.map(episode, keys))
   with jax.numpy_rank_promotion("allow"):
-    return jax.jit(jax.vmap(episode))(jax.random.split(key, episodes))
+    return jax.jit(batched)(keys)
+
+
+def markdown(command: str, rows) -> str:
+  lines = [
+      "# Uniform-random agent: episode return",
+      "",
+      f"`{command}`",
+      "",
+      "u ~ U(low, high) each step; return = sum of rewards over T steps (up to the first "
+      "`done` where the task terminates). Mean +- std over the episodes.",
+      "",
+      "| env | backend | T | episodes | return (mean +- std) | mean length |",
+      "|---|---|---:|---:|---:|---:|",
+  ]
+  lines += [f"| {r['env']} | {r['backend']} | {r['horizon']} | {r['episodes']} | "
+            f"{r['mean']:.2f} +- {r['std']:.2f} | {r['mean_length']:.1f} |" for r in rows]
+  return "\n".join(lines) + "\n"
+
+
+def write(out: str, command: str, seed: int, rows) -> None:
+  """out.md and out.json with the rows so far."""
+  os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+  with open(out + ".md", "w") as f:
+    f.write(markdown(command, rows))
+  with open(out + ".json", "w") as f:
+    json.dump(dict(command=command, seed=seed, results=rows), f, indent=1)
 
 
 def main(argv=None) -> int:
@@ -78,27 +110,8 @@ def main(argv=None) -> int:
                      mean_length=float(np.mean(length)), seconds=round(time.time() - t0, 1)))
     print(f"{name}: {rows[-1]['mean']:.2f} +- {rows[-1]['std']:.2f} ({n} episodes, "
           f"{rows[-1]['seconds']} s)", file=sys.stderr, flush=True)
-
-  lines = [
-      "# Uniform-random agent: episode return",
-      "",
-      f"`{command}`",
-      "",
-      "u ~ U(low, high) each step; return = sum of rewards over T steps (up to the first "
-      "`done` where the task terminates). Mean +- std over the episodes.",
-      "",
-      "| env | backend | T | episodes | return (mean +- std) | mean length |",
-      "|---|---|---:|---:|---:|---:|",
-  ]
-  lines += [f"| {r['env']} | {r['backend']} | {r['horizon']} | {r['episodes']} | "
-            f"{r['mean']:.2f} +- {r['std']:.2f} | {r['mean_length']:.1f} |" for r in rows]
-  text = "\n".join(lines) + "\n"
-  print(text)
-  os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-  with open(args.out + ".md", "w") as f:
-    f.write(text)
-  with open(args.out + ".json", "w") as f:
-    json.dump(dict(command=command, seed=args.seed, results=rows), f, indent=1)
+    write(args.out, command, args.seed, rows)  # after each task: an interrupted run keeps them
+  print(markdown(command, rows))
   return 0
 
 

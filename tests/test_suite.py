@@ -13,7 +13,7 @@ import pytest
 
 from jaxnaf import envs
 from jaxnaf.envs import suite
-from jaxnaf.envs.suite import canada2d, cartpole, peg, reacher3, swimmer6
+from jaxnaf.envs.suite import canada2d, cartpole, gripper, peg, reacher3, swimmer6
 from jaxnaf.envs.suite.base import planar_chain
 
 NAMES = sorted(suite.TASKS)
@@ -169,6 +169,20 @@ def peg_policy(x, t):
   return jnp.clip(10.0 * (q_star - x[:3]) - 1.0 * x[3:6], -1, 1)
 
 
+def gripper_policy(x, t):
+  """Hand over the block (t < 25), down around it (t < 60), fingers shut from t = 45; then
+  servo the block itself to the target (which absorbs the grip's slip), with the block's
+  weight fed forward. P control on the hand, whose joints are heavily damped."""
+  q, b = x[:7], x[4:6]
+  low = jnp.stack([b[0], gripper.HALF + gripper.GRASP])
+  hand_star = jnp.where(t < 25, low + jnp.array([0.0, 0.05]),
+                        jnp.where(t < 60, low, q[:2] + jnp.asarray(gripper.TARGET) - b))
+  lift = jnp.where(t < 60, 0.0, 0.05 * 9.81 / gripper.GEAR_HAND)
+  u_hand = 20.0 * (hand_star - q[:2]) + jnp.stack([0.0, lift])
+  grip = jnp.where(t < 45, -1.0, 1.0)
+  return jnp.clip(jnp.concatenate([u_hand, jnp.stack([grip, grip])]), -1, 1)
+
+
 def cartpole_policy():
   """Energy pumping (Astrom-Furuta) until the pole is near upright, then LQR. The pump
   saturates, so the cart meets the rail's ends on the way; the centring terms bring it back."""
@@ -215,6 +229,7 @@ def distance(name):
 
   return {
       "canada2d": lambda x: jnp.linalg.norm(x[2:4] - x[8:10]),
+      "gripper": lambda x: jnp.linalg.norm(x[4:6] - jnp.asarray(gripper.TARGET)),
       "cartpole_swingup": lambda x: jnp.linalg.norm(cartpole.tip(x) - jnp.array([0.0, 1.0])),
       "reacher3": reacher,
       "reacher3_single": reacher,
@@ -225,6 +240,7 @@ def distance(name):
 
 POLICIES = {
     "canada2d": (lambda: canada_policy, 150, canada2d.SUCCESS),  # puck to target at T
+    "gripper": (lambda: gripper_policy, 150, gripper.SUCCESS),  # block to target at T
     "cartpole_swingup": (cartpole_policy, 250, 0.1),  # tip within 10 cm, last 50 steps
     "reacher3": (lambda: reach_policy(reacher3.tip, lambda x, t: x[6:8]), 100, reacher3.RADIUS),
     "reacher3_single": (lambda: reach_policy(reacher3.tip, lambda x, t: x[6:8]), 100,
@@ -234,8 +250,11 @@ POLICIES = {
 }
 HOLD = {"cartpole_swingup": 50}  # steps at the end that must all be within the threshold
 REACH = {"swimmer6"}
-# Random actions never touch canada2d's puck: its spec is also checked on scripted pushes.
-CONTACT_SPEC = {"canada2d"}  # success: the distance falls below the threshold at some step
+# Random actions never touch canada2d's puck nor lift gripper's block: their specs are also
+# checked through the scripted pushes and grasps, as the largest |x_sim - x_next| over q and
+# over qd. Restarting MJX from (q, qd) drops the solver's warm start; under the gripper's
+# stiff squeeze that moves qd by up to ~2e-2 (float32), q stays within ~2e-4.
+CONTACT_SPEC = {"canada2d": (1e-3, 2e-3), "gripper": (1e-3, 5e-2)}  # success: the distance falls below the threshold at some step
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -244,6 +263,7 @@ def test_scripted_controller_succeeds_where_random_does_not(name):
   spec = task.model
   make_policy, T, threshold = POLICIES[name]
   policy, d = make_policy(), distance(name)
+  nq = suite.make_suite(name).sys.q_size()
 
   def rollout(key, scripted):
     k_reset, k_u = jax.random.split(key)
@@ -255,7 +275,8 @@ def test_scripted_controller_succeeds_where_random_does_not(name):
       s = task.step(s, u)
       if name not in CONTACT_SPEC:
         return s, d(spec.state(s))
-      return s, (d(spec.state(s)), jnp.max(jnp.abs(spec.simulate(x, u) - spec.state(s))))
+      err = jnp.abs(spec.simulate(x, u) - spec.state(s))
+      return s, (d(spec.state(s)), jnp.stack([err[:nq].max(), err[nq:].max()]))
 
     return jax.lax.scan(f, task.reset(k_reset), (jnp.arange(T), jax.random.split(k_u, T)))[1]
 
@@ -265,9 +286,10 @@ def test_scripted_controller_succeeds_where_random_does_not(name):
   scripted = jnp.repeat(jnp.array([True, False]), 3)
   run = jax.jit(lambda keys, scripted: jax.lax.map(lambda a: rollout(*a), (keys, scripted)))
   out = run(keys, scripted)
-  if name in CONTACT_SPEC:  # the spec's restarts also match through the pushes
+  if name in CONTACT_SPEC:
     out, err = out
-    assert np.asarray(err).max() < 2e-3, np.asarray(err).max()
+    err = np.asarray(err).max((0, 1))  # [q, qd]
+    assert np.all(err < np.asarray(CONTACT_SPEC[name])), (err, CONTACT_SPEC[name])
   dists = np.asarray(out).reshape(2, 3, T)  # [scripted/random, keys, T]
   hold = HOLD.get(name, 1)
   if name in REACH:

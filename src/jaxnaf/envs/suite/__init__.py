@@ -6,7 +6,7 @@ distribution and horizon T.
 
 from __future__ import annotations
 
-from jaxnaf.envs.suite import canada2d, cartpole, peg, reacher3, swimmer6
+from jaxnaf.envs.suite import canada2d, cartpole, gripper, peg, reacher3, swimmer6
 from jaxnaf.envs.suite.base import SuiteEnv, TaskDef, make_suite_spec
 
 TASKS: dict[str, TaskDef] = {
@@ -14,6 +14,7 @@ TASKS: dict[str, TaskDef] = {
     "cartpole_swingup": cartpole.TASK,
     "reacher3": reacher3.TASK,
     "reacher3_single": reacher3.TASK_SINGLE,
+    "gripper": gripper.TASK,
     "peg": peg.TASK,
     "swimmer6": swimmer6.TASK,
 }
