@@ -7,7 +7,8 @@ training also carry a `ModelSpec` (`envs/models.py`): the state vector x, the ob
 and the reward as functions of it, and the simulator restarted from x.
 
 Two families: Brax's environments (`brax_envs.py`) and the paper's task suite written for
-MJX (`suite/`: cart-pole swing-up, 3-link reachers, peg insertion, swimmer).
+MJX (`suite/`: cart-pole swing-up, 3-link reachers, peg insertion, swimmer, puck hitting,
+a planar gripper).
 """
 
 from __future__ import annotations

@@ -1,18 +1,19 @@
 """canada2d: a 2-link planar arm holding a stick hits a puck to a random target.
 
 The arm (links 0.2 m on hinges about z, gear {gear} N m) lies above the table; only the
-stick it holds, a capsule (radius 0.01) continuing its second link for another 0.1 m, reaches
-down to the puck, a disc of radius 0.03 (a sphere in the arm's plane) sliding on two
-damped slide joints (mass 0.05 kg, damping 0.05 N s/m: it glides ~1 s after a hit).
+stick it holds, a capsule (radius 0.01) continuing its second link for another 0.1 m,
+reaches down to the puck, a disc of radius 0.03 (a sphere in the arm's plane) on two
+damped slide joints (mass 0.05 kg, damping 0.15 N s/m: it glides ~0.3 s after a hit).
 dt = 0.02 (2 x 0.01 s), T = 150 (3 s).
 
 x = [q (4): arm (2), puck (2); qd (4); target (2)] (dx 10);
 o = [cos q_arm (2), sin q_arm (2), qd_arm (2), puck (2), puck velocity (2), target (2),
      puck - stick tip (2), target - puck (2)] (16); u in [-1, 1]^2.
 Initial state: puck P0 = (0.27, 0) + U(-0.05, 0.05)^2 at rest; target g = P0 + r (cos a,
-sin a), r ~ U(0.1, 0.15), a ~ U(-pi, pi); arm nearly straight at a random angle, q_arm ~
-(U(-pi, pi), U(-0.3, 0.3)), at rest (its stick then runs beyond the puck's reach: no
-contact at the start). Reward (smooth in the puck's distance to the target):
+sin a), r ~ U(0.1, 0.15), a ~ U(-pi, pi); arm nearly straight, reaching out on the puck's
+side, q_arm ~ (U(-pi/2, pi/2), U(-0.3, 0.3)), at rest (its stick then lies farther from
+the base than any point of the puck: no contact at the start). Reward (smooth in the
+puck's distance to the target):
     r = -sqrt(||puck' - g||^2 + eps) - 0.01 ||u||^2,   eps = 1e-4.
 Success: the puck ends within SUCCESS = 0.05 m of g (it starts 0.1 m or more away).
 """

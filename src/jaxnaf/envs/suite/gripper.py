@@ -17,7 +17,7 @@ Initial state: block at rest on the floor at x ~ U(-0.05, 0.05); hand at (U(-0.1
 0.15), fingers open, all at rest. Fixed target g = {target} for the block's centre (8 cm
 above its rest height). Reward:
     r = -sqrt(||b' - g||^2 + eps) - 0.1 sqrt(||grasp' - b'||^2 + eps) - 0.01 ||u||^2,
-with eps = 1e-4. Success: the block's centre ends within SUCCESS = 0.02 m of g.
+with eps = 1e-4. Success: the block's centre ends within SUCCESS = 0.01 m of g.
 """
 
 import jax
