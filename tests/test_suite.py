@@ -13,7 +13,8 @@ import pytest
 
 from jaxnaf import envs
 from jaxnaf.envs import suite
-from jaxnaf.envs.suite import cartpole, peg, reacher3, swimmer6
+from jaxnaf.envs.suite import canada2d, cartpole, gripper, peg, reacher3, swimmer6
+from jaxnaf.envs.suite.base import planar_chain
 
 NAMES = sorted(suite.TASKS)
 STEPS = 30  # random-action transitions per reset key
@@ -99,14 +100,15 @@ def _mj(name, q):
   return model, data
 
 
-@pytest.mark.parametrize("name,tip", [("reacher3", reacher3.tip), ("peg", peg.tip)])
+@pytest.mark.parametrize("name,tip", [("reacher3", reacher3.tip), ("peg", peg.tip),
+                                      ("canada2d", canada2d.tip)])
 def test_tip_is_mujocos_tip_site(name, tip):
   rng = np.random.default_rng(0)
   for _ in range(5):
-    q = rng.uniform(-np.pi, np.pi, 3)
-    model, data = _mj(name, q)
+    model, data = _mj(name, rng.uniform(-np.pi, np.pi, suite.make_suite(name).sys.nq))
     site = data.site_xpos[model.site("tip").id][:2]
-    np.testing.assert_allclose(np.asarray(tip(jnp.asarray(np.r_[q, 0, 0, 0]))), site, atol=1e-6)
+    x = np.r_[data.qpos, np.zeros(model.nv + suite.TASKS[name].nc)]
+    np.testing.assert_allclose(np.asarray(tip(jnp.asarray(x))), site, atol=1e-6)
 
 
 def test_cartpole_tip_and_swimmer_nose_are_mujocos():
@@ -124,15 +126,39 @@ def test_cartpole_tip_and_swimmer_nose_are_mujocos():
 # --- scripted controllers ---------------------------------------------------------------
 
 
-def reach_policy(tip_fn, target_fn):
-  """Damped least squares on the tip: qd* = J^T (J J^T + lam I)^-1 k e, u = Kv (qd* - qd)."""
+def reach_policy(tip_fn, target_fn, n: int = 3, nq: int = 3):
+  """Damped least squares on the tip: qd* = J^T (J J^T + lam I)^-1 k e, u = Kv (qd* - qd);
+  the arm's joints are the first n of the nq in x = [q (nq), qd (nq), ...]."""
   def policy(x, t):
-    q, qd = x[:3], x[3:6]
+    q, qd = x[:n], x[nq:nq + n]
     e = target_fn(x, t) - tip_fn(x)
-    J = jax.jacfwd(lambda q: tip_fn(jnp.concatenate([q, x[3:]])))(q)
+    J = jax.jacfwd(lambda q: tip_fn(x.at[:n].set(q)))(q)
     qd_star = J.T @ jnp.linalg.solve(J @ J.T + 1e-3 * jnp.eye(2), 8.0 * e)
     return jnp.clip(1.0 * (jnp.clip(qd_star, -8, 8) - qd), -1, 1)
   return policy
+
+
+def canada_policy(x, t):
+  """Push with the stick's point c nearest the puck: circle c around the puck (at 7 cm, so
+  the stick stays clear) to behind it on the target line, then drive c into the puck along
+  that line, more gently as the puck nears the target; Jacobian of the material point c."""
+  p, g = x[2:4], x[8:10]
+  l0, l1 = canada2d.LINKS
+  joints = planar_chain(x[:2], (l0, l1 + canada2d.STICK))
+  along = (joints[2] - joints[1]) / (l1 + canada2d.STICK)
+  s = jax.lax.stop_gradient(jnp.clip(jnp.dot(p - joints[1], along) - l1, 0.0, canada2d.STICK))
+  c = planar_chain(x[:2], (l0, l1 + s))[-1]
+  e = (g - p) / jnp.sqrt(jnp.sum(jnp.square(g - p)) + 1e-6)
+  alpha = jnp.arctan2(c[1] - p[1], c[0] - p[0])
+  dang = jnp.arctan2(-e[1], -e[0]) - alpha
+  dang = jnp.arctan2(jnp.sin(dang), jnp.cos(dang))
+  a = alpha + jnp.clip(dang, -0.5, 0.5)
+  around = p + 0.07 * jnp.stack([jnp.cos(a), jnp.sin(a)])
+  depth = 0.4 * jnp.minimum(jnp.linalg.norm(g - p), 0.05)
+  push = p - (canada2d.PUCK_R + canada2d.STICK_R - depth) * e
+  target = jnp.where(jnp.abs(dang) > 0.3, around, push)
+  return reach_policy(lambda x: planar_chain(x[:2], (l0, l1 + s))[-1],
+                      lambda x, t: target, n=2, nq=4)(x, t)
 
 
 def peg_policy(x, t):
@@ -143,8 +169,23 @@ def peg_policy(x, t):
   return jnp.clip(10.0 * (q_star - x[:3]) - 1.0 * x[3:6], -1, 1)
 
 
+def gripper_policy(x, t):
+  """Hand over the block (t < 25), down around it (t < 60), fingers shut from t = 45; then
+  servo the block itself to the target (which absorbs the grip's slip), with the block's
+  weight fed forward. P control on the hand, whose joints are heavily damped."""
+  q, b = x[:7], x[4:6]
+  low = jnp.stack([b[0], gripper.HALF + gripper.GRASP])
+  hand_star = jnp.where(t < 25, low + jnp.array([0.0, 0.05]),
+                        jnp.where(t < 60, low, q[:2] + jnp.asarray(gripper.TARGET) - b))
+  lift = jnp.where(t < 60, 0.0, 0.05 * 9.81 / gripper.GEAR_HAND)
+  u_hand = 20.0 * (hand_star - q[:2]) + jnp.stack([0.0, lift])
+  grip = jnp.where(t < 45, -1.0, 1.0)
+  return jnp.clip(jnp.concatenate([u_hand, jnp.stack([grip, grip])]), -1, 1)
+
+
 def cartpole_policy():
-  """Energy pumping (Astrom-Furuta) until the pole is near upright, then LQR."""
+  """Energy pumping (Astrom-Furuta) until the pole is near upright, then LQR. The pump
+  saturates, so the cart meets the rail's ends on the way; the centring terms bring it back."""
   M, m, lc, I_p, g, F, dt = 1.0, 0.1, 0.5, 0.1 / 3, 9.81, 10.0, 0.02
   H = np.array([[M + m, m * lc], [m * lc, I_p]])
   Hi = np.linalg.inv(H)
@@ -165,7 +206,7 @@ def cartpole_policy():
     th = jnp.arctan2(jnp.sin(x[1]), jnp.cos(x[1]))
     xs = jnp.stack([x[0], th, x[2], x[3]])
     E = 0.5 * I_p * x[3] ** 2 + m * g * lc * (jnp.cos(th) - 1.0)
-    pump = 20.0 * E * x[3] * jnp.cos(th) - 0.5 * x[0] - 0.5 * x[2]
+    pump = 20.0 * E * x[3] * jnp.cos(th) - 1.5 * x[0] - 2.0 * x[2]
     u = jnp.where(jnp.cos(th) > 0.85, -K @ xs, pump)
     return jnp.clip(u, -1, 1)[None]
   return policy
@@ -187,6 +228,8 @@ def distance(name):
     return jnp.linalg.norm(reacher3.tip(x) - x[6:8])
 
   return {
+      "canada2d": lambda x: jnp.linalg.norm(x[2:4] - x[8:10]),
+      "gripper": lambda x: jnp.linalg.norm(x[4:6] - jnp.asarray(gripper.TARGET)),
       "cartpole_swingup": lambda x: jnp.linalg.norm(cartpole.tip(x) - jnp.array([0.0, 1.0])),
       "reacher3": reacher,
       "reacher3_single": reacher,
@@ -196,6 +239,8 @@ def distance(name):
 
 
 POLICIES = {
+    "canada2d": (lambda: canada_policy, 150, canada2d.SUCCESS),  # puck to target at T
+    "gripper": (lambda: gripper_policy, 150, gripper.SUCCESS),  # block to target at T
     "cartpole_swingup": (cartpole_policy, 250, 0.1),  # tip within 10 cm, last 50 steps
     "reacher3": (lambda: reach_policy(reacher3.tip, lambda x, t: x[6:8]), 100, reacher3.RADIUS),
     "reacher3_single": (lambda: reach_policy(reacher3.tip, lambda x, t: x[6:8]), 100,
@@ -204,7 +249,12 @@ POLICIES = {
     "swimmer6": (lambda: swimmer_policy, 250, 0.1),
 }
 HOLD = {"cartpole_swingup": 50}  # steps at the end that must all be within the threshold
-REACH = {"swimmer6"}  # success: the distance falls below the threshold at some step
+REACH = {"swimmer6"}
+# Random actions never touch canada2d's puck nor lift gripper's block: their specs are also
+# checked through the scripted pushes and grasps, as the largest |x_sim - x_next| over q and
+# over qd. Restarting MJX from (q, qd) drops the solver's warm start; under the gripper's
+# stiff squeeze that moves qd by up to ~2e-2 (float32), q stays within ~2e-4.
+CONTACT_SPEC = {"canada2d": (1e-3, 2e-3), "gripper": (1e-3, 5e-2)}  # success: the distance falls below the threshold at some step
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -213,6 +263,7 @@ def test_scripted_controller_succeeds_where_random_does_not(name):
   spec = task.model
   make_policy, T, threshold = POLICIES[name]
   policy, d = make_policy(), distance(name)
+  nq = suite.make_suite(name).sys.q_size()
 
   def rollout(key, scripted):
     k_reset, k_u = jax.random.split(key)
@@ -222,13 +273,24 @@ def test_scripted_controller_succeeds_where_random_does_not(name):
       x = spec.state(s)
       u = jnp.where(scripted, policy(x, t), random_action(task, k))
       s = task.step(s, u)
-      return s, d(spec.state(s))
+      if name not in CONTACT_SPEC:
+        return s, d(spec.state(s))
+      err = jnp.abs(spec.simulate(x, u) - spec.state(s))
+      return s, (d(spec.state(s)), jnp.stack([err[:nq].max(), err[nq:].max()]))
 
     return jax.lax.scan(f, task.reset(k_reset), (jnp.arange(T), jax.random.split(k_u, T)))[1]
 
-  keys = jax.random.split(jax.random.PRNGKey(3), 3)
-  run = jax.jit(jax.vmap(jax.vmap(rollout, (0, None)), (None, 0)))
-  dists = np.asarray(run(keys, jnp.array([True, False])))  # [2, keys, T]
+  # One episode at a time (lax.map): on CPU, MJX batched by vmap runs several times slower
+  # per episode than unbatched, and vmap is covered above.
+  keys = jnp.tile(jax.random.split(jax.random.PRNGKey(3), 3), (2, 1))
+  scripted = jnp.repeat(jnp.array([True, False]), 3)
+  run = jax.jit(lambda keys, scripted: jax.lax.map(lambda a: rollout(*a), (keys, scripted)))
+  out = run(keys, scripted)
+  if name in CONTACT_SPEC:
+    out, err = out
+    err = np.asarray(err).max((0, 1))  # [q, qd]
+    assert np.all(err < np.asarray(CONTACT_SPEC[name])), (err, CONTACT_SPEC[name])
+  dists = np.asarray(out).reshape(2, 3, T)  # [scripted/random, keys, T]
   hold = HOLD.get(name, 1)
   if name in REACH:
     scripted, rand = dists[0].min(-1), dists[1].min(-1)
