@@ -1,10 +1,11 @@
 """The paper's Table 1 analogue: NAF vs DDPG per task, from `jaxnaf-sweep` run directories.
 
-Each task's sweep (`--algo naf,ddpg`, a small lr x noise grid, several seeds; one
-compiled program per algorithm) is run by the command in its `sweep.json`, e.g.
+Each task's sweeps (per algorithm, a small lr x noise grid times several seeds, one
+compiled program each) run by the commands in their `sweep.json`, into --out/TASK-ALGO
+(or one --out/TASK with `--algo naf,ddpg`), e.g.
 
-    jaxnaf-sweep --env peg --algo naf,ddpg --seeds 3 --lr 1e-4,1e-3 --noise 0.1,0.3 \
-        --episodes 300 --eval-every 5 --run-dir experiments/results/table1/peg
+    jaxnaf-sweep --env peg --algo naf --seeds 3 --lr 1e-4,1e-3 --noise 0.1,0.3 \
+        --episodes 200 --eval-every 5 --run-dir experiments/results/table1/peg-naf
 
 Per task and algorithm this takes the setting with the best mean (over seeds) best test
 return, as the paper picks the best of its grid per domain, and reports that setting's
@@ -39,20 +40,37 @@ PAPER = {
 }
 
 
-def load(task_dir):
-  """(sweep.json, results rows, eval rows) of one task's sweep run directory."""
-  meta = json.load(open(os.path.join(task_dir, "sweep.json")))
-  results = list(csv.DictReader(open(os.path.join(task_dir, "results.csv"))))
-  evals = list(csv.DictReader(open(os.path.join(task_dir, "evals.csv"))))
-  return meta, results, evals
+def who_wins(ddpg: float, naf: float) -> str:
+  """The higher best return, or a tie where they are within 5% of each other."""
+  if abs(naf - ddpg) <= 0.05 * max(abs(ddpg), abs(naf), 1e-9):
+    return "tie (within 5%)"
+  return "NAF" if naf > ddpg else "DDPG"
 
 
-def best_per_algo(meta, results) -> dict:
-  """{algo: results row of its best setting} (rows come best first)."""
-  algo_of = {p["program"]: p["config"]["algo"] for p in meta["programs"]}
+def task_dirs(out, task) -> list[str]:
+  """The sweep run directories of `task` under out: TASK, or TASK-SUFFIX (one per
+  algorithm when they ran as separate sweeps)."""
+  if not os.path.isdir(out):
+    return []
+  return sorted(os.path.join(out, d) for d in os.listdir(out)
+                if (d == task or d.startswith(task + "-"))
+                and os.path.exists(os.path.join(out, d, "results.csv")))
+
+
+def load(dirs):
+  """{algo: (results row of its best setting, that sweep's eval rows, sweep.json)} over
+  the task's sweeps (results.csv rows come best first)."""
   out = {}
-  for r in results:
-    out.setdefault(algo_of[int(r["program"])], r)
+  for d in dirs:
+    meta = json.load(open(os.path.join(d, "sweep.json")))
+    algo_of = {p["program"]: p["config"]["algo"] for p in meta["programs"]}
+    results = list(csv.DictReader(open(os.path.join(d, "results.csv"))))
+    evals = list(csv.DictReader(open(os.path.join(d, "evals.csv"))))
+    for r in results:
+      algo = algo_of[int(r["program"])]
+      if algo not in out or (float(r["best_test_return_mean"])
+                             > float(out[algo][0]["best_test_return_mean"])):
+        out[algo] = (r, evals, meta)
   return out
 
 
@@ -75,9 +93,9 @@ def main(argv=None) -> int:
   p.add_argument("--random", default="experiments/results/random_baseline.json")
   args = p.parse_args(argv)
 
-  tasks = [t for t in PAPER if os.path.exists(os.path.join(args.out, t, "results.csv"))]
+  tasks = [t for t in PAPER if task_dirs(args.out, t)]
   if not tasks:
-    raise SystemExit(f"table1: no task sweeps (DIR/TASK/results.csv) under {args.out}")
+    raise SystemExit(f"table1: no task sweeps (DIR/TASK[-SUFFIX]/results.csv) under {args.out}")
   random = {}
   if os.path.exists(args.random):
     for r in json.load(open(args.random)).get("results", []):
@@ -87,14 +105,13 @@ def main(argv=None) -> int:
            "best test return and episodes to within 5% of it, mean ± 95% CI over seeds. "
            "Ours and the paper's rewards are on different scales (other task definitions), "
            "so compare the pattern, not the numbers.", "",
-           "| task | episodes (ours; paper's budget) | random (ours) | DDPG best | DDPG episodes "
+           "| task | episodes | random | DDPG best | DDPG episodes "
            "| DDPG setting | NAF best | NAF episodes | NAF setting | winner | paper: random, "
            "DDPG best (eps), NAF best (eps), winner |",
            "|---|---|---|---|---|---|---|---|---|---|---|"]
   commands = []
   for t in tasks:
-    meta, results, evals = load(os.path.join(args.out, t))
-    best = best_per_algo(meta, results)
+    best = load(task_dirs(args.out, t))
     name, p_rand, p_ddpg, p_naf = PAPER[t]
 
     def cell(r):
@@ -103,20 +120,19 @@ def main(argv=None) -> int:
       return (f"{b:.3g} ± {bh:.2g}", f"{e:.0f} ± {eh:.0f}",
               f"lr {float(r['lr']):g}, noise {float(r['noise_scale']):g}")
 
-    d, n = best.get("ddpg"), best.get("naf")
+    d, n = (best[a][0] if a in best else None for a in ("ddpg", "naf"))
     dc, nc = (cell(d) if d else ("-",) * 3), (cell(n) if n else ("-",) * 3)
     winner = "-"
     if d and n:
-      gap = float(n["best_test_return_mean"]) - float(d["best_test_return_mean"])
-      tie = abs(gap) <= 0.05 * max(abs(float(d["best_test_return_mean"])), 1e-9)
-      winner = "tie (within 5%)" if tie else ("NAF" if gap > 0 else "DDPG")
-    p_win = "NAF" if p_naf[0] > p_ddpg[0] else "DDPG"
+      winner = who_wins(float(d["best_test_return_mean"]), float(n["best_test_return_mean"]))
+    p_win = who_wins(p_ddpg[0], p_naf[0])
     rnd = random.get(t)
     rnd = f"{rnd['mean']:.3g}" if rnd else "-"
-    lines.append(f"| {t} | {meta['episodes']} | {rnd} | {dc[0]} | {dc[1]} | {dc[2]} | {nc[0]} | "
+    episodes = "/".join(sorted({str(b[2]["episodes"]) for b in best.values()}))
+    lines.append(f"| {t} | {episodes} | {rnd} | {dc[0]} | {dc[1]} | {dc[2]} | {nc[0]} | "
                  f"{nc[1]} | {nc[2]} | {winner} | {name}: {p_rand}, {p_ddpg[0]} ({p_ddpg[1]}), "
                  f"{p_naf[0]} ({p_naf[1]}), {p_win} |")
-    commands.append(f"- {t}: `{meta['command']}`")
+    commands += [f"- {t}, {a}: `{b[2]['command']}`" for a, b in sorted(best.items())]
   lines += ["", "Seeds per setting and the grid are in each task's `sweep.json`; per-member "
             "curves in `evals.csv`, per-setting tables in `results.md`.", "",
             "Commands (one per row):", "", *commands,
@@ -135,8 +151,7 @@ def main(argv=None) -> int:
   rows = -(-len(tasks) // cols)
   fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
   for ax, t in zip(axes.flat, tasks):
-    meta, results, evals = load(os.path.join(args.out, t))
-    for i, (algo, r) in enumerate(sorted(best_per_algo(meta, results).items())):
+    for i, (algo, (r, evals, _)) in enumerate(sorted(load(task_dirs(args.out, t)).items())):
       eps, y = curve(evals, r)
       mean = y.mean(1)
       half = (1.96 * y.std(1, ddof=1) / np.sqrt(y.shape[1]) if y.shape[1] > 1
