@@ -162,10 +162,10 @@ def update_matmul_flops(cfg, task) -> float:
 
 
 # name: (forced CPU host devices, runtime.configure_threads setting)
-# name: (forced CPU devices, threads, member batch: "auto" = a loop on CPU, "vmap" = all)
+# name: (forced CPU devices, threads, member batch: "auto" = a loop on CPU, "all" = vmap)
 LAYOUTS = {"dev2": (2, "flags1", "auto"), "pin1": (1, "1", "auto"), "auto": (1, "auto", "auto"),
-           "dev2auto": (2, "auto", "auto"), "dev2-vmap": (2, "flags1", "vmap"),
-           "pin1-vmap": (1, "1", "vmap")}
+           "dev2auto": (2, "auto", "auto"), "dev2-vmap": (2, "flags1", "all"),
+           "pin1-vmap": (1, "1", "all")}
 
 
 def _update_flops(tr, state, hp) -> float:
@@ -201,7 +201,8 @@ def _measure_sweep(args, sizes) -> list[dict]:
     lrs = [1e-4, 1e-3, 1e-2]
     m = sweep.members([HParams()], range(n))
     m = m._replace(hp=m.hp._replace(lr=np.asarray([lrs[i % 3] for i in range(n)], np.float32)))
-    sw = sweep.make(tr, m, member_batch=_member_batch(args.member_batch, n))
+    b = args.member_batch
+    sw = sweep.make(tr, m, member_batch=b if b in ("auto", "all") else min(int(b), n))
     state = sw.init()
     jax.block_until_ready(state)
     t0 = time.perf_counter()
@@ -230,15 +231,6 @@ def _measure_sweep(args, sizes) -> list[dict]:
     out.append(res)
     del state, step, sw
   return out
-
-
-def _member_batch(setting: str, n: int):
-  """--member-batch: auto, vmap (all of a device's members at once) or an int."""
-  import jax
-
-  if setting == "vmap":
-    return max(1, -(-n // len(jax.devices())))
-  return setting if setting == "auto" else min(int(setting), n)
 
 
 def _sweep_main(args, argv) -> int:

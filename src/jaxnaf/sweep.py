@@ -193,7 +193,7 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
   mesh: "auto" lays the members over all local devices (none when there is one device);
   None runs unsharded on the default device; or a Mesh with a `sweep` axis.
   member_batch: members each device trains at once (see the module docstring): an int in
-  [1, members per device], or "auto".
+  [1, members per device], "all" or "auto".
   """
   if isinstance(mesh, str):
     mesh = make_mesh(n_members=m.n) if len(jax.devices()) > 1 else None
@@ -213,12 +213,12 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
     sharding = None
     jit = jax.jit
   per_device = m.n // (1 if mesh is None else mesh.shape[SWEEP_AXIS])
-  if member_batch == "auto":
-    member_batch = default_member_batch(per_device)
+  if member_batch in ("auto", "all"):
+    member_batch = default_member_batch(per_device) if member_batch == "auto" else per_device
   if (not isinstance(member_batch, int) or not 1 <= member_batch <= per_device
       or per_device % member_batch):
     raise ValueError(f"member_batch: expected 'auto' or an int in [1, {per_device}] that "
-                     f"divides the {per_device} members per device, got {member_batch!r}")
+                     f"divides the {per_device} members per device (or 'all'), got {member_batch!r}")
 
   def over_members(f):
     """f over the leading member axis of every argument: vmap, or lax.map in groups, per

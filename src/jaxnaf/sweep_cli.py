@@ -94,14 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
   return p
 
 
-def _member_batch(text: str, n: int):
+def _member_batch(text: str):
   """--member-batch: 'auto', 'all' (every member of a device at once) or a positive int."""
-  if text == "auto":
-    return "auto"
-  if text == "all":
-    import jax
-
-    return -(-n // len(jax.devices()))
+  if text in ("auto", "all"):
+    return text
   if not text.isdigit() or int(text) < 1:
     raise UsageError(f"member-batch: expected auto, all or a positive integer, got {text!r}")
   return int(text)
@@ -309,7 +305,7 @@ def run(args, pl: Plan) -> list[dict]:
         if static_label else "")
     tr = trainer.make(cfg)
     sw = sweep.make(tr, members, pad_members=args.pad,
-                    member_batch=_member_batch(args.member_batch, members.n))
+                    member_batch=_member_batch(args.member_batch))
     if sw.members.n != members.n:
       say(f"{PROG}: {members.n} members padded to {sw.members.n} to split over "
           f"{sw.devices} devices (padding dropped from results)")

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxnaf.envs.suite.base import TaskDef, dist, planar_chain
-from jaxnaf.envs.suite.reacher3 import chain_xml
+from jaxnaf.envs.suite.reacher3 import arm3_xml
 
 LENGTHS = (0.12, 0.12, 0.08)
 HOLE = (0.16, -0.06)  # g: the peg end's position when it rests on the slot's floor
@@ -39,30 +39,13 @@ def ik(p, phi, lengths=LENGTHS, elbow: float = 1.0):
 Q0 = np.asarray(ik(START_TIP, -np.pi / 2), np.float32)
 
 _hx, _hy = HOLE
-XML = f"""
-<mujoco model="peg">
-  <option timestep="0.01" gravity="0 0 -9.81"/>
-  <default>
-    <joint type="hinge" axis="0 0 1" damping="0.01" armature="0.002"/>
-    <geom contype="0" conaffinity="0" density="1000"/>
-    <motor gear="0.1" ctrllimited="true" ctrlrange="-1 1"/>
-  </default>
-  <worldbody>
-    {chain_xml(LENGTHS, last_attrs='contype="1" conaffinity="1"')}
+XML = arm3_xml("peg", LENGTHS, last_attrs='contype="1" conaffinity="1"', world=f"""
     <geom name="wall_left" type="capsule" size="0.005" contype="1" conaffinity="1"
           fromto="{_hx - 0.02} {_hy - 0.015} 0 {_hx - 0.02} {ENTRANCE_Y} 0"/>
     <geom name="wall_right" type="capsule" size="0.005" contype="1" conaffinity="1"
           fromto="{_hx + 0.02} {_hy - 0.015} 0 {_hx + 0.02} {ENTRANCE_Y} 0"/>
     <geom name="floor" type="capsule" size="0.005" contype="1" conaffinity="1"
-          fromto="{_hx - 0.025} {_hy - 0.015} 0 {_hx + 0.025} {_hy - 0.015} 0"/>
-  </worldbody>
-  <actuator>
-    <motor joint="j0"/>
-    <motor joint="j1"/>
-    <motor joint="j2"/>
-  </actuator>
-</mujoco>
-"""
+          fromto="{_hx - 0.025} {_hy - 0.015} 0 {_hx + 0.025} {_hy - 0.015} 0"/>""")
 
 
 def tip(x):

@@ -39,8 +39,11 @@ def chain_xml(lengths, radius=0.01, last_attrs=""):
   return child
 
 
-XML = f"""
-<mujoco model="reacher3">
+def arm3_xml(model: str, lengths, last_attrs: str = "", world: str = "") -> str:
+  """The MJCF of a 3-link planar arm (hinges about z, motors of gear 0.1 in [-1, 1]) with
+  `world` (more world geoms, e.g. peg's slot) beside it."""
+  return f"""
+<mujoco model="{model}">
   <option timestep="0.01" gravity="0 0 -9.81"/>
   <default>
     <joint type="hinge" axis="0 0 1" damping="0.01" armature="0.002"/>
@@ -48,7 +51,8 @@ XML = f"""
     <motor gear="0.1" ctrllimited="true" ctrlrange="-1 1"/>
   </default>
   <worldbody>
-    {chain_xml(LENGTHS)}
+    {chain_xml(lengths, last_attrs=last_attrs)}
+    {world}
   </worldbody>
   <actuator>
     <motor joint="j0"/>
@@ -57,6 +61,9 @@ XML = f"""
   </actuator>
 </mujoco>
 """
+
+
+XML = arm3_xml("reacher3", LENGTHS)
 
 
 def tip(x):
