@@ -296,7 +296,11 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals) -> int:
   T = tr.task.horizon
   if resume:
     template = jax.eval_shape(tr.init, key, hp)
-    state, meta = checkpoint.restore(mngr, saved_steps[-1], template, static, hparams)
+    try:
+      state, meta = checkpoint.restore(mngr, saved_steps[-1], template, static, hparams)
+    except checkpoint.CheckpointError:
+      mngr.close()  # stop orbax's background threads before the exit, not during it
+      raise
     progress = meta["progress"]
   chunk = progress["chunk"]
   log = RunLogger(run_dir, cfg, hp, quiet=args.quiet, total_steps=n_chunks * tr.steps_per_chunk,
