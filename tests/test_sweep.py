@@ -60,13 +60,16 @@ def background(tmp_path_factory):
   device per core; forced here so the test means the same on any machine): 3 members are
   padded to 4 and sharded 2 + 2; its first two settings are members 0 and 2 of `swept`.
   "no_pad": the same with --no-pad must refuse before compiling anything.
+  "limit": the same on 1 device with --time-limit 0: it stops after its first chunk.
   """
   d = tmp_path_factory.mktemp("sweep")
   two = _env(XLA_FLAGS="--xla_force_host_platform_device_count=2")
   procs = {}
   for name, extra in (("cli", ["--run-dir", str(d / "cli"), "--devices", "2", "--save-params"]),
                       ("no_pad", ["--run-dir", str(d / "no_pad"), "--devices", "2",
-                                  "--no-pad"])):
+                                  "--no-pad"]),
+                      ("limit", ["--run-dir", str(d / "limit"), "--devices", "1",
+                                 "--time-limit", "0"])):
     procs[name] = (subprocess.Popen(
         [sys.executable, "-m", "jaxnaf.sweep_cli", *CLI_ARGS, *extra], stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT, text=True, env=two), str(d / name))
@@ -179,6 +182,26 @@ def test_cli_no_pad_refuses_uneven_members(background):
   lines = [ln for ln in text.splitlines() if ln.startswith("jaxnaf-sweep: error:")]
   assert len(lines) == 1 and "3 members do not split evenly over 2 devices" in lines[0], text
   assert "Traceback" not in text
+
+
+def test_time_limit_stops_after_a_tested_chunk(swept):
+  """time_limit_s=0 ends the run after chunk 1, tested there: the same numbers as the
+  full run's first chunk."""
+  sw, _, hist = swept
+  _, h1 = sweep.run(sw, CHUNKS, time_limit_s=0.0)
+  assert len(h1.metrics["episodes"]) == 1 and h1.test_returns.shape == (1, 4)
+  np.testing.assert_array_equal(h1.eval_episodes, hist.eval_episodes[:1])
+  np.testing.assert_array_equal(h1.test_returns[0], hist.test_returns[0])
+
+
+def test_cli_time_limit_writes_the_episodes_done(background):
+  run_dir, text = _wait(background, "limit")
+  assert f"time limit: stopped after 1/{CHUNKS} chunks (1 episodes)" in text, text[-3000:]
+  prog = json.load(open(os.path.join(run_dir, "sweep.json")))["programs"][0]
+  assert prog["stopped_at_time_limit"] and prog["episodes_done"] == 1
+  assert len(list(csv.DictReader(open(os.path.join(run_dir, "members.csv"))))) == 3
+  evals = list(csv.DictReader(open(os.path.join(run_dir, "evals.csv"))))
+  assert len(evals) == 3 and {float(e["episodes"]) for e in evals} == {1.0}
 
 
 @pytest.mark.parametrize("args,needle", [

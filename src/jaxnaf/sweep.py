@@ -289,9 +289,13 @@ class History(NamedTuple):
 
 def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
         on_chunk: Callable | None = None, state: TrainState | None = None,
-        check_finite: bool = False):
+        check_finite: bool = False, time_limit_s: float | None = None):
   """Trains every member for n_chunks chunks, testing as jaxnaf-train does (every
   eval_every episodes and after the last chunk). Returns (state, History).
+
+  time_limit_s: stop after the first chunk that ends past this many seconds of training
+  (compile excluded), testing after it, so a run on a rented machine ends with results;
+  History then holds the chunks done (len(History.metrics['episodes'])).
 
   on_chunk(chunk, metrics [N] numpy dict, test_returns [N] or None) is called per chunk.
   The History holds the N real members only (padding dropped); the state keeps them all.
@@ -324,7 +328,9 @@ def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
     m = {k: np.asarray(v)[valid] for k, v in jax.device_get(m).items()}
     done_eps = (chunk + 1) * cfg.episodes_per_chunk
     test = None
-    if done_eps >= next_eval or chunk == n_chunks - 1:
+    out_of_time = (time_limit_s is not None
+                   and time.perf_counter() - t_start >= time_limit_s)
+    if done_eps >= next_eval or chunk == n_chunks - 1 or out_of_time:
       test = np.asarray(sw.evaluate(state, chunk)).mean(axis=-1)[valid]
       evals_ep.append(float(m["episodes"][0]))
       evals_steps.append(float(m["env_steps"][0]))
@@ -334,6 +340,8 @@ def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
       hist.setdefault(k, []).append(v)
     if on_chunk is not None:
       on_chunk(chunk, m, test)
+    if out_of_time:
+      break
   wall = time.perf_counter() - t_start
   return state, History({k: np.stack(v) for k, v in hist.items()}, np.asarray(evals_ep),
                         np.asarray(evals_steps), np.stack(evals_ret), wall, compile_s)

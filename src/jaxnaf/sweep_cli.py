@@ -87,6 +87,10 @@ def build_parser() -> argparse.ArgumentParser:
                  help="members each device trains at once, vmapped (the rest looped): "
                       "'auto' (1 on CPU: a loop, which keeps each member's weights in cache; "
                       "all on GPU), 'all', or N")
+  r.add_argument("--time-limit", type=float, default=None, metavar="S",
+                 help="stop each program after the first chunk that ends past S seconds of "
+                      "training (compile excluded) and write results for the episodes done; "
+                      "sweep.json records how many")
   r.add_argument("--save-params", action="store_true",
                  help="write each program's final parameters, leaves [members, ...], to "
                       "params-P.npz (leaf order: jax.tree.leaves)")
@@ -334,7 +338,8 @@ def run(args, pl: Plan) -> list[dict]:
     compile_s = time.perf_counter() - exe_t0
     t_run[0] = time.perf_counter()
     try:
-      state, hist = sweep.run(sw, n_chunks, on_chunk=on_chunk, state=state, check_finite=True)
+      state, hist = sweep.run(sw, n_chunks, on_chunk=on_chunk, state=state, check_finite=True,
+                              time_limit_s=args.time_limit)
     except checkpoint.NonFiniteError as e:
       if progress is not None:
         progress.stop()
@@ -345,12 +350,17 @@ def run(args, pl: Plan) -> list[dict]:
       np.savez(os.path.join(run_dir, f"params-{p_i}.npz"),
                **{f"leaf{j}": np.asarray(v)[:members.n] for j, v in enumerate(leaves)})
     env_steps = float(hist.metrics["env_steps"][-1][0])
-    programs.append({"program": p_i, "config": dataclasses.asdict(cfg), "compile_s": compile_s,
+    chunks_done = len(hist.metrics["env_steps"])
+    programs.append({"episodes_done": float(hist.metrics["episodes"][-1][0]),
+                     "stopped_at_time_limit": chunks_done < n_chunks, "program": p_i, "config": dataclasses.asdict(cfg), "compile_s": compile_s,
                      "wall_s": hist.wall_s, "members": members.n,
                      "padded_members": sw.members.n, "devices": sw.devices,
                      "aggregate_env_steps_per_s": env_steps * members.n / hist.wall_s,
                      "per_member_env_steps_per_s": env_steps / hist.wall_s,
                      "total_s": time.perf_counter() - t_prog})
+    if chunks_done < n_chunks:
+      say(f"{tag}: time limit: stopped after {chunks_done}/{n_chunks} chunks "
+          f"({programs[-1]['episodes_done']:.0f} episodes)")
     say(f"{tag}: compiled in {compile_s:.1f} s, trained in {hist.wall_s:.1f} s "
         f"({programs[-1]['aggregate_env_steps_per_s']:.0f} env-steps/s aggregate)")
     hp_names = HParams._fields
@@ -359,7 +369,7 @@ def run(args, pl: Plan) -> list[dict]:
                "seed": int(members.seeds[i]), **{k: _fmt(v) for k, v in static_label.items()},
                **{n: float(pl.settings[members.setting[i]][j]) for j, n in enumerate(hp_names)}}
       k_eval = 0
-      for c in range(n_chunks):
+      for c in range(chunks_done):
         row = dict(ident, chunk=c, **{k: float(v[c][i]) for k, v in hist.metrics.items()})
         if (k_eval < len(hist.eval_episodes)
             and hist.eval_episodes[k_eval] == row["episodes"]):
