@@ -10,7 +10,9 @@ compiled program each) run by the commands in their `sweep.json`, into --out/TAS
 Per task and algorithm this takes the setting with the best mean (over seeds) best test
 return, as the paper picks the best of its grid per domain, and reports that setting's
 best test return and episodes to within 5% of it (mean ± 95% CI over seeds), beside the
-random agent (`experiments/random_baseline.py`) and the paper's numbers. Writes
+random agent (`experiments/random_baseline.py`) and the paper's numbers. All of a task's
+sweeps are judged on the same episodes: the fewest any of them ran (sweeps on a rented
+GPU stop at `--time-limit`), or --budget. Writes
 results.md and curves.png (test return of each algorithm's chosen setting: mean over
 seeds, 95% CI band) into --out.
 
@@ -57,32 +59,49 @@ def task_dirs(out, task) -> list[str]:
                 and os.path.exists(os.path.join(out, d, "results.csv")))
 
 
-def load(dirs):
-  """{algo: (results row of its best setting, that sweep's eval rows, sweep.json)} over
-  the task's sweeps (results.csv rows come best first)."""
-  out = {}
-  for d in dirs:
-    meta = json.load(open(os.path.join(d, "sweep.json")))
-    algo_of = {p["program"]: p["config"]["algo"] for p in meta["programs"]}
-    results = list(csv.DictReader(open(os.path.join(d, "results.csv"))))
-    evals = list(csv.DictReader(open(os.path.join(d, "evals.csv"))))
-    for r in results:
-      algo = algo_of[int(r["program"])]
-      if algo not in out or (float(r["best_test_return_mean"])
-                             > float(out[algo][0]["best_test_return_mean"])):
-        out[algo] = (r, evals, meta)
-  return out
+def load(dirs, budget: float | None = None):
+  """Per algorithm, its best grid setting over the task's sweeps, judged on the first
+  `budget` episodes (default: the fewest any of these sweeps ran, so sweeps cut short by
+  --time-limit are compared on equal terms).
 
-
-def curve(evals, row):
-  """(episodes [K], test returns [K, seeds]) of one (program, setting)."""
+  Returns ({algo: best}, budget); best holds lr, noise_scale, seeds, best_mean/_ci95
+  (best test return), eps_mean/_ci95 (episodes to within 5% of it), curve (episodes [K],
+  test returns [K, seeds]) and the sweep's command.
+  """
   import numpy as np
 
-  sel = [e for e in evals if (e["program"], e["setting"]) == (row["program"], row["setting"])]
-  eps = sorted({float(e["episodes"]) for e in sel})
-  y = np.array([[float(e["test_return"]) for e in sel if float(e["episodes"]) == x]
-                for x in eps])
-  return np.asarray(eps), y
+  from jaxnaf.sweep import mean_ci
+  from jaxnaf.trainer import paper_metric
+
+  sweeps = []
+  for d in dirs:
+    meta = json.load(open(os.path.join(d, "sweep.json")))
+    evals = list(csv.DictReader(open(os.path.join(d, "evals.csv"))))
+    sweeps.append((meta, evals))
+  done = min(max(float(e["episodes"]) for e in ev) for _, ev in sweeps)
+  budget = done if budget is None else min(budget, done)
+  out = {}
+  for meta, evals in sweeps:
+    algo_of = {p["program"]: p["config"]["algo"] for p in meta["programs"]}
+    groups: dict = {}
+    for e in evals:
+      if float(e["episodes"]) <= budget:
+        groups.setdefault((int(e["program"]), int(e["setting"])), []).append(e)
+    for (prog, setting), rows in groups.items():
+      seeds = sorted({int(r["seed"]) for r in rows})
+      eps = sorted({float(r["episodes"]) for r in rows})
+      y = np.array([[float(r["test_return"]) for r in rows if float(r["episodes"]) == x]
+                    for x in eps])  # [K, seeds], seeds in file order at every K
+      per_seed = [paper_metric(eps, y[:, j]) for j in range(y.shape[1])]
+      b, bh = mean_ci([m[0] for m in per_seed])
+      at, ath = mean_ci([m[1] for m in per_seed])
+      algo = algo_of[prog]
+      if algo not in out or b > out[algo]["best_mean"]:
+        out[algo] = dict(lr=float(rows[0]["lr"]), noise_scale=float(rows[0]["noise_scale"]),
+                         seeds=len(seeds), best_mean=b, best_ci95=bh, eps_mean=at,
+                         eps_ci95=ath, curve=(np.asarray(eps), y), command=meta["command"],
+                         planned=meta["episodes"])
+  return out, budget
 
 
 def main(argv=None) -> int:
@@ -91,6 +110,9 @@ def main(argv=None) -> int:
   p.add_argument("--out", default="experiments/results/table1",
                  help="directory holding one sweep run directory per task")
   p.add_argument("--random", default="experiments/results/random_baseline.json")
+  p.add_argument("--budget", type=float, default=None, metavar="EPISODES",
+                 help="judge every sweep on its first EPISODES episodes (default: the "
+                      "fewest any of a task's sweeps ran)")
   args = p.parse_args(argv)
 
   tasks = [t for t in PAPER if task_dirs(args.out, t)]
@@ -109,30 +131,26 @@ def main(argv=None) -> int:
            "| DDPG setting | NAF best | NAF episodes | NAF setting | winner | paper: random, "
            "DDPG best (eps), NAF best (eps), winner |",
            "|---|---|---|---|---|---|---|---|---|---|---|"]
-  commands = []
+  commands, loaded = [], {}
   for t in tasks:
-    best = load(task_dirs(args.out, t))
+    best, budget = loaded[t] = load(task_dirs(args.out, t), args.budget)
     name, p_rand, p_ddpg, p_naf = PAPER[t]
 
     def cell(r):
-      b, bh = float(r["best_test_return_mean"]), float(r["best_test_return_ci95"] or "nan")
-      e, eh = float(r["episodes_to_5pct_mean"]), float(r["episodes_to_5pct_ci95"] or "nan")
-      return (f"{b:.3g} ± {bh:.2g}", f"{e:.0f} ± {eh:.0f}",
-              f"lr {float(r['lr']):g}, noise {float(r['noise_scale']):g}")
+      return (f"{r['best_mean']:.3g} ± {r['best_ci95']:.2g}",
+              f"{r['eps_mean']:.0f} ± {r['eps_ci95']:.0f}",
+              f"lr {r['lr']:g}, noise {r['noise_scale']:g}")
 
-    d, n = (best[a][0] if a in best else None for a in ("ddpg", "naf"))
+    d, n = best.get("ddpg"), best.get("naf")
     dc, nc = (cell(d) if d else ("-",) * 3), (cell(n) if n else ("-",) * 3)
-    winner = "-"
-    if d and n:
-      winner = who_wins(float(d["best_test_return_mean"]), float(n["best_test_return_mean"]))
+    winner = who_wins(d["best_mean"], n["best_mean"]) if d and n else "-"
     p_win = who_wins(p_ddpg[0], p_naf[0])
     rnd = random.get(t)
     rnd = f"{rnd['mean']:.3g}" if rnd else "-"
-    episodes = "/".join(sorted({str(b[2]["episodes"]) for b in best.values()}))
-    lines.append(f"| {t} | {episodes} | {rnd} | {dc[0]} | {dc[1]} | {dc[2]} | {nc[0]} | "
+    lines.append(f"| {t} | {budget:.0f} | {rnd} | {dc[0]} | {dc[1]} | {dc[2]} | {nc[0]} | "
                  f"{nc[1]} | {nc[2]} | {winner} | {name}: {p_rand}, {p_ddpg[0]} ({p_ddpg[1]}), "
                  f"{p_naf[0]} ({p_naf[1]}), {p_win} |")
-    commands += [f"- {t}, {a}: `{b[2]['command']}`" for a, b in sorted(best.items())]
+    commands += [f"- {t}, {a}: `{b['command']}`" for a, b in sorted(best.items())]
   lines += ["", "Seeds per setting and the grid are in each task's `sweep.json`; per-member "
             "curves in `evals.csv`, per-setting tables in `results.md`.", "",
             "Commands (one per row):", "", *commands,
@@ -151,8 +169,8 @@ def main(argv=None) -> int:
   rows = -(-len(tasks) // cols)
   fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
   for ax, t in zip(axes.flat, tasks):
-    for i, (algo, (r, evals, _)) in enumerate(sorted(load(task_dirs(args.out, t)).items())):
-      eps, y = curve(evals, r)
+    for i, (algo, r) in enumerate(sorted(loaded[t][0].items())):
+      eps, y = r["curve"]
       mean = y.mean(1)
       half = (1.96 * y.std(1, ddof=1) / np.sqrt(y.shape[1]) if y.shape[1] > 1
               else np.zeros_like(mean))

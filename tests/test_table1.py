@@ -1,0 +1,76 @@
+"""experiments/table1.py on hand-made sweep directories with known answers: every sweep of
+a task is judged on the episodes all of them ran, the best setting per algorithm is the
+one with the best mean best-test-return, and the paper's metric follows."""
+
+import csv
+import importlib.util
+import json
+import os
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def table1():
+  spec = importlib.util.spec_from_file_location(
+      "table1", os.path.join(ROOT, "experiments", "table1.py"))
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  return mod
+
+
+def _sweep(d, algo, curves, episodes):
+  """A jaxnaf-sweep directory: curves {(setting, lr, noise): {seed: [returns]}}, tested
+  every 5 episodes."""
+  os.makedirs(d)
+  json.dump({"command": f"jaxnaf-sweep --algo {algo}", "episodes": episodes,
+             "programs": [{"program": 0, "config": {"algo": algo}}]},
+            open(os.path.join(d, "sweep.json"), "w"))
+  with open(os.path.join(d, "evals.csv"), "w", newline="") as f:
+    w = csv.writer(f)
+    w.writerow(["program", "member", "setting", "seed", "lr", "noise_scale", "episodes",
+                "test_return"])
+    m = 0
+    for (setting, lr, noise), seeds in curves.items():
+      for seed, ys in seeds.items():
+        for k, y in enumerate(ys):
+          w.writerow([0, m, setting, seed, lr, noise, 5 * (k + 1), y])
+        m += 1
+  open(os.path.join(d, "results.csv"), "w").write("program\n")
+
+
+def test_common_budget_best_setting_and_metric(tmp_path, table1):
+  # NAF ran 4 evaluations (20 episodes), DDPG 6 (30): both are judged on 20.
+  _sweep(tmp_path / "peg-naf", "naf", {
+      (0, 1e-3, 0.1): {0: [-5, -2, -1, -1], 1: [-4, -3, -2, -1.02]},
+      (1, 1e-4, 0.3): {0: [-9, -8, -7, -6], 1: [-9, -9, -8, -7]}}, 200)
+  _sweep(tmp_path / "peg-ddpg", "ddpg", {
+      (0, 1e-3, 0.3): {0: [-6, -5, -4, -3, 10, 10], 1: [-6, -5, -4, -3, 10, 10]},
+      (1, 1e-4, 0.1): {0: [-4, -3, -2.5, -2.5, -2.5, -2.5],
+                       1: [-4, -3, -3, -3, -3, -3]}}, 200)
+  best, budget = table1.load(table1.task_dirs(str(tmp_path), "peg"))
+  assert budget == 20
+  n, d = best["naf"], best["ddpg"]
+  assert (n["lr"], n["noise_scale"], n["seeds"]) == (1e-3, 0.1, 2)
+  assert n["best_mean"] == pytest.approx(-1.0)  # bests -1 and -1.02
+  assert n["eps_mean"] == pytest.approx(15.0)  # within 5% first at 15 and 20
+  # DDPG's +10 comes after episode 20: on the common budget its best setting is lr 1e-4.
+  assert (d["lr"], d["best_mean"]) == (1e-4, pytest.approx(-2.75))
+  assert n["curve"][1].shape == (4, 2)
+  assert table1.who_wins(d["best_mean"], n["best_mean"]) == "NAF"
+  # A budget over what every sweep ran is clipped to it.
+  _, b30 = table1.load(table1.task_dirs(str(tmp_path), "peg"), budget=30)
+  assert b30 == 20
+  assert table1.main(["--out", str(tmp_path), "--random", str(tmp_path / "none.json"),
+                      "--budget", "15"]) == 0
+  text = open(tmp_path / "results.md").read()
+  assert "| peg | 15 |" in text and "jaxnaf-sweep --algo naf" in text
+  assert os.path.exists(tmp_path / "curves.png")
+
+
+def test_who_wins_tie_rule(table1):
+  assert table1.who_wins(-1.0, -1.04) == "tie (within 5%)"
+  assert table1.who_wins(-1.0, -1.2) == "DDPG"
+  assert table1.who_wins(8.23, 7.91) == "tie (within 5%)"
