@@ -54,8 +54,8 @@ def test_common_budget_best_setting_and_metric(tmp_path, table1):
   assert budget == 20
   n, d = best["naf"], best["ddpg"]
   assert (n["lr"], n["noise_scale"], n["seeds"]) == (1e-3, 0.1, 2)
-  assert n["best_mean"] == pytest.approx(-1.0)  # bests -1 and -1.02
-  assert n["eps_mean"] == pytest.approx(15.0)  # within 5% first at 15 and 20
+  assert n["best_mean"] == pytest.approx(-1.01)  # bests -1 and -1.02
+  assert n["eps_mean"] == pytest.approx(17.5)  # within 5% first at 15 and 20
   # DDPG's +10 comes after episode 20: on the common budget its best setting is lr 1e-4.
   assert (d["lr"], d["best_mean"]) == (1e-4, pytest.approx(-2.75))
   assert n["curve"][1].shape == (4, 2)
