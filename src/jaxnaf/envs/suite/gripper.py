@@ -34,17 +34,14 @@ HAND_Z0 = 0.15
 __doc__ = (__doc__.replace("{gear_hand}", str(GEAR_HAND))
            .replace("{gear_finger}", str(GEAR_FINGER)).replace("{target}", str(TARGET)))
 
-XML = f"""
-<mujoco model="gripper">
-  <option timestep="0.01" gravity="0 0 -9.81"/>
-  <default>
-    <geom contype="0" conaffinity="0" condim="3" friction="1 0.005 0.0001"/>
-  </default>
-  <worldbody>
-    <geom name="floor" type="plane" size="1 1 0.1" contype="1" conaffinity="1"/>
-    <body name="hand" pos="0 0 0" gravcomp="1">
+
+def gripper_xml(model: str, x_range: float, base: str = "", base_motor: str = "") -> str:
+  """The gripper's MJCF, the hand's x slide within |x| <= x_range. `base` (a body's
+  opening tag with its joint and geoms) carries the hand where given; `base_motor` drives
+  it, as the first actuator."""
+  hand = f"""<body name="hand" pos="0 0 0" gravcomp="1">
       <joint name="hand_x" type="slide" axis="1 0 0" damping="5" limited="true"
-             range="-0.3 0.3"/>
+             range="{-x_range} {x_range}"/>
       <joint name="hand_z" type="slide" axis="0 0 1" damping="5" limited="true"
              range="0.03 0.4"/>
       <geom name="palm" type="box" size="0.06 0.01 0.005" mass="0.1"/>
@@ -60,7 +57,18 @@ XML = f"""
         <geom name="right" type="capsule" fromto="0 0 -0.01 0 0 -0.07" size="0.01" mass="0.02"
               contype="2" conaffinity="2"/>
       </body>
-    </body>
+    </body>"""
+  if base:
+    hand = f"{base}\n      " + hand.replace("\n", "\n  ") + "\n    </body>"
+  return f"""
+<mujoco model="{model}">
+  <option timestep="0.01" gravity="0 0 -9.81"/>
+  <default>
+    <geom contype="0" conaffinity="0" condim="3" friction="1 0.005 0.0001"/>
+  </default>
+  <worldbody>
+    <geom name="floor" type="plane" size="1 1 0.1" contype="1" conaffinity="1"/>
+    {hand}
     <body name="block">
       <joint name="block_x" type="slide" axis="1 0 0"/>
       <joint name="block_z" type="slide" axis="0 0 1"/>
@@ -69,7 +77,7 @@ XML = f"""
             conaffinity="3"/>
     </body>
   </worldbody>
-  <actuator>
+  <actuator>{base_motor}
     <motor joint="hand_x" gear="{GEAR_HAND}" ctrllimited="true" ctrlrange="-1 1"/>
     <motor joint="hand_z" gear="{GEAR_HAND}" ctrllimited="true" ctrlrange="-1 1"/>
     <motor joint="left" gear="{GEAR_FINGER}" ctrllimited="true" ctrlrange="-1 1"/>
@@ -77,6 +85,9 @@ XML = f"""
   </actuator>
 </mujoco>
 """
+
+
+XML = gripper_xml("gripper", 0.3)
 
 
 def grasp(x):
