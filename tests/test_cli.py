@@ -59,7 +59,7 @@ def test_defaults_validate_and_parse_roundtrip():
 def test_list_envs():
   p = _run("--list-envs", timeout=120)
   assert p.returncode == 0
-  for name in ("ant", "inverted_pendulum", "swimmer"):
+  for name in ("ant", "inverted_pendulum", "swimmer", "gripper_mobile"):
     assert name in p.stdout
 
 

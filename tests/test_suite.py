@@ -13,7 +13,7 @@ import pytest
 
 from jaxnaf import envs
 from jaxnaf.envs import suite
-from jaxnaf.envs.suite import canada2d, cartpole, gripper, peg, reacher3, swimmer6
+from jaxnaf.envs.suite import canada2d, cartpole, gripper, gripper_mobile, peg, reacher3, swimmer6
 from jaxnaf.envs.suite.base import planar_chain
 
 NAMES = sorted(suite.TASKS)
@@ -123,6 +123,13 @@ def test_cartpole_tip_and_swimmer_nose_are_mujocos():
   np.testing.assert_allclose(data.site_xpos[model.site("nose").id][:2], q[:2], atol=1e-7)
 
 
+def test_gripper_mobile_hand_is_mujocos():
+  q = np.array([0.3, -0.1, 0.2, 0.01, 0.02, 0.0, 0.02, 0.0])
+  model, data = _mj("gripper_mobile", q)
+  p = data.xpos[model.body("hand").id]
+  np.testing.assert_allclose(np.asarray(gripper_mobile.hand(jnp.asarray(np.r_[q, np.zeros(8)]))),
+                             [p[0], p[2]], atol=1e-6)
+
 # --- scripted controllers ---------------------------------------------------------------
 
 
@@ -183,6 +190,24 @@ def gripper_policy(x, t):
   return jnp.clip(jnp.concatenate([u_hand, jnp.stack([grip, grip])]), -1, 1)
 
 
+def gripper_mobile_policy(x, t):
+  """gripper_policy's grasp, the base following the hand's set point (t < 60); then the
+  base parks at the target's x while the hand servos the block to the target, damped on
+  the block's velocity. (With the base servoing the block's error too, the two servos
+  oscillate against each other, growing.)"""
+  q, b, b_vel = x[:8], x[5:7], x[13:15]
+  low = jnp.stack([b[0], gripper.HALF + gripper.GRASP])
+  hand_star = jnp.where(t < 25, low + jnp.array([0.0, 0.05]), low)
+  target = jnp.asarray(gripper_mobile.TARGET)
+  lift = jnp.stack([0.0, 0.05 * 9.81 / gripper.GEAR_HAND])
+  carry = t >= 60
+  u_hand = jnp.where(carry, 20.0 * (target - b) - 2.0 * b_vel + lift,
+                     20.0 * (hand_star - gripper_mobile.hand(x)))
+  u_base = 20.0 * (jnp.where(carry, target[0], hand_star[0]) - q[0])
+  grip = jnp.where(t < 45, -1.0, 1.0)
+  return jnp.clip(jnp.concatenate([u_base[None], u_hand, jnp.stack([grip, grip])]), -1, 1)
+
+
 def cartpole_policy():
   """Energy pumping (Astrom-Furuta) until the pole is near upright, then LQR. The pump
   saturates, so the cart meets the rail's ends on the way; the centring terms bring it back."""
@@ -230,6 +255,7 @@ def distance(name):
   return {
       "canada2d": lambda x: jnp.linalg.norm(x[2:4] - x[8:10]),
       "gripper": lambda x: jnp.linalg.norm(x[4:6] - jnp.asarray(gripper.TARGET)),
+      "gripper_mobile": lambda x: jnp.linalg.norm(x[5:7] - jnp.asarray(gripper_mobile.TARGET)),
       "cartpole_swingup": lambda x: jnp.linalg.norm(cartpole.tip(x) - jnp.array([0.0, 1.0])),
       "reacher3": reacher,
       "reacher3_single": reacher,
@@ -241,6 +267,7 @@ def distance(name):
 POLICIES = {
     "canada2d": (lambda: canada_policy, 150, canada2d.SUCCESS),  # puck to target at T
     "gripper": (lambda: gripper_policy, 150, gripper.SUCCESS),  # block to target at T
+    "gripper_mobile": (lambda: gripper_mobile_policy, 200, gripper_mobile.SUCCESS),
     "cartpole_swingup": (cartpole_policy, 250, 0.1),  # tip within 10 cm, last 50 steps
     "reacher3": (lambda: reach_policy(reacher3.tip, lambda x, t: x[6:8]), 100, reacher3.RADIUS),
     "reacher3_single": (lambda: reach_policy(reacher3.tip, lambda x, t: x[6:8]), 100,
@@ -249,12 +276,13 @@ POLICIES = {
     "swimmer6": (lambda: swimmer_policy, 250, 0.1),
 }
 HOLD = {"cartpole_swingup": 50}  # steps at the end that must all be within the threshold
-REACH = {"swimmer6"}
-# Random actions never touch canada2d's puck nor lift gripper's block: their specs are also
-# checked through the scripted pushes and grasps, as the largest |x_sim - x_next| over q and
-# over qd. Restarting MJX from (q, qd) drops the solver's warm start; under the gripper's
-# stiff squeeze that moves qd by up to ~2e-2 (float32), q stays within ~2e-4.
-CONTACT_SPEC = {"canada2d": (1e-3, 2e-3), "gripper": (1e-3, 5e-2)}  # success: the distance falls below the threshold at some step
+REACH = {"swimmer6"}  # success: the distance falls below the threshold at some step
+# Random actions never touch canada2d's puck nor lift the grippers' block: their specs are
+# also checked through the scripted pushes and grasps, as the largest |x_sim - x_next| over q
+# and over qd. Restarting MJX from (q, qd) drops the solver's warm start; under the grippers'
+# stiff squeeze that moves qd by up to ~2.5e-2 (float32), q stays within ~3e-4.
+CONTACT_SPEC = {"canada2d": (1e-3, 2e-3), "gripper": (1e-3, 5e-2),
+                "gripper_mobile": (1e-3, 5e-2)}
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -299,3 +327,17 @@ def test_scripted_controller_succeeds_where_random_does_not(name):
   print(name, "scripted", scripted, "random", rand)
   assert np.all(scripted < threshold), (scripted, threshold)
   assert np.all(rand > threshold), (rand, threshold)
+
+
+def test_gripper_mobile_needs_its_base():
+  """The scripted carry with the base left unactuated leaves the block far from the target
+  (0.43 m): the hand reaches only 0.15 m from the base."""
+  task = envs.make("gripper_mobile")
+  spec = task.model
+
+  def f(s, t):
+    return task.step(s, gripper_mobile_policy(spec.state(s), t).at[0].set(0.0)), None
+
+  run = jax.jit(lambda key: spec.state(jax.lax.scan(f, task.reset(key), jnp.arange(200))[0]))
+  d = float(distance("gripper_mobile")(run(jax.random.PRNGKey(3))))
+  assert d > 0.2, d

@@ -8,7 +8,7 @@ and the reward as functions of it, and the simulator restarted from x.
 
 Two families: Brax's environments (`brax_envs.py`) and the paper's task suite written for
 MJX (`suite/`: cart-pole swing-up, 3-link reachers, peg insertion, swimmer, puck hitting,
-a planar gripper).
+a planar gripper, fixed or on a mobile base).
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ distribution and horizon T.
 
 from __future__ import annotations
 
-from jaxnaf.envs.suite import canada2d, cartpole, gripper, peg, reacher3, swimmer6
+from jaxnaf.envs.suite import canada2d, cartpole, gripper, gripper_mobile, peg, reacher3, swimmer6
 from jaxnaf.envs.suite.base import SuiteEnv, TaskDef, make_suite_spec
 
 TASKS: dict[str, TaskDef] = {
@@ -15,6 +15,7 @@ TASKS: dict[str, TaskDef] = {
     "reacher3": reacher3.TASK,
     "reacher3_single": reacher3.TASK_SINGLE,
     "gripper": gripper.TASK,
+    "gripper_mobile": gripper_mobile.TASK,
     "peg": peg.TASK,
     "swimmer6": swimmer6.TASK,
 }
