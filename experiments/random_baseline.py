@@ -5,10 +5,12 @@ each step, all in one compiled program (vmapped; one after another on CPU); an e
 that terminates early (`done`) stops accumulating reward there, as the trainer's
 evaluation does. Prints a Markdown table (mean +- std of the return over episodes, mean
 length) and writes --out.md and --out.json with the command line, rewritten after each
-task so that an interrupted run keeps the tasks it finished.
+task so that an interrupted run keeps the tasks it finished. --merge adds tasks to existing
+results instead: the other tasks' rows stay, and the command line is appended to theirs.
 
     python experiments/random_baseline.py --envs cartpole_swingup,reacher3 --episodes 100 \
         --out experiments/results/random_baseline
+    python experiments/random_baseline.py --envs peg --merge
 """
 
 from __future__ import annotations
@@ -78,6 +80,12 @@ def write(out: str, command: str, seed: int, rows) -> None:
     json.dump(dict(command=command, seed=seed, results=rows), f, indent=1)
 
 
+def merged(old, new):
+  """old's rows with those of new's tasks replaced in place, then new's other rows."""
+  by_env = {r["env"]: r for r in new}
+  return [by_env.pop(r["env"], r) for r in old] + [r for r in new if r["env"] in by_env]
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -88,6 +96,9 @@ def main(argv=None) -> int:
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", default="experiments/results/random_baseline",
                  help="path without extension: writes .md and .json")
+  p.add_argument("--merge", action="store_true",
+                 help="keep the other tasks of an existing --out.json (a task run again "
+                      "replaces its row); the commands are joined by &&")
   args = p.parse_args(argv)
 
   import jax
@@ -99,6 +110,12 @@ def main(argv=None) -> int:
   overrides = {k: int(v) for k, v in (kv.split("=") for kv in args.episodes_for.split(",") if kv)}
   command = "python experiments/random_baseline.py " + shlex.join(argv if argv is not None
                                                                   else sys.argv[1:])
+  old = []
+  if args.merge and os.path.exists(args.out + ".json"):
+    prev = json.load(open(args.out + ".json"))
+    if prev["seed"] != args.seed:
+      p.error(f"--merge: {args.out}.json has seed {prev['seed']}, not {args.seed}")
+    old, command = prev["results"], prev["command"] + " && " + command
   rows = []
   for name in names:
     task = envs.make(name)
@@ -110,8 +127,8 @@ def main(argv=None) -> int:
                      mean_length=float(np.mean(length)), seconds=round(time.time() - t0, 1)))
     print(f"{name}: {rows[-1]['mean']:.2f} +- {rows[-1]['std']:.2f} ({n} episodes, "
           f"{rows[-1]['seconds']} s)", file=sys.stderr, flush=True)
-    write(args.out, command, args.seed, rows)  # after each task: an interrupted run keeps them
-  print(markdown(command, rows))
+    write(args.out, command, args.seed, merged(old, rows))  # an interrupted run keeps them
+  print(markdown(command, merged(old, rows)))
   return 0
 
 
