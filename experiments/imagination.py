@@ -96,11 +96,12 @@ def run_variant(env, label, seeds, episodes, eval_every, extra,
     if ep % (5 * eval_every) == 0:
       print(f"{label}: episode {ep}, test {np.nanmean(test):.2f}, "
             f"{time.perf_counter() - t0:.0f} s", flush=True)
-  return rows, time.perf_counter() - t0
+  return rows, {"wall_s": time.perf_counter() - t0, "device": jax.devices()[0].device_kind}
 
 
 def load_runs(out, variants) -> dict:
-  """{variant: (rows, wall_s)} from the per-run CSVs and walls that runs/ holds."""
+  """{variant: (rows, meta)} from the per-run CSVs and the meta (wall_s, device) that
+  runs/ holds."""
   import glob
 
   result = {}
@@ -112,8 +113,7 @@ def load_runs(out, variants) -> dict:
         rows.append((seed, int(r["episode"]), float(r["env_steps"]), float(r["train_return"]),
                      float(r["test_return"]), float(r.get("imagined", "nan")),
                      float(r.get("fictional_updates", "nan"))))
-    wall = json.load(open(os.path.join(out, "runs", f"{variant}.json")))["wall_s"]
-    result[variant] = (rows, wall)
+    result[variant] = (rows, json.load(open(os.path.join(out, "runs", f"{variant}.json"))))
   return result
 
 
@@ -124,7 +124,7 @@ def summarise(rows_by_variant, out, args) -> None:
 
   os.makedirs(os.path.join(out, "runs"), exist_ok=True)
   table = []
-  for variant, (rows, wall) in rows_by_variant.items():
+  for variant, (rows, meta) in rows_by_variant.items():
     for seed in sorted({r[0] for r in rows}):
       mine = [r for r in rows if r[0] == seed]
       with open(os.path.join(out, "runs", f"{variant}-seed{seed}.csv"), "w", newline="") as f:
@@ -137,9 +137,9 @@ def summarise(rows_by_variant, out, args) -> None:
       table.append({"variant": variant, "seed": seed, "best_test_return": best,
                     "episodes_to_within_5pct": at, "final_test_return": ev[-1][1],
                     "imagined": mine[-1][5], "fictional_updates": mine[-1][6],
-                    "wall_s_all_seeds": wall})
+                    "wall_s_all_seeds": meta["wall_s"], "device": meta.get("device", "?")})
     with open(os.path.join(out, "runs", f"{variant}.json"), "w") as f:
-      json.dump({"wall_s": wall}, f)
+      json.dump(meta, f)
   def ci(v):
     v = np.asarray(v, float)
     return v.mean(), (1.96 * v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else 0.0)
@@ -166,7 +166,7 @@ def summarise(rows_by_variant, out, args) -> None:
            f"Command: `python experiments/imagination.py {shlex.join(sys.argv[1:])}`", "",
            "| variant | best test return (mean ± 95% CI) | episodes to within 5% of best | "
            + (f"episodes to {bar:.2f} (runs that got there) | " if bar is not None else "")
-           + "final test return | wall s (all seeds) | the paper |",
+           + "final test return | wall s (all seeds), device | the paper |",
            "|---|---|---|---|---|---|" + ("---|" if bar is not None else "")]
   for variant in rows_by_variant:
     sel = [r for r in table if r["variant"] == variant]
@@ -179,7 +179,7 @@ def summarise(rows_by_variant, out, args) -> None:
       to_bar = (f"{np.mean(hits):.0f} ({len(hits)}/{len(sel)}) | " if hits
                 else f"- (0/{len(sel)}) | ")
     lines.append(f"| {variant} | {b:.2f} ± {bc:.2f} | {e:.0f} ± {ec:.0f} | {to_bar}"
-                 f"{fin:.2f} ± {fc:.2f} | {sel[0]['wall_s_all_seeds']:.0f} | "
+                 f"{fin:.2f} ± {fc:.2f} | {sel[0]['wall_s_all_seeds']:.0f}, {sel[0]['device']} | "
                  f"{PAPER.get(variant, '')} |")
   lines += ["", "Per run:", "", "| variant | seed | best | episodes to within 5% | final |",
             "|---|---|---|---|---|"]
