@@ -184,6 +184,20 @@ def test_cli_no_pad_refuses_uneven_members(background):
   assert "Traceback" not in text
 
 
+@pytest.mark.parametrize("devices,threads", [("2", "flags1"), ("2", "auto")])
+def test_configure_cpu_makes_the_devices_it_says(devices, threads):
+  """jaxnaf-sweep's CPU setup, in a fresh process: the host device count survives the
+  threading flags (a bare token in XLA_FLAGS once ended XLA's parse before it)."""
+  code = ("from jaxnaf import sweep_cli; n = sweep_cli.configure_cpu(%r, %r); import jax; "
+          "print(n, len(jax.devices()))" % (devices, threads))
+  env = _env()
+  env.pop("XLA_FLAGS", None)
+  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                       timeout=300)
+  assert out.returncode == 0, out.stderr[-2000:]
+  assert out.stdout.split()[-2:] == [devices, devices], out.stdout
+
+
 def test_time_limit_stops_after_a_tested_chunk(swept):
   """time_limit_s=0 ends the run after chunk 1, tested there: the same numbers as the
   full run's first chunk."""

@@ -23,8 +23,9 @@ def configure_threads(setting: str) -> None:
     return
   if setting == "flags1":
     flags = os.environ.get("XLA_FLAGS", "")
-    os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_multi_thread_eigen=false "
-                               "intra_op_parallelism_threads=1").strip()
+    # Only real flags: a bare token (the often-quoted "intra_op_parallelism_threads=1")
+    # ends XLA's parse, so any flag after it, such as the host device count, is lost.
+    os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_multi_thread_eigen=false").strip()
     return
   n = int(setting)
   if n < 1:
