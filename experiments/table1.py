@@ -136,14 +136,20 @@ def main(argv=None) -> int:
     best, budget = loaded[t] = load(task_dirs(args.out, t), args.budget)
     name, p_rand, p_ddpg, p_naf = PAPER[t]
 
+    def num(x, sig):  # sig significant digits, never in e-notation
+      return f"{x:.{sig}g}" if x != x or abs(x) < 10 ** sig else f"{x:.0f}"
+
     def cell(r):
-      return (f"{r['best_mean']:.3g} ± {r['best_ci95']:.2g}",
+      return (f"{num(r['best_mean'], 3)} ± {num(r['best_ci95'], 2)}",
               f"{r['eps_mean']:.0f} ± {r['eps_ci95']:.0f}",
               f"lr {r['lr']:g}, noise {r['noise_scale']:g}")
 
     d, n = best.get("ddpg"), best.get("naf")
     dc, nc = (cell(d) if d else ("-",) * 3), (cell(n) if n else ("-",) * 3)
     winner = who_wins(d["best_mean"], n["best_mean"]) if d and n else "-"
+    if d and n and not winner.startswith("tie") and (
+        abs(d["best_mean"] - n["best_mean"]) < d["best_ci95"] + n["best_ci95"]):
+      winner += " (CIs overlap)"  # nan CIs (one seed) compare False: no claim of overlap
     p_win = who_wins(p_ddpg[0], p_naf[0])
     rnd = random.get(t)
     rnd = f"{rnd['mean']:.3g}" if rnd else "-"
