@@ -95,17 +95,26 @@ def grasp(x):
   return jnp.stack([x[0], x[1] - GRASP])
 
 
+def carry_obs(q, qd, grasp_point, target):
+  """[q but the block angle, cos/sin angle, qd, block - grasp point, target - block]; the
+  block (x, z, angle) is q's last three entries."""
+  b = q[-3:-1]
+  return jnp.concatenate([q[:-1], jnp.stack([jnp.cos(q[-1]), jnp.sin(q[-1])]), qd,
+                          b - grasp_point, jnp.asarray(target) - b])
+
+
+def carry_reward(b, grasp_point, u, target):
+  """The grippers' reward from the block b' and grasp point after the step."""
+  return (-dist(b - jnp.asarray(target)) - 0.1 * dist(grasp_point - b)
+          - 0.01 * jnp.sum(jnp.square(u)))
+
+
 def obs(x):
-  q, qd = x[:7], x[7:14]
-  b = q[4:6]
-  return jnp.concatenate([q[:6], jnp.stack([jnp.cos(q[6]), jnp.sin(q[6])]), qd,
-                          b - grasp(x), jnp.asarray(TARGET) - b])
+  return carry_obs(x[:7], x[7:14], grasp(x), TARGET)
 
 
 def reward(x, u, x_next):
-  b = x_next[4:6]
-  return (-dist(b - jnp.asarray(TARGET)) - 0.1 * dist(grasp(x_next) - b)
-          - 0.01 * jnp.sum(jnp.square(u)))
+  return carry_reward(x_next[4:6], grasp(x_next), u, TARGET)
 
 
 def init(key):

@@ -24,8 +24,8 @@ with eps = 1e-4. Success: the block's centre ends within SUCCESS = 0.01 m of g.
 import jax
 import jax.numpy as jnp
 
-from jaxnaf.envs.suite.base import TaskDef, dist
-from jaxnaf.envs.suite.gripper import GRASP, HALF, HAND_Z0, gripper_xml
+from jaxnaf.envs.suite.base import TaskDef
+from jaxnaf.envs.suite.gripper import GRASP, HALF, HAND_Z0, carry_obs, carry_reward, gripper_xml
 
 TARGET = (0.5, 0.1)  # 8 cm above the block's rest height, ~0.5 m along the floor
 REACH = 0.15  # |hand x - base x|
@@ -57,16 +57,11 @@ def grasp(x):
 
 
 def obs(x):
-  q, qd = x[:8], x[8:16]
-  b = q[5:7]
-  return jnp.concatenate([q[:7], jnp.stack([jnp.cos(q[7]), jnp.sin(q[7])]), qd,
-                          b - grasp(x), jnp.asarray(TARGET) - b])
+  return carry_obs(x[:8], x[8:16], grasp(x), TARGET)
 
 
 def reward(x, u, x_next):
-  b = x_next[5:7]
-  return (-dist(b - jnp.asarray(TARGET)) - 0.1 * dist(grasp(x_next) - b)
-          - 0.01 * jnp.sum(jnp.square(u)))
+  return carry_reward(x_next[5:7], grasp(x_next), u, TARGET)
 
 
 def init(key):
