@@ -171,6 +171,18 @@ def test_truncated_checkpoint_is_one_line_exit_2(reference, env, tmp_path):
   assert "earlier checkpoints: 100, 150" in line
 
 
+def test_error_exit_does_not_wait_for_library_threads(env):
+  """runtime.exit_process(2), the console scripts' exit: what a library thread would print
+  after the one-line error (tensorstore callbacks of a failed restore did) never appears."""
+  code = ("import sys, threading, time; from jaxnaf import runtime; "
+          "threading.Thread(target=lambda: (time.sleep(1), print('late', file=sys.stderr))"
+          ").start(); print('jaxnaf-train: error: x', file=sys.stderr); "
+          "runtime.exit_process(2)")
+  p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                     timeout=60)
+  assert (p.returncode, p.stderr) == (2, "jaxnaf-train: error: x\n")
+
+
 def _main(capsys, *argv):
   """cli.main in this process (--threads auto: no pinning of the test process)."""
   rc = cli.main([*argv, "--threads", "auto"])

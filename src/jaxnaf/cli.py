@@ -412,5 +412,12 @@ def main(argv=None) -> int:
     return 130
 
 
+def entry() -> None:
+  """The console script: main(), then runtime.exit_process."""
+  from jaxnaf import runtime
+
+  runtime.exit_process(main())
+
+
 if __name__ == "__main__":
-  sys.exit(main())
+  entry()

@@ -56,3 +56,20 @@ def idlest_cores(cores: list[int], seconds: float = 0.1) -> list[int]:
   time.sleep(seconds)
   after = busy()
   return sorted(cores, key=lambda c: (after.get(c, 0) - before.get(c, 0), c))
+
+
+def exit_process(code: int) -> None:
+  """Ends a command-line process with `code`.
+
+  A failed orbax restore (a corrupt checkpoint) can leave tensorstore reads in flight whose
+  callbacks later post to a closed asyncio loop and print tracebacks under the one-line
+  error. Every save is synchronous, so after an error nothing is pending: flush and end
+  without waiting for library threads. A clean exit (0) takes the normal path.
+  """
+  import sys
+
+  if code:
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+  sys.exit(code)

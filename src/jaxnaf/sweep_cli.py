@@ -511,5 +511,12 @@ def main(argv=None) -> int:
   return 0
 
 
+def entry() -> None:
+  """The console script: main(), then runtime.exit_process."""
+  from jaxnaf import runtime
+
+  runtime.exit_process(main())
+
+
 if __name__ == "__main__":
-  sys.exit(main())
+  entry()
