@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The Table 1 analogue at a CPU budget: NAF and DDPG, 2 learning rates x 3 seeds each, about
 # 10,000 env steps per member (E episodes of T steps), one jaxnaf-sweep per task and
-# algorithm (2 CPU devices, members looped), then the table. ~70 min on 2 cores.
+# algorithm (2 CPU devices, members looped), then the table. ~90 min on 2 cores.
 #   bash experiments/table1_cpu.sh            # all ten tasks; TASKS="peg:100" for one
 # Then longer runs of one task at one learning rate, TASK:EPISODES:LR:SECONDS[:SEEDS] (SECONDS
 # the --time-limit, SEEDS 3 unless given), each into ${OUT}_TASKEPISODES:
