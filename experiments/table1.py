@@ -61,12 +61,12 @@ def task_dirs(out, task) -> list[str]:
 
 def load(dirs, budget: float | None = None):
   """Per algorithm, its best grid setting over the task's sweeps, judged on the first
-  `budget` episodes (default: the fewest any of these sweeps ran, so sweeps cut short by
-  --time-limit are compared on equal terms).
+  `budget` episodes (default: the fewest any run of these sweeps finished, so sweeps cut
+  short by --time-limit, and runs whose episodes end early, are compared on equal terms).
 
   Returns ({algo: best}, budget); best holds lr, noise_scale, seeds, best_mean/_ci95
-  (best test return), eps_mean/_ci95 (episodes to within 5% of it), curve (episodes [K],
-  test returns [K, seeds]) and the sweep's command.
+  (best test return), eps_mean/_ci95 (episodes to within 5% of it; each seed's own count),
+  curve (episodes [K], the seeds' mean, test returns [K, seeds]) and the sweep's command.
   """
   import numpy as np
 
@@ -78,7 +78,12 @@ def load(dirs, budget: float | None = None):
     meta = json.load(open(os.path.join(d, "sweep.json")))
     evals = list(csv.DictReader(open(os.path.join(d, "evals.csv"))))
     sweeps.append((meta, evals))
-  done = min(max(float(e["episodes"]) for e in ev) for _, ev in sweeps)
+  ran: dict = {}  # (sweep, program, member) -> its episodes, which differ per member where
+  for i, (_, ev) in enumerate(sweeps):  # episodes end early
+    for e in ev:
+      key = (i, e["program"], e["member"])
+      ran[key] = max(ran.get(key, 0.0), float(e["episodes"]))
+  done = min(ran.values())
   budget = done if budget is None else min(budget, done)
   out = {}
   for meta, evals in sweeps:
@@ -88,11 +93,15 @@ def load(dirs, budget: float | None = None):
       if float(e["episodes"]) <= budget:
         groups.setdefault((int(e["program"]), int(e["setting"])), []).append(e)
     for (prog, setting), rows in groups.items():
-      seeds = sorted({int(r["seed"]) for r in rows})
-      eps = sorted({float(r["episodes"]) for r in rows})
-      y = np.array([[float(r["test_return"]) for r in rows if float(r["episodes"]) == x]
-                    for x in eps])  # [K, seeds], seeds in file order at every K
-      per_seed = [paper_metric(eps, y[:, j]) for j in range(y.shape[1])]
+      runs: dict = {}  # seed -> its [(episodes, test return)], in evaluation order
+      for r in rows:
+        runs.setdefault(int(r["seed"]), []).append((float(r["episodes"]),
+                                                    float(r["test_return"])))
+      seeds = sorted(runs)
+      per_seed = [paper_metric(*zip(*runs[s])) for s in seeds]
+      k = min(len(runs[s]) for s in seeds)  # the evaluations every seed has in the budget
+      eps = [float(np.mean([runs[s][i][0] for s in seeds])) for i in range(k)]
+      y = np.array([[runs[s][i][1] for s in seeds] for i in range(k)])  # [K, seeds]
       b, bh = mean_ci([m[0] for m in per_seed])
       at, ath = mean_ci([m[1] for m in per_seed])
       algo = algo_of[prog]

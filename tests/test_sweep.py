@@ -329,3 +329,29 @@ def test_vmapped_and_grouped_members_match_the_loop(swept):
 def test_bad_member_batch_is_named(swept, b):
   with pytest.raises(ValueError, match=r"^member_batch: expected 'auto' or an int in \[1, 4\]"):
     sweep.make(swept[0].trainer, swept[0].members, mesh=None, member_batch=b)
+
+
+def test_each_member_is_tested_on_its_own_episode_count():
+  """Where episodes end early, members finish different numbers of them by the same env
+  step: History, the best/episodes-to-5% metric and evals.csv's episodes are per member
+  (once member 0's count stood for all)."""
+  import types
+
+  cfg = TrainConfig(env="inverted_pendulum", episodes_per_chunk=1, eval_every=1)
+  rates = np.array([1.0, 3.0, 10.0], np.float32)  # episodes per chunk, per member
+  returns = np.array([[1.0, 2.0, 5.0], [3.0, 2.0, 1.0], [0.0, 4.0, 4.0]])  # [K, N]
+
+  def step(state):
+    c = state + 1
+    return c, {"episodes": rates * c, "env_steps": np.full(3, 100.0 * c, np.float32)}
+
+  sw = types.SimpleNamespace(
+      trainer=types.SimpleNamespace(cfg=cfg), init=lambda: 0, compile=lambda s: step,
+      evaluate=lambda s, chunk: returns[chunk][:, None],
+      members=types.SimpleNamespace(valid=np.ones(3, bool)))
+  _, hist = sweep.run(sw, 3)
+  np.testing.assert_array_equal(hist.eval_episodes, np.outer([1, 2, 3], rates))
+  np.testing.assert_array_equal(hist.eval_env_steps, [100, 200, 300])
+  best, at = sweep.member_summary(hist)
+  np.testing.assert_array_equal(best, [3.0, 4.0, 5.0])
+  np.testing.assert_array_equal(at, [2.0, 9.0, 10.0])  # on each member's own clock

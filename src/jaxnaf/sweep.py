@@ -280,7 +280,8 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
 
 class History(NamedTuple):
   metrics: dict  # name -> [chunks, N] numpy
-  eval_episodes: np.ndarray  # [K] training episodes at each evaluation
+  eval_episodes: np.ndarray  # [K, N] each member's training episodes at each evaluation
+  # (they differ per member where episodes end early; env steps never do)
   eval_env_steps: np.ndarray  # [K]
   test_returns: np.ndarray  # [K, N] mean test return per member
   wall_s: float  # training wall time, compile excluded
@@ -332,7 +333,7 @@ def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
                    and time.perf_counter() - t_start >= time_limit_s)
     if done_eps >= next_eval or chunk == n_chunks - 1 or out_of_time:
       test = np.asarray(sw.evaluate(state, chunk)).mean(axis=-1)[valid]
-      evals_ep.append(float(m["episodes"][0]))
+      evals_ep.append(np.asarray(m["episodes"], float))
       evals_steps.append(float(m["env_steps"][0]))
       evals_ret.append(test)
       next_eval = done_eps + eval_every
@@ -343,7 +344,7 @@ def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
     if out_of_time:
       break
   wall = time.perf_counter() - t_start
-  return state, History({k: np.stack(v) for k, v in hist.items()}, np.asarray(evals_ep),
+  return state, History({k: np.stack(v) for k, v in hist.items()}, np.stack(evals_ep),
                         np.asarray(evals_steps), np.stack(evals_ret), wall, compile_s)
 
 
@@ -352,7 +353,7 @@ def member_summary(hist: History) -> tuple[np.ndarray, np.ndarray]:
   Table 1 metric (`trainer.paper_metric`)."""
   from jaxnaf.trainer import paper_metric
 
-  out = [paper_metric(hist.eval_episodes, hist.test_returns[:, i])
+  out = [paper_metric(hist.eval_episodes[:, i], hist.test_returns[:, i])
          for i in range(hist.test_returns.shape[1])]
   return np.asarray([o[0] for o in out]), np.asarray([o[1] for o in out])
 

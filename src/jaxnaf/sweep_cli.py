@@ -371,13 +371,13 @@ def run(args, pl: Plan) -> list[dict]:
       k_eval = 0
       for c in range(chunks_done):
         row = dict(ident, chunk=c, **{k: float(v[c][i]) for k, v in hist.metrics.items()})
-        if (k_eval < len(hist.eval_episodes)
-            and hist.eval_episodes[k_eval] == row["episodes"]):
+        if (k_eval < len(hist.eval_env_steps)
+            and hist.eval_env_steps[k_eval] == row["env_steps"]):
           row["test_return"] = float(hist.test_returns[k_eval, i])
           k_eval += 1
         member_rows.append(row)
       for k in range(len(hist.eval_episodes)):
-        eval_rows.append(dict(ident, episodes=float(hist.eval_episodes[k]),
+        eval_rows.append(dict(ident, episodes=float(hist.eval_episodes[k, i]),
                               env_steps=float(hist.eval_env_steps[k]),
                               test_return=float(hist.test_returns[k, i])))
       summary_rows.append(dict(ident, best_test_return=float(best[i]),
