@@ -12,6 +12,7 @@ import json
 import os
 import subprocess
 import sys
+import types
 
 import jax
 import numpy as np
@@ -335,8 +336,6 @@ def test_each_member_is_tested_on_its_own_episode_count():
   """Where episodes end early, members finish different numbers of them by the same env
   step: History, the best/episodes-to-5% metric and evals.csv's episodes are per member
   (once member 0's count stood for all)."""
-  import types
-
   cfg = TrainConfig(env="inverted_pendulum", episodes_per_chunk=1, eval_every=1)
   rates = np.array([1.0, 3.0, 10.0], np.float32)  # episodes per chunk, per member
   returns = np.array([[1.0, 2.0, 5.0], [3.0, 2.0, 1.0], [0.0, 4.0, 4.0]])  # [K, N]
@@ -355,3 +354,16 @@ def test_each_member_is_tested_on_its_own_episode_count():
   best, at = sweep.member_summary(hist)
   np.testing.assert_array_equal(best, [3.0, 4.0, 5.0])
   np.testing.assert_array_equal(at, [2.0, 9.0, 10.0])  # on each member's own clock
+
+
+def test_cli_plot_takes_members_with_their_own_episode_counts(tmp_path):
+  """curves.png where two members tested at the same steps had done 2 and 7 episodes."""
+  from jaxnaf import sweep_cli
+
+  pl = types.SimpleNamespace(static_swept=[], hp_swept=["lr"], seeds=[0, 1])
+  rows = [dict(program=0, setting=0, member=m, episodes=float(e), test_return=float(y))
+          for m, eps in ((0, (1, 2)), (1, (1, 7))) for e, y in zip(eps, (1.0, 2.0))]
+  path = tmp_path / "curves.png"
+  sweep_cli.plot(str(path), pl, rows, [dict(program=0, setting=0, lr=1e-3)])
+  assert path.stat().st_size > 0
+

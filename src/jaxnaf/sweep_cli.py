@@ -473,13 +473,17 @@ def plot(path, pl, eval_rows, results, top: int = 10):
   keys = _label_keys(pl)
   fig, ax = plt.subplots(figsize=(7, 4.5))
   for i, r in enumerate(results[:top]):
-    rows = [e for e in eval_rows if (e["program"], e["setting"]) == (r["program"], r["setting"])]
-    eps = sorted({e["episodes"] for e in rows})
-    ret = np.array([[e["test_return"] for e in rows if e["episodes"] == x] for x in eps])
+    runs: dict = {}  # member -> its evaluations in order (their episodes differ per member
+    for e in eval_rows:  # where episodes end early; their env steps never do)
+      if (e["program"], e["setting"]) == (r["program"], r["setting"]):
+        runs.setdefault(e["member"], []).append((e["episodes"], e["test_return"]))
+    k = min(len(v) for v in runs.values())
+    eps = np.array([[v[j][0] for v in runs.values()] for j in range(k)]).mean(1)
+    ret = np.array([[v[j][1] for v in runs.values()] for j in range(k)])  # [K, seeds]
     label = " ".join(f"{k}={_fmt(r[k])}" for k in keys)
     ax.plot(eps, ret.mean(1), "o-", ms=2, lw=1.2, color=f"C{i % 10}", label=label)
     ax.fill_between(eps, ret.min(1), ret.max(1), color=f"C{i % 10}", alpha=0.12)
-  ax.set_xlabel("episodes")
+  ax.set_xlabel("episodes (mean over seeds)")
   ax.set_ylabel(f"test return (mean over {len(pl.seeds)} seeds; band min-max)")
   ax.grid(alpha=0.3)
   ax.legend(fontsize=7)
