@@ -11,8 +11,10 @@ Per task and algorithm this takes the setting with the best mean (over seeds) be
 return, as the paper picks the best of its grid per domain, and reports that setting's
 best test return and episodes to within 5% of it (mean ± 95% CI over seeds), beside the
 random agent (`experiments/random_baseline.py`) and the paper's numbers. All of a task's
-sweeps are judged on the same episodes: the fewest any of them ran (sweeps on a rented
-GPU stop at `--time-limit`), or --budget. Writes
+sweeps are judged on the same env steps: the fewest any of their runs made (sweeps on a
+rented GPU stop at `--time-limit`), so on tasks whose episodes end early a run that stays
+up longer is not cut at fewer steps for finishing fewer episodes; or on the first
+--budget episodes of every run. Writes
 results.md and curves.png (test return of each algorithm's chosen setting: mean over
 seeds, 95% CI band) into --out.
 
@@ -60,13 +62,15 @@ def task_dirs(out, task) -> list[str]:
 
 
 def load(dirs, budget: float | None = None):
-  """Per algorithm, its best grid setting over the task's sweeps, judged on the first
-  `budget` episodes (default: the fewest any run of these sweeps finished, so sweeps cut
-  short by --time-limit, and runs whose episodes end early, are compared on equal terms).
+  """Per algorithm, its best grid setting over the task's sweeps, judged on the env steps
+  every run of these sweeps made (the fewest any made, so sweeps cut short by --time-limit
+  compare on equal terms), or with `budget` on each run's first `budget` episodes.
 
-  Returns ({algo: best}, budget); best holds lr, noise_scale, seeds, best_mean/_ci95
+  Returns ({algo: best}, span); best holds lr, noise_scale, seeds, best_mean/_ci95
   (best test return), eps_mean/_ci95 (episodes to within 5% of it; each seed's own count),
-  curve (episodes [K], the seeds' mean, test returns [K, seeds]) and the sweep's command.
+  curve (episodes [K], the seeds' mean, test returns [K, seeds]) and the sweep's command;
+  span: (fewest, most) episodes a run had within the cut, and the cut's env steps (None
+  with `budget`).
   """
   import numpy as np
 
@@ -78,19 +82,26 @@ def load(dirs, budget: float | None = None):
     meta = json.load(open(os.path.join(d, "sweep.json")))
     evals = list(csv.DictReader(open(os.path.join(d, "evals.csv"))))
     sweeps.append((meta, evals))
-  ran: dict = {}  # (sweep, program, member) -> its episodes, which differ per member where
-  for i, (_, ev) in enumerate(sweeps):  # episodes end early
+  by = "episodes" if budget is not None else "env_steps"
+  ran: dict = {}  # (sweep, program, member) -> how far it got
+  for i, (_, ev) in enumerate(sweeps):
     for e in ev:
       key = (i, e["program"], e["member"])
-      ran[key] = max(ran.get(key, 0.0), float(e["episodes"]))
-  done = min(ran.values())
-  budget = done if budget is None else min(budget, done)
+      ran[key] = max(ran.get(key, 0.0), float(e[by]))
+  cut = min(ran.values()) if budget is None else min(budget, min(ran.values()))
+  eps_in: dict = {}  # (sweep, program, member) -> episodes within the cut
+  for i, (_, ev) in enumerate(sweeps):
+    for e in ev:
+      if float(e[by]) <= cut:
+        key = (i, e["program"], e["member"])
+        eps_in[key] = max(eps_in.get(key, 0.0), float(e["episodes"]))
+  span = (min(eps_in.values()), max(eps_in.values()), None if budget is not None else cut)
   out = {}
   for meta, evals in sweeps:
     algo_of = {p["program"]: p["config"]["algo"] for p in meta["programs"]}
     groups: dict = {}
     for e in evals:
-      if float(e["episodes"]) <= budget:
+      if float(e[by]) <= cut:
         groups.setdefault((int(e["program"]), int(e["setting"])), []).append(e)
     for (prog, setting), rows in groups.items():
       runs: dict = {}  # seed -> its [(episodes, test return)], in evaluation order
@@ -110,7 +121,7 @@ def load(dirs, budget: float | None = None):
                          seeds=len(seeds), best_mean=b, best_ci95=bh, eps_mean=at,
                          eps_ci95=ath, curve=(np.asarray(eps), y), command=meta["command"],
                          planned=meta["episodes"])
-  return out, budget
+  return out, span
 
 
 def main(argv=None) -> int:
@@ -120,8 +131,8 @@ def main(argv=None) -> int:
                  help="directory holding one sweep run directory per task")
   p.add_argument("--random", default="experiments/results/random_baseline.json")
   p.add_argument("--budget", type=float, default=None, metavar="EPISODES",
-                 help="judge every sweep on its first EPISODES episodes (default: the "
-                      "fewest any of a task's sweeps ran)")
+                 help="judge every run on its first EPISODES episodes (default: on the "
+                      "fewest env steps any run of a task's sweeps made)")
   args = p.parse_args(argv)
 
   tasks = [t for t in PAPER if task_dirs(args.out, t)]
@@ -133,7 +144,9 @@ def main(argv=None) -> int:
       random[r["env"]] = r
   lines = ["# NAF vs DDPG (the paper's Table 1 layout)", "",
            "Per task and algorithm, the grid setting with the best mean best-test-return; "
-           "best test return and episodes to within 5% of it, mean ± 95% CI over seeds. "
+           "best test return and episodes to within 5% of it, mean ± 95% CI over seeds, "
+           "every run judged on the same env steps (episodes: the range the runs finished "
+           "in them, where episodes end early). "
            "Ours and the paper's rewards are on different scales (other task definitions), "
            "so compare the pattern, not the numbers.", "",
            "| task | episodes | random | DDPG best | DDPG episodes "
@@ -142,7 +155,8 @@ def main(argv=None) -> int:
            "|---|---|---|---|---|---|---|---|---|---|---|"]
   commands, loaded = [], {}
   for t in tasks:
-    best, budget = loaded[t] = load(task_dirs(args.out, t), args.budget)
+    best, (lo, hi, _) = loaded[t] = load(task_dirs(args.out, t), args.budget)
+    budget = f"{lo:.0f}" if lo == hi else f"{lo:.0f}-{hi:.0f}"  # runs end episodes early
     name, p_rand, p_ddpg, p_naf = PAPER[t]
 
     def num(x, sig):  # sig significant digits, never in e-notation
@@ -162,7 +176,7 @@ def main(argv=None) -> int:
     p_win = who_wins(p_ddpg[0], p_naf[0])
     rnd = random.get(t)
     rnd = f"{rnd['mean']:.3g}" if rnd else "-"
-    lines.append(f"| {t} | {budget:.0f} | {rnd} | {dc[0]} | {dc[1]} | {dc[2]} | {nc[0]} | "
+    lines.append(f"| {t} | {budget} | {rnd} | {dc[0]} | {dc[1]} | {dc[2]} | {nc[0]} | "
                  f"{nc[1]} | {nc[2]} | {winner} | {name}: {p_rand}, {p_ddpg[0]} ({p_ddpg[1]}), "
                  f"{p_naf[0]} ({p_naf[1]}), {p_win} |")
     commands += [f"- {t}, {a}: `{b['command']}`" for a, b in sorted(best.items())]

@@ -21,9 +21,10 @@ def table1():
   return mod
 
 
-def _sweep(d, algo, curves, episodes):
+def _sweep(d, algo, curves, episodes, per_eval=None):
   """A jaxnaf-sweep directory: curves {(setting, lr, noise): {seed: [returns]}}, tested
-  every 5 episodes."""
+  every 500 env steps, after 5 episodes of 100 steps (or per_eval[seed] episodes, where
+  episodes end early)."""
   os.makedirs(d)
   json.dump({"command": f"jaxnaf-sweep --algo {algo}", "episodes": episodes,
              "programs": [{"program": 0, "config": {"algo": algo}}]},
@@ -31,12 +32,13 @@ def _sweep(d, algo, curves, episodes):
   with open(os.path.join(d, "evals.csv"), "w", newline="") as f:
     w = csv.writer(f)
     w.writerow(["program", "member", "setting", "seed", "lr", "noise_scale", "episodes",
-                "test_return"])
+                "env_steps", "test_return"])
     m = 0
     for (setting, lr, noise), seeds in curves.items():
       for seed, ys in seeds.items():
         for k, y in enumerate(ys):
-          w.writerow([0, m, setting, seed, lr, noise, 5 * (k + 1), y])
+          n = (per_eval or {}).get(seed, 5)
+          w.writerow([0, m, setting, seed, lr, noise, n * (k + 1), 500 * (k + 1), y])
         m += 1
   open(os.path.join(d, "results.csv"), "w").write("program\n")
 
@@ -50,8 +52,8 @@ def test_common_budget_best_setting_and_metric(tmp_path, table1):
       (0, 1e-3, 0.3): {0: [-6, -5, -4, -3, 10, 10], 1: [-6, -5, -4, -3, 10, 10]},
       (1, 1e-4, 0.1): {0: [-4, -3, -2.5, -2.5, -2.5, -2.5],
                        1: [-4, -3, -3, -3, -3, -3]}}, 200)
-  best, budget = table1.load(table1.task_dirs(str(tmp_path), "peg"))
-  assert budget == 20
+  best, span = table1.load(table1.task_dirs(str(tmp_path), "peg"))
+  assert span == (20, 20, 2000)
   n, d = best["naf"], best["ddpg"]
   assert (n["lr"], n["noise_scale"], n["seeds"]) == (1e-3, 0.1, 2)
   assert n["best_mean"] == pytest.approx(-1.01)  # bests -1 and -1.02
@@ -61,13 +63,30 @@ def test_common_budget_best_setting_and_metric(tmp_path, table1):
   assert n["curve"][1].shape == (4, 2)
   assert table1.who_wins(d["best_mean"], n["best_mean"]) == "NAF"
   # A budget over what every sweep ran is clipped to it.
-  _, b30 = table1.load(table1.task_dirs(str(tmp_path), "peg"), budget=30)
-  assert b30 == 20
+  _, s30 = table1.load(table1.task_dirs(str(tmp_path), "peg"), budget=30)
+  assert s30 == (20, 20, None)
   assert table1.main(["--out", str(tmp_path), "--random", str(tmp_path / "none.json"),
                       "--budget", "15"]) == 0
   text = open(tmp_path / "results.md").read()
   assert "| peg | 15 |" in text and "jaxnaf-sweep --algo naf" in text
   assert os.path.exists(tmp_path / "curves.png")
+
+
+def test_runs_whose_episodes_end_early_share_env_steps(tmp_path, table1):
+  """Walker-like: NAF's runs fall often (20 episodes per test), DDPG's stay up (2): both
+  made 2,000 steps, so all four tests of each count, each on the run's own episodes."""
+  _sweep(tmp_path / "walker2d-naf", "naf", {(0, 1e-3, 0.3): {0: [1, 5, 2, 2], 1: [1, 1, 4, 2]}},
+         40, per_eval={0: 20, 1: 10})
+  _sweep(tmp_path / "walker2d-ddpg", "ddpg", {(0, 1e-3, 0.3): {0: [1, 2, 3, 9], 1: [1, 2, 3, 7]}},
+         40, per_eval={0: 2, 1: 2})
+  best, span = table1.load(table1.task_dirs(str(tmp_path), "walker2d"))
+  assert span == (8, 80, 2000)
+  n, d = best["naf"], best["ddpg"]
+  assert (n["best_mean"], n["eps_mean"]) == (pytest.approx(4.5), pytest.approx(35))  # 40, 30
+  assert (d["best_mean"], d["eps_mean"]) == (pytest.approx(8), pytest.approx(8))
+  assert n["curve"][0].tolist() == [15, 30, 45, 60]  # the seeds' mean episodes per test
+  assert table1.main(["--out", str(tmp_path), "--random", str(tmp_path / "none.json")]) == 0
+  assert "| walker2d | 8-80 |" in open(tmp_path / "results.md").read()
 
 
 def test_who_wins_tie_rule(table1):
