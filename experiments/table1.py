@@ -74,7 +74,7 @@ def load(dirs, budget: float | None = None):
   """
   import numpy as np
 
-  from jaxnaf.sweep import mean_ci
+  from jaxnaf.sweep import aligned_curve, mean_ci
   from jaxnaf.trainer import paper_metric
 
   sweeps = []
@@ -83,19 +83,15 @@ def load(dirs, budget: float | None = None):
     evals = list(csv.DictReader(open(os.path.join(d, "evals.csv"))))
     sweeps.append((meta, evals))
   by = "episodes" if budget is not None else "env_steps"
-  ran: dict = {}  # (sweep, program, member) -> how far it got
+  runs_of: dict = {}  # (sweep, program, member) -> its [(by, episodes)]
   for i, (_, ev) in enumerate(sweeps):
     for e in ev:
-      key = (i, e["program"], e["member"])
-      ran[key] = max(ran.get(key, 0.0), float(e[by]))
-  cut = min(ran.values()) if budget is None else min(budget, min(ran.values()))
-  eps_in: dict = {}  # (sweep, program, member) -> episodes within the cut
-  for i, (_, ev) in enumerate(sweeps):
-    for e in ev:
-      if float(e[by]) <= cut:
-        key = (i, e["program"], e["member"])
-        eps_in[key] = max(eps_in.get(key, 0.0), float(e["episodes"]))
-  span = (min(eps_in.values()), max(eps_in.values()), None if budget is not None else cut)
+      runs_of.setdefault((i, e["program"], e["member"]), []).append(
+          (float(e[by]), float(e["episodes"])))
+  cut = min(max(v) for v in runs_of.values())[0]
+  cut = cut if budget is None else min(budget, cut)
+  eps_in = [max(ep for x, ep in v if x <= cut) for v in runs_of.values()]
+  span = (min(eps_in), max(eps_in), None if budget is not None else cut)
   out = {}
   for meta, evals in sweeps:
     algo_of = {p["program"]: p["config"]["algo"] for p in meta["programs"]}
@@ -110,9 +106,7 @@ def load(dirs, budget: float | None = None):
                                                     float(r["test_return"])))
       seeds = sorted(runs)
       per_seed = [paper_metric(*zip(*runs[s])) for s in seeds]
-      k = min(len(runs[s]) for s in seeds)  # the evaluations every seed has in the budget
-      eps = [float(np.mean([runs[s][i][0] for s in seeds])) for i in range(k)]
-      y = np.array([[runs[s][i][1] for s in seeds] for i in range(k)])  # [K, seeds]
+      eps, y = aligned_curve([runs[s] for s in seeds])  # [K], [K, seeds]
       b, bh = mean_ci([m[0] for m in per_seed])
       at, ath = mean_ci([m[1] for m in per_seed])
       algo = algo_of[prog]

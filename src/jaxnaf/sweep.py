@@ -358,6 +358,15 @@ def member_summary(hist: History) -> tuple[np.ndarray, np.ndarray]:
   return np.asarray([o[0] for o in out]), np.asarray([o[1] for o in out])
 
 
+def aligned_curve(runs) -> tuple[np.ndarray, np.ndarray]:
+  """runs: per seed, its [(episodes, test return)] in evaluation order -> (episodes [K], the
+  seeds' mean; test returns [K, seeds]) over the K evaluations every seed has. Seeds are
+  tested at the same env steps, but where episodes end early their episode counts differ."""
+  k = min(len(v) for v in runs)
+  a = np.array([[v[j] for v in runs] for j in range(k)], float)  # [K, seeds, 2]
+  return a[..., 0].mean(1), a[..., 1]
+
+
 def mean_ci(x, confidence: float = 0.95) -> tuple[float, float]:
   """Mean and the half-width of its Student-t confidence interval (nan for one value)."""
   x = np.asarray(x, float)

@@ -468,18 +468,17 @@ def plot(path, pl, eval_rows, results, top: int = 10):
 
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
-  import numpy as np
+
+  from jaxnaf.sweep import aligned_curve
 
   keys = _label_keys(pl)
   fig, ax = plt.subplots(figsize=(7, 4.5))
   for i, r in enumerate(results[:top]):
-    runs: dict = {}  # member -> its evaluations in order (their episodes differ per member
-    for e in eval_rows:  # where episodes end early; their env steps never do)
+    runs: dict = {}  # member -> its evaluations in order
+    for e in eval_rows:
       if (e["program"], e["setting"]) == (r["program"], r["setting"]):
         runs.setdefault(e["member"], []).append((e["episodes"], e["test_return"]))
-    k = min(len(v) for v in runs.values())
-    eps = np.array([[v[j][0] for v in runs.values()] for j in range(k)]).mean(1)
-    ret = np.array([[v[j][1] for v in runs.values()] for j in range(k)])  # [K, seeds]
+    eps, ret = aligned_curve(list(runs.values()))  # [K], [K, seeds]
     label = " ".join(f"{k}={_fmt(r[k])}" for k in keys)
     ax.plot(eps, ret.mean(1), "o-", ms=2, lw=1.2, color=f"C{i % 10}", label=label)
     ax.fill_between(eps, ret.min(1), ret.max(1), color=f"C{i % 10}", alpha=0.12)
