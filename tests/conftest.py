@@ -12,11 +12,13 @@ when the check happens). Once networks.py broadcasts explicitly, set
 from __future__ import annotations
 
 import functools
+import os
 import types
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
@@ -26,6 +28,25 @@ from jaxnaf.learner import Learner  # noqa: E402
 from jaxnaf.replay import Transition  # noqa: E402
 
 SRC_NEEDS_RANK_PROMOTION = True
+
+
+@pytest.hookimpl(trylast=True)  # after pytest's tmp_path plugin has configured
+def pytest_configure(config):
+  """One persistent compilation cache for the whole run, shared by the xdist workers and by
+  every command a test starts as a subprocess (through JAXNAF_COMPILE_CACHE): a program
+  that several tests build (the same task, config and shapes) compiles once per run. It
+  lives in this run's pytest temporary directory (the parent of a worker's basetemp), so
+  every run starts with an empty cache and pytest's rotation of old runs removes it."""
+  from jaxnaf import compile_cache
+
+  base = config.option.basetemp
+  if os.environ.get("PYTEST_XDIST_WORKER") and base:
+    root = os.path.dirname(os.path.abspath(base))  # the controller's basetemp
+  else:
+    root = str(config._tmp_path_factory.getbasetemp())
+  path = os.path.join(root, "xla-cache")
+  os.environ[compile_cache.ENV] = path
+  compile_cache.enable(path=path)
 
 
 def lenient(fn):

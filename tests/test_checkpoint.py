@@ -42,11 +42,9 @@ WALL = ("wall_s", "env_steps_per_s")  # the only metrics that depend on the cloc
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
-  cache = tmp_path_factory.mktemp("xla-cache")
-  return dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(cache),
-              JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-              JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+def env():
+  """The subprocesses' environment: the run's shared compile cache (conftest) included."""
+  return dict(os.environ)
 
 
 def _cli(env, *args, timeout=600):

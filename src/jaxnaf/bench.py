@@ -38,7 +38,7 @@ def _measure(args) -> dict:
   import jax.numpy as jnp
   import numpy as np
 
-  from jaxnaf import replay, trainer
+  from jaxnaf import compile_cache, replay, trainer
   from jaxnaf.config import HParams, TrainConfig
 
   cfg = TrainConfig(env=args.env, backend=args.backend, algo=args.algo, horizon=args.horizon,
@@ -65,8 +65,10 @@ def _measure(args) -> dict:
 
   state = jax.jit(tr.init)(jax.random.PRNGKey(0), hp)
   t0 = time.perf_counter()
-  step = jax.jit(tr.train_step, donate_argnums=0).lower(state).compile()
+  with compile_cache.Watch() as cached:
+    step = jax.jit(tr.train_step, donate_argnums=0).lower(state).compile()
   out["compile_s"] = time.perf_counter() - t0
+  out["compile_from_cache"] = cached.all_cached
 
   # Fill past the warm-up once so every timed chunk runs I updates per step; with a model,
   # also past the first refit (n episodes), so every timed chunk imagines.
@@ -185,7 +187,7 @@ def _measure_sweep(args, sizes) -> list[dict]:
   import jax
   import numpy as np
 
-  from jaxnaf import sweep, trainer
+  from jaxnaf import compile_cache, sweep, trainer
   from jaxnaf.config import HParams, TrainConfig
 
   cfg = TrainConfig(env=args.env, backend=args.backend, algo=args.algo, horizon=args.horizon,
@@ -206,7 +208,8 @@ def _measure_sweep(args, sizes) -> list[dict]:
     state = sw.init()
     jax.block_until_ready(state)
     t0 = time.perf_counter()
-    step = sw.compile(state)
+    with compile_cache.Watch() as cached:
+      step = sw.compile(state)  # the step and the test episodes
     compile_s = time.perf_counter() - t0
     state, _ = step(state)  # past the warm-up: every timed chunk runs I updates per step
     jax.block_until_ready(state)
@@ -219,7 +222,7 @@ def _measure_sweep(args, sizes) -> list[dict]:
     chunk_s = float(np.median(times))
     res = {"members": n, "padded_members": sw.members.n, "devices": sw.devices,
            "member_batch": sw.member_batch,
-           "compile_s": compile_s, "chunk_s": chunk_s,
+           "compile_s": compile_s, "compile_from_cache": cached.all_cached, "chunk_s": chunk_s,
            "aggregate_env_steps_per_s": n * tr.steps_per_chunk / chunk_s,
            "per_member_env_steps_per_s": tr.steps_per_chunk / chunk_s}
     if n == sizes[0]:
@@ -325,11 +328,18 @@ def main(argv=None) -> int:
                  help="sweep mode: CPU layouts to compare (" + ", ".join(LAYOUTS) + ")")
   p.add_argument("--compare-sizes", default="1,16",
                  help="sweep mode: sizes measured for the layouts after the first")
+  p.add_argument("--compile-cache", action="store_true",
+                 help="use the persistent compilation cache (jaxnaf.compile_cache); off by "
+                      "default here, unlike the other commands, because compile_s is one of "
+                      "the figures measured")
   p.add_argument("--member-batch", default="auto", help=argparse.SUPPRESS)  # set per layout
   p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
   args = p.parse_args(argv)
 
   argv = list(argv if argv is not None else sys.argv[1:])
+  if args.worker:
+    from jaxnaf import compile_cache
+    compile_cache.enable(disable=not args.compile_cache)
   if args.worker and args.sweep_sizes:
     from jaxnaf import runtime
     runtime.configure_threads(args.threads)

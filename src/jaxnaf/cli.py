@@ -25,6 +25,7 @@ import sys
 import threading
 import time
 
+from jaxnaf import compile_cache
 from jaxnaf.config import ALGOS, BACKENDS, EXPLORATIONS, MODELS, HParams, TrainConfig
 
 # Per-task training length when --episodes is not given (episodes of T steps).
@@ -134,6 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
   run.add_argument("--threads", default="1",
                    help="XLA CPU threading: 1 = pin to one core (fastest at these sizes), "
                         "auto = XLA's default, N = pin to N cores")
+  run.add_argument("--no-compile-cache", dest="compile_cache", action="store_false",
+                   help=compile_cache.FLAG_HELP)
   run.add_argument("--quiet", action="store_true", help="no progress bar")
   run.add_argument("--list-envs", action="store_true", help="print the tasks and exit")
   return p
@@ -311,10 +314,12 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals) -> int:
            f"of {T} steps -> {run_dir}" + (f" (resumed at chunk {chunk})" if resume else ""))
 
   t0 = time.perf_counter()
-  if not resume:
-    state = jax.jit(tr.init)(key, hp)
-  step, evaluate = compile_fns(tr, state)
-  log.info(f"compiled in {time.perf_counter() - t0:.1f} s")
+  with compile_cache.Watch() as cached:
+    if not resume:
+      state = jax.jit(tr.init)(key, hp)
+    step, evaluate = compile_fns(tr, state)
+  how = cached.describe()
+  log.info(f"compiled in {time.perf_counter() - t0:.1f} s" + (f" ({how})" if how else ""))
   eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
 
   evals = [tuple(e) for e in progress["evals"]]  # (episodes, env_steps, test return)
@@ -394,6 +399,7 @@ def main(argv=None) -> int:
       cfg, hp = resumed_config(args, argv, cfg, hp)
     from jaxnaf import runtime
     runtime.configure_threads(args.threads)
+    compile_cache.enable(disable=not args.compile_cache)
     cfg.validate()
     hp.validate()
     return run(args, cfg, hp)

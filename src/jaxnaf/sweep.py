@@ -262,14 +262,16 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
   else:
     eval_fn = jax.jit(eval_members)
 
-  def evaluate(state: TrainState, chunk) -> jax.Array:
-    return eval_fn(state, seeds, jnp.asarray(chunk, jnp.int32))
-
   executables = {}
 
+  def evaluate(state: TrainState, chunk) -> jax.Array:
+    return executables.get("eval", eval_fn)(state, seeds, jnp.asarray(chunk, jnp.int32))
+
   def compile_step(state: TrainState):
+    """The compiled train_step; compiles the test episodes too (without running them)."""
     if "step" not in executables:
       executables["step"] = step_fn.lower(state).compile()
+      executables["eval"] = eval_fn.lower(state, seeds, jnp.zeros((), jnp.int32)).compile()
     return executables["step"]
 
   return Sweep(tr, m, mesh, init, step_fn, evaluate, compile_step, member_batch)
@@ -311,8 +313,7 @@ def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
   eval_every = cfg.eval_every if eval_every is None else eval_every
   t0 = time.perf_counter()
   state = sw.init() if state is None else state
-  step = sw.compile(state)
-  jax.block_until_ready(sw.evaluate(state, 0))  # compiles the test episodes
+  step = sw.compile(state)  # the step and the test episodes; a no-op if done already
   compile_s = time.perf_counter() - t0
   hist: dict[str, list] = {}
   evals_ep, evals_steps, evals_ret = [], [], []

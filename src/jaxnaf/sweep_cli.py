@@ -24,7 +24,7 @@ import os
 import sys
 import time
 
-from jaxnaf import cli
+from jaxnaf import cli, compile_cache
 from jaxnaf.config import HParams, TrainConfig
 
 PROG = "jaxnaf-sweep"
@@ -94,6 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
   r.add_argument("--save-params", action="store_true",
                  help="write each program's final parameters, leaves [members, ...], to "
                       "params-P.npz (leaf order: jax.tree.leaves)")
+  r.add_argument("--no-compile-cache", dest="compile_cache", action="store_false",
+                 help=compile_cache.FLAG_HELP)
   r.add_argument("--quiet", action="store_true", help="no progress bar")
   return p
 
@@ -333,8 +335,8 @@ def run(args, pl: Plan) -> list[dict]:
            else f"looped {sw.member_batch} at a time"))
     state = sw.init()
     exe_t0 = time.perf_counter()
-    sw.compile(state)
-    jax.block_until_ready(sw.evaluate(state, 0))
+    with compile_cache.Watch() as cached:
+      sw.compile(state)
     compile_s = time.perf_counter() - exe_t0
     t_run[0] = time.perf_counter()
     try:
@@ -353,6 +355,7 @@ def run(args, pl: Plan) -> list[dict]:
     chunks_done = len(hist.metrics["env_steps"])
     programs.append({"episodes_done": float(hist.metrics["episodes"][-1][0]),
                      "stopped_at_time_limit": chunks_done < n_chunks, "program": p_i, "config": dataclasses.asdict(cfg), "compile_s": compile_s,
+                     "compile_from_cache": cached.all_cached,
                      "wall_s": hist.wall_s, "members": members.n,
                      "padded_members": sw.members.n, "devices": sw.devices,
                      "aggregate_env_steps_per_s": env_steps * members.n / hist.wall_s,
@@ -361,7 +364,8 @@ def run(args, pl: Plan) -> list[dict]:
     if chunks_done < n_chunks:
       say(f"{tag}: time limit: stopped after {chunks_done}/{n_chunks} chunks "
           f"({programs[-1]['episodes_done']:.0f} episodes)")
-    say(f"{tag}: compiled in {compile_s:.1f} s, trained in {hist.wall_s:.1f} s "
+    how = cached.describe()
+    say(f"{tag}: compiled in {compile_s:.1f} s{f' ({how})' if how else ''}, trained in {hist.wall_s:.1f} s "
         f"({programs[-1]['aggregate_env_steps_per_s']:.0f} env-steps/s aggregate)")
     hp_names = HParams._fields
     for i in range(members.n):
@@ -496,6 +500,7 @@ def main(argv=None) -> int:
   try:
     args = build_parser().parse_args(argv)
     configure_cpu(args.devices, args.threads)  # before JAX starts its CPU client
+    compile_cache.enable(disable=not args.compile_cache)
     pl = plan(args)
     run(args, pl)
   except (ValueError, UsageError, cli.UsageError) as e:

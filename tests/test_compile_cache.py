@@ -1,0 +1,101 @@
+"""The persistent compilation cache: where it lives, how it is turned off, and that a second
+identical `jaxnaf-train` loads its programs from it and gives the cold run's results bit for
+bit (each run a subprocess with a cache directory of this test's own)."""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jaxnaf import checkpoint, cli, compile_cache
+
+RUN = ["--env", "inverted_pendulum", "--horizon", "20", "--hidden", "16,16",
+       "--buffer-capacity", "1000", "--batch-size", "8", "--updates-per-step", "1",
+       "--eval-every", "2", "--eval-episodes", "2", "--episodes", "6", "--seed", "3",
+       "--quiet"]
+WALL = ("wall_s", "env_steps_per_s")
+
+
+def test_directory_follows_the_environment(monkeypatch, tmp_path):
+  monkeypatch.delenv(compile_cache.ENV, raising=False)
+  monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+  assert compile_cache.directory() == str(tmp_path / "xdg" / "jaxnaf" / "xla")
+  monkeypatch.delenv("XDG_CACHE_HOME")
+  monkeypatch.setenv("HOME", str(tmp_path / "home"))
+  assert compile_cache.directory() == str(tmp_path / "home" / ".cache" / "jaxnaf" / "xla")
+  monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "mine"))
+  assert compile_cache.directory() == str(tmp_path / "mine")
+  assert compile_cache.directory(disable=True) is None
+  for off in ("off", "0", "OFF", "none"):
+    monkeypatch.setenv(compile_cache.ENV, off)
+    assert compile_cache.directory() is None
+
+
+def test_flag_parses_and_every_command_documents_it(capsys):
+  assert cli.parse(["--no-compile-cache"])[0].compile_cache is False
+  assert cli.parse([])[0].compile_cache is True
+  from jaxnaf import bench, sweep_cli
+
+  assert sweep_cli.build_parser().parse_args(["--no-compile-cache"]).compile_cache is False
+  for main in (cli.main, sweep_cli.main, bench.main):
+    with pytest.raises(SystemExit):
+      main(["--help"])
+    assert "compile-cache" in capsys.readouterr().out
+
+
+def _train(tmp_path, name, cache, *extra):
+  env = dict(os.environ)
+  env[compile_cache.ENV] = str(cache)
+  p = subprocess.run([sys.executable, "-m", "jaxnaf.cli", *RUN, *extra, "--run-dir",
+                      str(tmp_path / name)], capture_output=True, text=True, env=env,
+                     timeout=600)
+  assert p.returncode == 0, p.stderr[-3000:]
+  (line,) = [ln for ln in p.stdout.splitlines() if "compiled in" in ln]
+  return line
+
+
+def _rows(run_dir):
+  with open(run_dir / "metrics.csv", newline="") as f:
+    return [{k: v for k, v in r.items() if k not in WALL} for r in csv.DictReader(f)]
+
+
+def test_second_run_loads_from_the_cache_and_matches_the_cold_run_bit_for_bit(tmp_path):
+  cache = tmp_path / "xla"
+  cold = _train(tmp_path, "cold", cache)
+  assert "(not in the compile cache yet)" in cold, cold
+  entries = [f for f in os.listdir(cache) if f.endswith("-cache")]
+  assert entries, os.listdir(cache)
+  warm = _train(tmp_path, "warm", cache)
+  assert "(from the compile cache)" in warm, warm
+  assert sorted(f for f in os.listdir(cache) if f.endswith("-cache")) == sorted(entries)
+
+  assert _rows(tmp_path / "cold") == _rows(tmp_path / "warm")
+  a, _ = checkpoint.read(str(tmp_path / "cold"))
+  b, _ = checkpoint.read(str(tmp_path / "warm"))
+  assert a.keys() == b.keys() and len(a) > 50
+  for k in a:
+    assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k], equal_nan=True), k
+
+  # Off: nothing read or written, and the line says nothing of a cache.
+  line = _train(tmp_path, "off", cache, "--no-compile-cache")
+  assert "cache" not in line, line
+  assert sorted(f for f in os.listdir(cache) if f.endswith("-cache")) == sorted(entries)
+
+
+def test_unusable_cache_directory_warns_and_trains(tmp_path):
+  blocker = tmp_path / "a-file"
+  blocker.write_text("")
+  env = dict(os.environ)
+  env[compile_cache.ENV] = str(blocker / "xla")  # under a file: cannot be created
+  p = subprocess.run([sys.executable, "-m", "jaxnaf.cli", *RUN, "--episodes", "1",
+                      "--run-dir", str(tmp_path / "run")], capture_output=True, text=True,
+                     env=env, timeout=600)
+  assert p.returncode == 0, p.stderr[-3000:]
+  (warning,) = [ln for ln in p.stderr.splitlines() if "compile cache off" in ln]
+  assert warning.startswith("jaxnaf: warning: compile cache off (") and str(blocker) in warning
+  assert (tmp_path / "run" / "summary.json").exists()
