@@ -15,10 +15,20 @@ import functools
 import os
 import types
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-import pytest
+# XLA's classic CPU fusion emitters compile these programs about twice as fast as the
+# default (newer) emitters, whose code runs faster: the trade the suite wants, since it
+# compiles far more than it runs. Set before JAX starts its CPU client, and inherited by
+# every command a test starts. What a test checks does not depend on the emitter;
+# test_compile_cache.py's cold/cached pair runs with the default emitters, so the
+# programs users run are still trained and compared end to end.
+TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false"
+if TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 

@@ -48,9 +48,17 @@ def test_flag_parses_and_every_command_documents_it(capsys):
     assert "compile-cache" in capsys.readouterr().out
 
 
-def _train(tmp_path, name, cache, *extra):
+def _train(tmp_path, name, cache, *extra, default_emitters=False):
+  """jaxnaf-train in a subprocess with its own cache; returns its "compiled in" line.
+
+  default_emitters: without the suite's TEST_XLA_FLAGS (conftest), i.e. the programs a
+  user's run compiles."""
+  from conftest import TEST_XLA_FLAGS
+
   env = dict(os.environ)
   env[compile_cache.ENV] = str(cache)
+  if default_emitters:
+    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "").replace(TEST_XLA_FLAGS, "").strip()
   p = subprocess.run([sys.executable, "-m", "jaxnaf.cli", *RUN, *extra, "--run-dir",
                       str(tmp_path / name)], capture_output=True, text=True, env=env,
                      timeout=600)
@@ -66,11 +74,11 @@ def _rows(run_dir):
 
 def test_second_run_loads_from_the_cache_and_matches_the_cold_run_bit_for_bit(tmp_path):
   cache = tmp_path / "xla"
-  cold = _train(tmp_path, "cold", cache)
+  cold = _train(tmp_path, "cold", cache, default_emitters=True)
   assert "(not in the compile cache yet)" in cold, cold
   entries = [f for f in os.listdir(cache) if f.endswith("-cache")]
   assert entries, os.listdir(cache)
-  warm = _train(tmp_path, "warm", cache)
+  warm = _train(tmp_path, "warm", cache, default_emitters=True)
   assert "(from the compile cache)" in warm, warm
   assert sorted(f for f in os.listdir(cache) if f.endswith("-cache")) == sorted(entries)
 
@@ -82,20 +90,21 @@ def test_second_run_loads_from_the_cache_and_matches_the_cold_run_bit_for_bit(tm
     assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k], equal_nan=True), k
 
   # Off: nothing read or written, and the line says nothing of a cache.
-  line = _train(tmp_path, "off", cache, "--no-compile-cache")
+  line = _train(tmp_path, "off", cache, "--no-compile-cache", "--episodes", "1")
   assert "cache" not in line, line
   assert sorted(f for f in os.listdir(cache) if f.endswith("-cache")) == sorted(entries)
 
 
-def test_unusable_cache_directory_warns_and_trains(tmp_path):
+def test_unusable_cache_directory_is_one_warning_and_the_cache_off(tmp_path):
   blocker = tmp_path / "a-file"
   blocker.write_text("")
   env = dict(os.environ)
   env[compile_cache.ENV] = str(blocker / "xla")  # under a file: cannot be created
-  p = subprocess.run([sys.executable, "-m", "jaxnaf.cli", *RUN, "--episodes", "1",
-                      "--run-dir", str(tmp_path / "run")], capture_output=True, text=True,
-                     env=env, timeout=600)
+  code = ("from jaxnaf import compile_cache; import jax; print(compile_cache.enable()); "
+          "print(jax.jit(lambda x: x + 1)(1))")
+  p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                     timeout=300)
   assert p.returncode == 0, p.stderr[-3000:]
-  (warning,) = [ln for ln in p.stderr.splitlines() if "compile cache off" in ln]
+  assert p.stdout.split() == ["None", "2"]
+  (warning,) = [ln for ln in p.stderr.splitlines() if "compile cache" in ln]
   assert warning.startswith("jaxnaf: warning: compile cache off (") and str(blocker) in warning
-  assert (tmp_path / "run" / "summary.json").exists()

@@ -4,6 +4,7 @@ observations of the advertised size; unknown names and backends get clear errors
 import jax
 import numpy as np
 import pytest
+from rollouts import KEYS, STEPS, random_rollouts
 
 from jaxnaf import envs
 
@@ -15,31 +16,17 @@ def _allow_brax_broadcasting():
     yield
 
 
-STEPS = 3
-
-
 @pytest.mark.parametrize("name", envs.names())
 def test_task_resets_and_steps_under_jit_and_vmap(name):
   task = envs.make(name)
   assert task.backend in envs.backends(name)
   assert task.action_low.shape == task.action_high.shape == (task.action_size,)
   assert np.all(task.action_low < task.action_high)
-
-  def rollout(key):
-    k_reset, k_u = jax.random.split(key)
-    s0 = task.reset(k_reset)
-
-    def f(s, k):
-      u = jax.random.uniform(k, (task.action_size,), minval=task.action_low,
-                             maxval=task.action_high)
-      s = task.step(s, u)
-      return s, (s.obs, s.reward, s.done)
-    return s0.obs, jax.lax.scan(f, s0, jax.random.split(k_u, STEPS))[1]
-
-  obs0, (obs, rew, done) = jax.jit(jax.vmap(rollout))(jax.random.split(jax.random.PRNGKey(0), 2))
-  assert obs0.shape == (2, task.obs_size)
-  assert obs.shape == (2, STEPS, task.obs_size)
-  assert rew.shape == done.shape == (2, STEPS)
+  rows = random_rollouts(name)  # jit(vmap(reset, then a scan of steps))
+  obs0, obs, rew, done = rows["obs0"], rows["obs"], rows["r"], rows["done"]
+  assert obs0.shape == (KEYS, task.obs_size)
+  assert obs.shape == (KEYS, STEPS, task.obs_size)
+  assert rew.shape == done.shape == (KEYS, STEPS)
   assert np.all(np.isfinite(obs)) and np.all(np.isfinite(rew))
   if name in FIXED_START:
     np.testing.assert_array_equal(obs0[0], obs0[1])

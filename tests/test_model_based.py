@@ -189,7 +189,7 @@ def test_episode_scan_equals_the_flat_step_also_vmapped():
     f = jax.vmap(tr.train_step) if batched else tr.train_step
     init = jax.vmap(tr.init, in_axes=(0, None)) if batched else tr.init
     step = jax.jit(f)
-    state = init(keys if batched else keys[0], hp)
+    state = jax.jit(init)(keys if batched else keys[0], hp)
     for _ in range(3):  # 6 episodes: 3 refits, iLQG episodes drawn after the first
       state, m = step(state)
     runs[name] = jax.tree.map(lambda a: a[0], state) if batched else state

@@ -3,13 +3,13 @@ env's observation, reward and next state; the geometry the rewards read (tips, n
 equals MuJoCo's own kinematics; and a scripted controller reaches each task's documented
 success condition where a uniform-random agent does not."""
 
-import functools
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from rollouts import KEYS, STEPS, random_action, random_rollouts
 
 from jaxnaf import envs
 from jaxnaf.envs import suite
@@ -17,47 +17,12 @@ from jaxnaf.envs.suite import canada2d, cartpole, gripper, gripper_mobile, peg, 
 from jaxnaf.envs.suite.base import planar_chain
 
 NAMES = sorted(suite.TASKS)
-STEPS = 30  # random-action transitions per reset key
-KEYS = 2
 
 
 @pytest.fixture(autouse=True, scope="module")
 def _allow_brax_broadcasting():
   with jax.numpy_rank_promotion("allow"):
     yield
-
-
-def random_action(task, key):
-  return jax.random.uniform(key, (task.action_size,), minval=task.action_low,
-                            maxval=task.action_high)
-
-
-@functools.cache
-def random_rollouts(name):
-  """KEYS resets and STEPS random-action steps each, one compile: env values beside the
-  spec's functions of x."""
-  task = envs.make(name)
-  spec = task.model
-
-  def rollout(key):
-    k_reset, k_u = jax.random.split(key)
-    s0 = task.reset(k_reset)
-
-    def f(s, k):
-      u = random_action(task, k)
-      x = spec.state(s)
-      nxt = task.step(s, u)
-      x_next = spec.state(nxt)
-      return nxt, dict(obs=nxt.obs, obs_fn=spec.obs(x_next), r=nxt.reward,
-                       r_fn=spec.reward(x, u, x_next), done=nxt.done,
-                       x_next=x_next, x_sim=spec.simulate(x, u))
-
-    _, rows = jax.lax.scan(f, s0, jax.random.split(k_u, STEPS))
-    return dict(obs0=s0.obs, x0=spec.state(s0), obs0_fn=spec.obs(spec.state(s0)), **rows)
-
-  keys = jax.random.split(jax.random.PRNGKey(0), KEYS)
-  with jax.numpy_rank_promotion("allow"):
-    return jax.device_get(jax.jit(jax.vmap(rollout))(keys))
 
 
 @pytest.mark.parametrize("name", NAMES)

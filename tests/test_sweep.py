@@ -64,7 +64,8 @@ def background(tmp_path_factory):
   "limit": the same on 1 device with --time-limit 0: it stops after its first chunk.
   """
   d = tmp_path_factory.mktemp("sweep")
-  two = _env(XLA_FLAGS="--xla_force_host_platform_device_count=2")
+  two = _env(XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
+             + " --xla_force_host_platform_device_count=2")
   procs = {}
   for name, extra in (("cli", ["--run-dir", str(d / "cli"), "--devices", "2", "--save-params"]),
                       ("no_pad", ["--run-dir", str(d / "no_pad"), "--devices", "2",
