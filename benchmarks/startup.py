@@ -4,8 +4,9 @@ For each configuration, in a fresh temporary compile cache (JAXNAF_COMPILE_CACHE
 1. **compile breakdown**, cache off, one process: seconds to build the task, then to trace,
    lower and compile `init`, `train_step` and `evaluate` (what `jaxnaf-train` compiles);
 2. **a cold `jaxnaf-train`** (empty cache) and **a second, identical one** (the cache the first
-   filled), each a subprocess: seconds from launch to the first training chunk in
-   metrics.csv and the "compiled in" line it printed;
+   filled), each a subprocess: seconds from launch to the start of the first training
+   chunk (the "compiled in" line, printed just before it) and to its end (metrics.csv's
+   first row);
 3. **the two runs compared**: metrics.csv (wall-clock columns aside) and the final
    checkpoint's every state leaf, bit for bit.
 
@@ -26,6 +27,7 @@ import platform
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 
 # name: jaxnaf-train options (short runs: start-up is what is measured)
@@ -74,13 +76,25 @@ def breakdown(argv: list[str]) -> dict:
 
 
 def timed_run(argv: list[str], run_dir: str, cache: str) -> dict:
-  """One jaxnaf-train subprocess: seconds to its first metrics.csv row, and its lines."""
-  env = dict(os.environ, JAXNAF_COMPILE_CACHE=cache)
+  """One jaxnaf-train subprocess: seconds from launch to the start of its first training
+  chunk (its "compiled in" line, printed right before the first call of the compiled
+  step) and to the first metrics.csv row (that chunk done)."""
+  env = dict(os.environ, JAXNAF_COMPILE_CACHE=cache, PYTHONUNBUFFERED="1")
   cmd = [sys.executable, "-m", "jaxnaf.cli", *argv, "--run-dir", run_dir, "--quiet"]
   metrics = os.path.join(run_dir, "metrics.csv")
   t0 = time.perf_counter()
   proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                           env=env)
+  lines, start = [], [None]
+
+  def read():
+    for ln in proc.stdout:
+      if start[0] is None and "compiled in" in ln:
+        start[0] = time.perf_counter() - t0
+      lines.append(ln)
+
+  reader = threading.Thread(target=read)
+  reader.start()
   first = None
   while proc.poll() is None:
     if first is None and os.path.exists(metrics):
@@ -89,12 +103,13 @@ def timed_run(argv: list[str], run_dir: str, cache: str) -> dict:
           first = time.perf_counter() - t0
     time.sleep(0.01)
   total = time.perf_counter() - t0
-  text = proc.stdout.read()
+  reader.join()
+  text = "".join(lines)
   if proc.returncode:
     raise SystemExit(f"startup: {' '.join(cmd)} exited {proc.returncode}:\n{text[-3000:]}")
-  compiled = [ln.strip() for ln in text.splitlines() if "compiled in" in ln]
-  return {"first_chunk_s": first if first is not None else total, "total_s": total,
-          "compiled_line": compiled[-1] if compiled else ""}
+  compiled = [ln.strip() for ln in lines if "compiled in" in ln]
+  return {"first_chunk_start_s": start[0], "first_chunk_done_s": first or total,
+          "total_s": total, "compiled_line": compiled[-1] if compiled else ""}
 
 
 def same_results(a: str, b: str) -> dict:
@@ -149,8 +164,9 @@ def main(argv=None) -> int:
     b = res["compile_breakdown"]
     print(f"{name}: programs compile in {b['all_programs_s']:.1f} s cold (train_step "
           f"{b['train_step']['total_s']:.1f}, init {b['init']['total_s']:.1f}, evaluate "
-          f"{b['evaluate']['total_s']:.1f}); first chunk {res['cold']['first_chunk_s']:.1f} s "
-          f"after launch cold, {res['cached']['first_chunk_s']:.1f} s cached; identical: "
+          f"{b['evaluate']['total_s']:.1f}); first chunk starts "
+          f"{res['cold']['first_chunk_start_s']:.1f} s after launch cold, "
+          f"{res['cached']['first_chunk_start_s']:.1f} s cached; identical: "
           f"{res['compare']['metrics_equal'] and res['compare']['state_equal']}", flush=True)
     results[name] = res
   import jax

@@ -89,10 +89,44 @@ def test_second_run_loads_from_the_cache_and_matches_the_cold_run_bit_for_bit(tm
   for k in a:
     assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k], equal_nan=True), k
 
-  # Off: nothing read or written, and the line says nothing of a cache.
-  line = _train(tmp_path, "off", cache, "--no-compile-cache", "--episodes", "1")
-  assert "cache" not in line, line
-  assert sorted(f for f in os.listdir(cache) if f.endswith("-cache")) == sorted(entries)
+
+def _compile_in_fresh_process(env, enable_args=""):
+  code = (f"from jaxnaf import compile_cache; import jax; "
+          f"print(compile_cache.enable({enable_args})); print(jax.jit(lambda x: x + 1)(1))")
+  p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                     timeout=300)
+  assert p.returncode == 0, p.stderr[-3000:]
+  return p
+
+
+def test_off_writes_nothing(tmp_path):
+  """What --no-compile-cache does (enable(disable=True)) in a fresh process: no directory,
+  no entry; beside it the same process with the cache on (its threshold at 0, so that
+  this small program counts) creates both."""
+  env = dict(os.environ)
+  env[compile_cache.ENV] = str(tmp_path / "xla")
+  p = _compile_in_fresh_process(env, "disable=True")
+  assert p.stdout.split() == ["None", "2"]
+  assert not (tmp_path / "xla").exists()
+  code = ("from jaxnaf import compile_cache; compile_cache.MIN_COMPILE_S = 0.0; import jax; "
+          "print(compile_cache.enable()); print(jax.jit(lambda x: x + 1)(1))")
+  p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                     timeout=300)
+  assert p.returncode == 0 and p.stdout.split() == [str(tmp_path / "xla"), "2"], p.stderr
+  assert [f for f in os.listdir(tmp_path / "xla") if f.endswith("-cache")]  # on: written
+
+
+def test_watch_describes_what_the_cache_did(monkeypatch):
+  counts = {"hits": 0, "writes": 0}
+  monkeypatch.setattr(compile_cache, "counts", lambda: dict(counts))
+  cases = [((0, 0), ""), ((3, 0), "from the compile cache"),
+           ((0, 3), "not in the compile cache yet"),
+           ((2, 1), "2 of 3 programs from the compile cache")]
+  for (hits, writes), text in cases:
+    with compile_cache.Watch() as w:
+      counts["hits"] += hits
+      counts["writes"] += writes
+    assert w.describe() == text and w.all_cached == (text == "from the compile cache")
 
 
 def test_unusable_cache_directory_is_one_warning_and_the_cache_off(tmp_path):
@@ -100,11 +134,7 @@ def test_unusable_cache_directory_is_one_warning_and_the_cache_off(tmp_path):
   blocker.write_text("")
   env = dict(os.environ)
   env[compile_cache.ENV] = str(blocker / "xla")  # under a file: cannot be created
-  code = ("from jaxnaf import compile_cache; import jax; print(compile_cache.enable()); "
-          "print(jax.jit(lambda x: x + 1)(1))")
-  p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
-                     timeout=300)
-  assert p.returncode == 0, p.stderr[-3000:]
+  p = _compile_in_fresh_process(env)
   assert p.stdout.split() == ["None", "2"]
   (warning,) = [ln for ln in p.stderr.splitlines() if "compile cache" in ln]
   assert warning.startswith("jaxnaf: warning: compile cache off (") and str(blocker) in warning

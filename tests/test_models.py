@@ -21,7 +21,9 @@ def _allow_brax_broadcasting():
 SIM_ATOL = {"halfcheetah": 2e-3, "hopper": 2e-3}
 
 
-@pytest.mark.parametrize("name", envs.model_names())
+# Reversed: test_envs.py walks the same tasks forward, often on the other xdist worker at
+# the same time; meeting in the middle, each loads the other's programs from the cache.
+@pytest.mark.parametrize("name", envs.model_names()[::-1])
 def test_spec_matches_the_environment(name):
   """STEPS random-action steps from KEYS resets (restarting after a termination), the
   spec's functions evaluated beside the env's own values (tests/rollouts.py)."""
