@@ -233,11 +233,21 @@ class StopSignals:
 
 
 def compile_fns(tr, state):
-  """(train_step donating its state, evaluate), compiled for `state`'s shapes."""
+  """(train_step donating its state, evaluate), compiled for `state`'s shapes.
+
+  evaluate is a `runtime.Background`: the test episodes are first needed after the first
+  chunk, so they are traced and compiled (or loaded from the compile cache) on the spare
+  core while that chunk trains. It is lowered from the state's shapes alone, as the
+  step's first call donates the state's buffers."""
   import jax
 
+  from jaxnaf import runtime
+
+  shapes = jax.tree.map(
+      lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type), state)
   step = jax.jit(tr.train_step, donate_argnums=0).lower(state).compile()
-  evaluate = jax.jit(tr.evaluate).lower(state, jax.random.PRNGKey(0)).compile()
+  evaluate = runtime.Background(
+      lambda: jax.jit(tr.evaluate).lower(shapes, jax.random.PRNGKey(0)).compile())
   return step, evaluate
 
 
@@ -317,9 +327,10 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals) -> int:
   with compile_cache.Watch() as cached:
     if not resume:
       state = jax.jit(tr.init)(key, hp)
-    step, evaluate = compile_fns(tr, state)
-  how = cached.describe()
+    step, pending_evaluate = compile_fns(tr, state)
+  how = cached.describe()  # init and the step; the test episodes compile in the background
   log.info(f"compiled in {time.perf_counter() - t0:.1f} s" + (f" ({how})" if how else ""))
+  evaluate = None
   eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
 
   evals = [tuple(e) for e in progress["evals"]]  # (episodes, env_steps, test return)
@@ -345,6 +356,10 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals) -> int:
     m = {k: float(v) for k, v in jax.device_get(m).items()}
     done_eps = (chunk + 1) * cfg.episodes_per_chunk
     if done_eps >= next_eval or chunk == n_chunks - 1:
+      if evaluate is None:  # waiting on its compile is not training time
+        wait = time.perf_counter()
+        evaluate = pending_evaluate.result()
+        t_start += time.perf_counter() - wait
       test = np.asarray(evaluate(state, jax.random.fold_in(eval_key, chunk)))
       m["test_return"] = float(test.mean())
       evals.append((m["episodes"], m["env_steps"], m["test_return"]))

@@ -31,7 +31,41 @@ def configure_threads(setting: str) -> None:
   if n < 1:
     raise ValueError("threads: must be >= 1")
   allowed = sorted(os.sched_getaffinity(0))
-  os.sched_setaffinity(0, set(idlest_cores(allowed)[:n]))
+  chosen = idlest_cores(allowed)[:n]
+  SPARE_CORES[:] = [c for c in allowed if c not in chosen]
+  os.sched_setaffinity(0, set(chosen))
+
+
+# Cores the process could run on but was not pinned to: `in_background` work goes there.
+SPARE_CORES: list[int] = []
+
+
+class Background:
+  """`fn()` run on a thread of its own, on the SPARE_CORES when there are any (Linux sets
+  a thread's affinity alone), so that host-side work such as tracing and compiling a
+  program that is not needed yet overlaps the compiled step running on the pinned core.
+  `result()` waits for it and returns its value or raises its exception."""
+
+  def __init__(self, fn):
+    import threading
+
+    self._value = self._error = None
+    self._thread = threading.Thread(target=self._run, args=(fn,), daemon=True)
+    self._thread.start()
+
+  def _run(self, fn):
+    try:
+      if SPARE_CORES:
+        os.sched_setaffinity(0, set(SPARE_CORES))
+      self._value = fn()
+    except BaseException as e:  # handed to the caller by result()
+      self._error = e
+
+  def result(self):
+    self._thread.join()
+    if self._error is not None:
+      raise self._error
+    return self._value
 
 
 def idlest_cores(cores: list[int], seconds: float = 0.1) -> list[int]:
