@@ -56,6 +56,19 @@ def manager(run_dir: str, keep: int = 3, read_only: bool = False):
   return ocp.CheckpointManager(directory(run_dir), options=opts, item_names=("state", "meta"))
 
 
+class LazyManager:
+  """`manager(...)`, made on first use: a fresh run imports orbax and opens its checkpoint
+  directory at its first save, not before its first chunk (start-up time)."""
+
+  def __init__(self, run_dir: str, keep: int = 3):
+    self._args, self._mngr = (run_dir, keep), None
+
+  def __getattr__(self, name):
+    if self._mngr is None:
+      self._mngr = manager(*self._args)
+    return getattr(self._mngr, name)
+
+
 def _drop_closed_loop_callbacks() -> None:
   """Keeps late tensorstore callbacks of a failed restore from printing tracebacks.
 

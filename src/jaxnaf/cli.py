@@ -293,7 +293,7 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals) -> int:
   static, hparams = dataclasses.asdict(cfg), {k: float(v) for k, v in hp._asdict().items()}
   # The driver's progress, checkpointed with the state: metrics.csv holds `chunk` rows.
   progress = {"chunk": 0, "next_eval": 0, "evals": [], "wall_s": 0.0}
-  mngr = checkpoint.manager(run_dir, keep=args.keep_checkpoints)
+  mngr = checkpoint.LazyManager(run_dir, keep=args.keep_checkpoints)
   if resume:  # checked before building anything: a mismatch or a finished run is quick
     where = checkpoint.path(mngr, saved_steps[-1])
     meta = checkpoint.read_meta(mngr, saved_steps[-1])
