@@ -23,7 +23,6 @@ import argparse
 import csv
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -169,16 +168,12 @@ def main(argv=None) -> int:
           f"{res['cached']['first_chunk_start_s']:.1f} s cached; identical: "
           f"{res['compare']['metrics_equal'] and res['compare']['state_equal']}", flush=True)
     results[name] = res
-  import jax
-  report = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
-                        "cpus": os.cpu_count(), "python": platform.python_version(),
-                        "jax": jax.__version__},
-            "command": "python benchmarks/startup.py " + " ".join(argv or sys.argv[1:]),
-            "results": results}
-  if args.out:
-    with open(args.out, "w") as f:
-      json.dump(report, f, indent=2)
-    print(f"wrote {args.out}")
+  from jaxnaf.bench import machine, write_report
+
+  write_report(args.out, {
+      "machine": machine(),
+      "command": "python benchmarks/startup.py " + " ".join(argv or sys.argv[1:]),
+      "results": results})
   return 0
 
 

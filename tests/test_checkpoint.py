@@ -181,6 +181,35 @@ def test_error_exit_does_not_wait_for_library_threads(env):
   assert (p.returncode, p.stderr) == (2, "jaxnaf-train: error: x\n")
 
 
+def test_quiet_stderr_after_a_failed_restore_lets_only_the_error_line_through(env):
+  """runtime.quiet_stderr, as around a restore: after a failure of the kind it stays quiet
+  on, writes to fd 2 (C) and to sys.stderr (Python, hooks) from any thread are dropped and
+  only runtime.stderr() reaches the terminal; any other exception gives stderr back."""
+  code = """if True:
+    import os, sys, threading
+    from jaxnaf import runtime
+    try:
+      with runtime.quiet_stderr(stay_on=(KeyError,)):
+        raise TypeError("a bug")
+    except TypeError:
+      print("kept: a bug's traceback", file=sys.stderr, flush=True)
+    try:
+      with runtime.quiet_stderr(stay_on=(KeyError,)):
+        os.write(2, b"inside\\n")
+        raise KeyError("corrupt")
+    except KeyError:
+      pass
+    t = threading.Thread(target=lambda: (os.write(2, b"late C\\n"),
+                                         print("late Python", file=sys.stderr)))
+    t.start(); t.join()
+    print("jaxnaf-train: error: x", file=runtime.stderr())
+    runtime.exit_process(2)
+  """
+  p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                     timeout=60)
+  assert (p.returncode, p.stderr) == (2, "kept: a bug's traceback\njaxnaf-train: error: x\n")
+
+
 def _main(capsys, *argv):
   """cli.main in this process (--threads auto: no pinning of the test process)."""
   rc = cli.main([*argv, "--threads", "auto"])

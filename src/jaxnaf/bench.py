@@ -33,6 +33,23 @@ import sys
 import time
 
 
+def machine(**extra) -> dict:
+  """The machine a benchmark ran on, for its JSON."""
+  import jax
+
+  return {"platform": platform.platform(), "processor": platform.processor(),
+          "cpus": os.cpu_count(), "python": platform.python_version(), "jax": jax.__version__,
+          **extra}
+
+
+def write_report(path: str, report: dict) -> None:
+  """Writes a benchmark's JSON to `path` (nothing when empty)."""
+  if path:
+    with open(path, "w") as f:
+      json.dump(report, f, indent=2)
+    print(f"wrote {path}")
+
+
 def _measure(args) -> dict:
   import jax
   import jax.numpy as jnp
@@ -275,12 +292,8 @@ def _sweep_main(args, argv) -> int:
     for (name, n), r in by.items():
       r["ratio_to_one_member"] = r["aggregate_env_steps_per_s"] / base[
           "aggregate_env_steps_per_s"]
-  import jax
   report = {
-      "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                  "cpus": os.cpu_count(), "python": platform.python_version(),
-                  "jax": jax.__version__,
-                  "load_average_at_end": os.getloadavg()},
+      "machine": machine(load_average_at_end=os.getloadavg()),
       "command": "jaxnaf-bench " + " ".join(argv),
       "config": {"env": args.env, "algo": args.algo, "horizon": args.horizon,
                  "buffer": args.buffer, "batch_size": args.batch_size,
@@ -292,10 +305,7 @@ def _sweep_main(args, argv) -> int:
     print(f"{r['layout']:8s} N={r['members']:3d}: {r['aggregate_env_steps_per_s']:7.0f} "
           f"aggregate, {r['per_member_env_steps_per_s']:6.1f} per member, compile "
           f"{r['compile_s']:.1f} s, x{r.get('ratio_to_one_member', float('nan')):.2f}")
-  if args.out:
-    with open(args.out, "w") as f:
-      json.dump(report, f, indent=2)
-    print(f"wrote {args.out}")
+  write_report(args.out, report)
   return 0
 
 
@@ -378,16 +388,11 @@ def main(argv=None) -> int:
 
   import jax
   report = {
-      "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                  "cpus": os.cpu_count(), "python": platform.python_version(),
-                  "jax": jax.__version__, "device": str(jax.devices()[0])},
+      "machine": machine(device=str(jax.devices()[0])),
       "command": "jaxnaf-bench " + " ".join(argv if argv is not None else sys.argv[1:]),
       "results": results,
   }
-  if args.out:
-    with open(args.out, "w") as f:
-      json.dump(report, f, indent=2)
-    print(f"wrote {args.out}")
+  write_report(args.out, report)
   return 0
 
 

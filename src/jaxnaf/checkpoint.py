@@ -69,30 +69,6 @@ class LazyManager:
     return getattr(self._mngr, name)
 
 
-def _drop_closed_loop_callbacks() -> None:
-  """Keeps late tensorstore callbacks of a failed restore from printing tracebacks.
-
-  When one read of a restore fails (a truncated file), orbax's asyncio loop closes while
-  other tensorstore reads are still in flight; each of those, completing later on a
-  tensorstore thread, posts to the closed loop and prints `RuntimeError: Event loop is
-  closed` through sys.excepthook, under the CLI's one-line error. That one error, and only
-  it, is dropped; every other exception reaches the hook as before. Idempotent.
-  """
-  import sys
-
-  hook = sys.excepthook
-  if getattr(hook, "_jaxnaf_drops_closed_loop", False):
-    return
-
-  def excepthook(kind, value, tb):
-    if isinstance(value, RuntimeError) and str(value) == "Event loop is closed":
-      return
-    hook(kind, value, tb)
-
-  excepthook._jaxnaf_drops_closed_loop = True
-  sys.excepthook = excepthook
-
-
 def path(mngr, step: int) -> str:
   """The directory of checkpoint `step`."""
   return os.path.join(str(mngr.directory), str(step))
@@ -178,7 +154,6 @@ def restore(mngr, step: int, template, config: dict | None = None,
   # the default device): a committed input would lower train_step to another program.
   target = {f"{i:05d}": np.empty(np.shape(x), x.dtype) for i, x in enumerate(flat)
             if np.size(x)}
-  _drop_closed_loop_callbacks()  # before the restore: the loop may close at any point
   try:
     got = mngr.restore(step, args=ocp.args.Composite(
         state=ocp.args.StandardRestore(target))).state
@@ -202,7 +177,6 @@ def read(run_dir: str, step: int | None = None) -> tuple[dict, dict]:
   meta = read_meta(mngr, step)
   target = {f"{i:05d}": np.empty(shape, dtype)
             for i, (_, shape, dtype) in enumerate(meta["leaves"]) if np.prod(shape)}
-  _drop_closed_loop_callbacks()
   try:
     got = mngr.restore(step, args=ocp.args.Composite(
         state=ocp.args.StandardRestore(target))).state

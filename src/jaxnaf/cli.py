@@ -309,11 +309,11 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals) -> int:
   T = tr.task.horizon
   if resume:
     template = jax.eval_shape(tr.init, key, hp)
-    try:
+    from jaxnaf import runtime
+
+    # A corrupt checkpoint's late library callbacks print tracebacks: see quiet_stderr.
+    with runtime.quiet_stderr(stay_on=(checkpoint.CheckpointError,)):
       state, meta = checkpoint.restore(mngr, saved_steps[-1], template, static, hparams)
-    except checkpoint.CheckpointError:
-      mngr.close()  # stop orbax's background threads before the exit, not during it
-      raise
     progress = meta["progress"]
   chunk = progress["chunk"]
   log = RunLogger(run_dir, cfg, hp, quiet=args.quiet, total_steps=n_chunks * tr.steps_per_chunk,
@@ -419,18 +419,24 @@ def main(argv=None) -> int:
     hp.validate()
     return run(args, cfg, hp)
   except (ValueError, UsageError) as e:  # checkpoint.CheckpointError is a ValueError
-    print(f"jaxnaf-train: error: {e}", file=sys.stderr)
+    print(f"jaxnaf-train: error: {e}", file=_stderr())
     return 2
   except RuntimeError as e:
     from jaxnaf.checkpoint import NonFiniteError
 
     if not isinstance(e, NonFiniteError):
       raise
-    print(f"jaxnaf-train: error: {e}", file=sys.stderr)
+    print(f"jaxnaf-train: error: {e}", file=_stderr())
     return 1
   except KeyboardInterrupt:  # a second SIGINT: the last checkpoint stays
-    print("jaxnaf-train: interrupted", file=sys.stderr)
+    print("jaxnaf-train: interrupted", file=_stderr())
     return 130
+
+
+def _stderr():
+  from jaxnaf import runtime
+
+  return runtime.stderr()
 
 
 def entry() -> None:

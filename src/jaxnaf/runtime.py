@@ -92,6 +92,61 @@ def idlest_cores(cores: list[int], seconds: float = 0.1) -> list[int]:
   return sorted(cores, key=lambda c: (after.get(c, 0) - before.get(c, 0), c))
 
 
+_real_stderr = None  # the terminal's stderr while `quiet_stderr` holds
+
+
+class quiet_stderr:
+  """Within the block, fd 2 and sys.stderr go to /dev/null; `stderr()` still reaches the
+  terminal. Both come back when the block ends, except on an exception of a `stay_on`
+  type: then they stay quiet until the process ends.
+
+  For a restore from a corrupt checkpoint (a truncated file): orbax's asyncio loop closes
+  on the first failed read while other tensorstore reads are still in flight; each of
+  those, completing later on a library thread, prints `RuntimeError: Event loop is closed`
+  with a traceback, before or after the CLI's one-line error, through no hook that can be
+  relied on. After such a failure the process only prints that line and exits.
+  """
+
+  def __init__(self, stay_on: tuple = ()):
+    self.stay_on = stay_on
+
+  def __enter__(self):
+    global _real_stderr
+    if _real_stderr is not None:  # nested: already quiet
+      self._saved = None
+      return self
+    import sys
+
+    sys.stderr.flush()
+    self._saved = (os.dup(2), sys.stderr)
+    null = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, 2)
+    os.close(null)
+    _real_stderr = os.fdopen(os.dup(self._saved[0]), "w", buffering=1)
+    sys.stderr = open(os.devnull, "w")
+    return self
+
+  def __exit__(self, kind, *exc):
+    global _real_stderr
+    if self._saved is None or (kind is not None and issubclass(kind, self.stay_on)):
+      return False
+    import sys
+
+    fd, sys.stderr = self._saved
+    os.dup2(fd, 2)
+    os.close(fd)
+    _real_stderr.close()
+    _real_stderr = None
+    return False
+
+
+def stderr():
+  """Where a command's own error lines go: the terminal, also under `quiet_stderr`."""
+  import sys
+
+  return _real_stderr or sys.stderr
+
+
 def exit_process(code: int) -> None:
   """Ends a command-line process with `code`.
 
@@ -104,6 +159,6 @@ def exit_process(code: int) -> None:
 
   if code:
     sys.stdout.flush()
-    sys.stderr.flush()
+    stderr().flush()
     os._exit(code)
   sys.exit(code)
