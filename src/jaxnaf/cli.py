@@ -25,7 +25,7 @@ import sys
 import threading
 import time
 
-from jaxnaf import compile_cache
+from jaxnaf import compile_cache, runtime
 from jaxnaf.config import ALGOS, BACKENDS, EXPLORATIONS, MODELS, HParams, TrainConfig
 
 # Per-task training length when --episodes is not given (episodes of T steps).
@@ -241,8 +241,6 @@ def compile_fns(tr, state):
   step's first call donates the state's buffers."""
   import jax
 
-  from jaxnaf import runtime
-
   shapes = jax.tree.map(
       lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type), state)
   step = jax.jit(tr.train_step, donate_argnums=0).lower(state).compile()
@@ -309,8 +307,6 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals) -> int:
   T = tr.task.horizon
   if resume:
     template = jax.eval_shape(tr.init, key, hp)
-    from jaxnaf import runtime
-
     # A corrupt checkpoint's late library callbacks print tracebacks: see quiet_stderr.
     with runtime.quiet_stderr(stay_on=(checkpoint.CheckpointError,)):
       state, meta = checkpoint.restore(mngr, saved_steps[-1], template, static, hparams)
@@ -328,8 +324,8 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals) -> int:
     if not resume:
       state = jax.jit(tr.init)(key, hp)
     step, pending_evaluate = compile_fns(tr, state)
-  how = cached.describe()  # init and the step; the test episodes compile in the background
-  log.info(f"compiled in {time.perf_counter() - t0:.1f} s" + (f" ({how})" if how else ""))
+  # init and the step; the test episodes compile in the background
+  log.info(f"compiled in {time.perf_counter() - t0:.1f} s{cached.suffix()}")
   evaluate = None
   eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
 
@@ -412,36 +408,28 @@ def main(argv=None) -> int:
         raise UsageError(f"{name}: must be >= 0, got {getattr(args, name)}")
     if args.resume:
       cfg, hp = resumed_config(args, argv, cfg, hp)
-    from jaxnaf import runtime
     runtime.configure_threads(args.threads)
     compile_cache.enable(disable=not args.compile_cache)
     cfg.validate()
     hp.validate()
     return run(args, cfg, hp)
   except (ValueError, UsageError) as e:  # checkpoint.CheckpointError is a ValueError
-    print(f"jaxnaf-train: error: {e}", file=_stderr())
+    print(f"jaxnaf-train: error: {e}", file=runtime.stderr())
     return 2
   except RuntimeError as e:
     from jaxnaf.checkpoint import NonFiniteError
 
     if not isinstance(e, NonFiniteError):
       raise
-    print(f"jaxnaf-train: error: {e}", file=_stderr())
+    print(f"jaxnaf-train: error: {e}", file=runtime.stderr())
     return 1
   except KeyboardInterrupt:  # a second SIGINT: the last checkpoint stays
-    print("jaxnaf-train: interrupted", file=_stderr())
+    print("jaxnaf-train: interrupted", file=runtime.stderr())
     return 130
-
-
-def _stderr():
-  from jaxnaf import runtime
-
-  return runtime.stderr()
 
 
 def entry() -> None:
   """The console script: main(), then runtime.exit_process."""
-  from jaxnaf import runtime
 
   runtime.exit_process(main())
 

@@ -135,3 +135,8 @@ class Watch:
     if self.writes:
       return f"{self.hits} of {self.hits + self.writes} programs from the compile cache"
     return ""
+
+  def suffix(self) -> str:
+    """`describe()` in parentheses after a space, for a "compiled in" line; '' if empty."""
+    how = self.describe()
+    return f" ({how})" if how else ""

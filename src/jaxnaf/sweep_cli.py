@@ -364,8 +364,7 @@ def run(args, pl: Plan) -> list[dict]:
     if chunks_done < n_chunks:
       say(f"{tag}: time limit: stopped after {chunks_done}/{n_chunks} chunks "
           f"({programs[-1]['episodes_done']:.0f} episodes)")
-    how = cached.describe()
-    say(f"{tag}: compiled in {compile_s:.1f} s{f' ({how})' if how else ''}, trained in {hist.wall_s:.1f} s "
+    say(f"{tag}: compiled in {compile_s:.1f} s{cached.suffix()}, trained in {hist.wall_s:.1f} s "
         f"({programs[-1]['aggregate_env_steps_per_s']:.0f} env-steps/s aggregate)")
     hp_names = HParams._fields
     for i in range(members.n):
