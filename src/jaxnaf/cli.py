@@ -430,7 +430,6 @@ def main(argv=None) -> int:
 
 def entry() -> None:
   """The console script: main(), then runtime.exit_process."""
-
   runtime.exit_process(main())
 
 
