@@ -57,6 +57,7 @@ def pytest_configure(config):
   path = os.path.join(root, "xla-cache")
   os.environ[compile_cache.ENV] = path
   compile_cache.enable(path=path)
+  os.environ["JAXNAF_TEST_SHARED"] = os.path.join(root, "shared")  # tests/rollouts.py
 
 
 def lenient(fn):

@@ -1,15 +1,21 @@
 """One compiled random-action rollout per task, shared by test_envs, test_models and
-test_suite: the three files check different things about the same transitions, and the
-same program (same code, same shapes) compiles once per test run, whichever worker gets
-to it first: the others load it from the run's compile cache (conftest)."""
+test_suite: the three files check different things about the same transitions, so each
+task's rollout runs once per test run, in whichever xdist worker asks first; the other
+waits on a file lock and reads its result (the values are a deterministic function of
+the task and PRNGKey(0)), the way pytest-xdist's docs share a session fixture between
+workers. Without the shared directory (a plain `pytest` run) it simply runs here."""
 
 from __future__ import annotations
 
 import functools
+import os
 
 import jax
+import numpy as np
 
 from jaxnaf import envs
+
+SHARED_ENV = "JAXNAF_TEST_SHARED"  # conftest: a directory of this run's, for every worker
 
 KEYS = 2  # reset keys, vmapped
 STEPS = 40  # random-action steps per key (restarting after a termination)
@@ -22,6 +28,24 @@ def random_action(task, key):
 
 @functools.cache
 def random_rollouts(name: str) -> dict:
+  """`compute(name)`, once per test run across the workers (see the module docstring)."""
+  shared = os.environ.get(SHARED_ENV)
+  if not shared:
+    return compute(name)
+  import filelock
+
+  os.makedirs(shared, exist_ok=True)
+  path = os.path.join(shared, f"rollouts-{name}.npz")
+  with filelock.FileLock(path + ".lock"):
+    if not os.path.exists(path):
+      rows = compute(name)
+      np.savez(path + ".tmp.npz", **rows)
+      os.replace(path + ".tmp.npz", path)
+  with np.load(path) as f:
+    return {k: f[k] for k in f.files}
+
+
+def compute(name: str) -> dict:
   """KEYS resets and STEPS random-action steps from each, one jit of a vmap: the env's
   values, and where the task has a ModelSpec its functions of x beside them.
 

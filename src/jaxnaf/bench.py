@@ -50,19 +50,27 @@ def write_report(path: str, report: dict) -> None:
     print(f"wrote {path}")
 
 
+def config(args):
+  """The measured TrainConfig (validated: bad input is one line before any worker starts)."""
+  from jaxnaf.config import TrainConfig
+
+  return TrainConfig(env=args.env, backend=args.backend, algo=args.algo, horizon=args.horizon,
+                     buffer_capacity=args.buffer, batch_size=args.batch_size,
+                     updates_per_step=args.updates_per_step, shared_trunk=args.shared_trunk,
+                     hidden=tuple(args.hidden), model=args.model,
+                     rollout_length=args.rollout_length,
+                     refit_episodes=args.refit_episodes).validate()
+
+
 def _measure(args) -> dict:
   import jax
   import jax.numpy as jnp
   import numpy as np
 
   from jaxnaf import compile_cache, replay, trainer
-  from jaxnaf.config import HParams, TrainConfig
+  from jaxnaf.config import HParams
 
-  cfg = TrainConfig(env=args.env, backend=args.backend, algo=args.algo, horizon=args.horizon,
-                    buffer_capacity=args.buffer, batch_size=args.batch_size,
-                    updates_per_step=args.updates_per_step, shared_trunk=args.shared_trunk,
-                    hidden=tuple(args.hidden), model=args.model,
-                    rollout_length=args.rollout_length, refit_episodes=args.refit_episodes)
+  cfg = config(args)
   tr = trainer.make(cfg)
   task = tr.task
   hp = HParams()
@@ -205,13 +213,9 @@ def _measure_sweep(args, sizes) -> list[dict]:
   import numpy as np
 
   from jaxnaf import compile_cache, sweep, trainer
-  from jaxnaf.config import HParams, TrainConfig
+  from jaxnaf.config import HParams
 
-  cfg = TrainConfig(env=args.env, backend=args.backend, algo=args.algo, horizon=args.horizon,
-                    buffer_capacity=args.buffer, batch_size=args.batch_size,
-                    updates_per_step=args.updates_per_step, shared_trunk=args.shared_trunk,
-                    hidden=tuple(args.hidden), model=args.model,
-                    rollout_length=args.rollout_length, refit_episodes=args.refit_episodes)
+  cfg = config(args)
   tr = trainer.make(cfg)
   out = []
   for n in sizes:
@@ -310,8 +314,10 @@ def _sweep_main(args, argv) -> int:
 
 
 def main(argv=None) -> int:
-  p = argparse.ArgumentParser(prog="jaxnaf-bench", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  from jaxnaf.cli import Parser, UsageError
+
+  p = Parser(prog="jaxnaf-bench", description=__doc__,
+             formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--env", default="ant")
   p.add_argument("--backend", default="mjx")
   p.add_argument("--algo", default="naf", choices=["naf", "ddpg"])
@@ -344,7 +350,12 @@ def main(argv=None) -> int:
                       "the figures measured")
   p.add_argument("--member-batch", default="auto", help=argparse.SUPPRESS)  # set per layout
   p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-  args = p.parse_args(argv)
+  try:
+    args = p.parse_args(argv)
+    config(args)
+  except (ValueError, UsageError) as e:
+    print(f"jaxnaf-bench: error: {e}", file=sys.stderr)
+    return 2
 
   argv = list(argv if argv is not None else sys.argv[1:])
   if args.worker:

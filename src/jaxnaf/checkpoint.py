@@ -42,6 +42,11 @@ class CheckpointError(ValueError):
   """A missing, unreadable or mismatched checkpoint (the CLI's exit-2 path)."""
 
 
+class WriteError(OSError):
+  """A checkpoint the file system would not take (disk full, no permission): the CLI's
+  operating-system exit. The previous checkpoints are untouched."""
+
+
 def directory(run_dir: str) -> str:
   return os.path.join(os.path.abspath(run_dir), SUBDIR)
 
@@ -97,9 +102,24 @@ def save(mngr, step: int, state, config: dict, hparams: dict, progress: dict) ->
   arrays = {f"{i:05d}": x for i, x in enumerate(leaves) if np.size(x)}
   meta = {"format": FORMAT, "step": int(step), "config": _jsonable(config),
           "hparams": _jsonable(hparams), "leaves": leaf_table(state), "progress": progress}
-  mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(arrays),
-                                          meta=ocp.args.JsonSave(meta)), force=True)
-  mngr.wait_until_finished()
+  try:
+    mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(arrays),
+                                            meta=ocp.args.JsonSave(meta)), force=True)
+    mngr.wait_until_finished()
+  except Exception as e:  # tensorstore reports I/O errors as ValueError with the OS code
+    import re
+    import shutil
+
+    for d in os.listdir(str(mngr.directory)):  # the half-written step frees its space
+      if d.startswith(f"{step}.orbax-checkpoint-tmp"):
+        shutil.rmtree(os.path.join(str(mngr.directory), d), ignore_errors=True)
+    code = re.search(r"os_error_code='?(\d+)", str(e))
+    err = int(code.group(1)) if code else getattr(e, "errno", None)
+    why = os.strerror(err) if err else f"{type(e).__name__}: {_one_line(e)}"
+    prev = [s for s in mngr.all_steps() if s != step]
+    raise WriteError(err or 0, f"checkpoint {path(mngr, step)} could not be written ({why}); "
+                     + (f"the latest checkpoint is {path(mngr, max(prev))}, intact" if prev
+                        else "no checkpoint was written before it")) from None
 
 
 def read_meta(mngr, step: int) -> dict:

@@ -7,10 +7,16 @@ per env step.
 
 Checkpoints (`jaxnaf.checkpoint`) hold the whole TrainState and the driver's progress:
 every --checkpoint-every chunks, at the end, and when SIGINT or SIGTERM arrives (the
-current chunk finishes first; exit code 128 + signal: 130, 143). `--resume RUN_DIR`
-continues from the latest one exactly as if never stopped: same state, PRNG streams,
-metrics.csv rows and evaluation schedule. Exit codes: 0 done, 1 the state went non-finite
-(nothing bad saved), 2 bad input, 130/143 stopped by a signal (resumable).
+current chunk finishes first; a second signal ends the process at once). `--resume
+RUN_DIR` continues from the latest one exactly as if never stopped: same state, PRNG
+streams, metrics.csv rows and evaluation schedule, same run options. One process at a
+time owns a run directory (`jaxnaf.rundir`).
+
+Exit codes: 0 done; 1 diverged (the state went non-finite: nothing bad saved; or more
+than DIVERGED_FRACTION of the updates were skipped); 2 bad input (options, a run
+directory in use, a mismatched checkpoint); 3 an operating-system error (a path not
+writable, a full disk: the previous checkpoint stays); 130 / 143 stopped by SIGINT /
+SIGTERM (resumable).
 """
 
 from __future__ import annotations
@@ -20,13 +26,24 @@ import dataclasses
 import json
 import math
 import os
+import shlex
 import signal
 import sys
 import threading
 import time
 
 from jaxnaf import compile_cache, runtime
-from jaxnaf.config import ALGOS, BACKENDS, EXPLORATIONS, MODELS, HParams, TrainConfig
+from jaxnaf.config import (
+  ALGOS,
+  BACKENDS,
+  EVAL_KEY_OFFSET,
+  EXPLORATIONS,
+  MODELS,
+  HParams,
+  TrainConfig,
+)
+
+EXIT_OS = 3  # an operating-system error: a path not writable, a full disk, ...
 
 # Per-task training length when --episodes is not given (episodes of T steps).
 DEFAULT_EPISODES = {"inverted_pendulum": 60, "inverted_double_pendulum": 100, "reacher": 400,
@@ -95,12 +112,39 @@ class UsageError(Exception):
   pass
 
 
+class Parser(argparse.ArgumentParser):
+  """argparse for every command: an error is one line (UsageError, exit 2, not 30 lines of
+  usage first) and options are never abbreviated (`--hid` is no `--hidden`)."""
+
+  def __init__(self, **kw):
+    super().__init__(allow_abbrev=False, **kw)
+
+  def error(self, message):
+    raise UsageError(f"{message} (see {self.prog} --help)")
+
+
+def widths(text: str) -> tuple[int, ...]:
+  """'200,200' -> (200, 200): layer widths, as an argparse type."""
+  try:
+    out = tuple(int(v) for v in text.split(",") if v.strip())
+  except ValueError:
+    out = ()
+  if not out or min(out) < 1:
+    raise argparse.ArgumentTypeError(
+        f"expected comma-separated positive layer widths such as 200,200, got {text!r}")
+  return out
+
+
 def _flag(name: str) -> str:
   return "--" + name.replace("_", "-")
 
 
+# Run options (not part of the program), recorded in config.json and kept by --resume.
+RUN_OPTIONS = ("checkpoint_every", "keep_checkpoints")
+
+
 def build_parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(
+  p = Parser(
       prog="jaxnaf-train",
       description="Train NAF (or the DDPG baseline) on an MJX/Brax task as one compiled "
                   "JAX program. Defaults follow the paper (2x200 nets, I = 5, batch 64, "
@@ -112,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
     if f.type in ("bool", bool):
       kw["action"] = argparse.BooleanOptionalAction
     elif f.name in TUPLES:
-      kw["type"] = lambda s: tuple(int(v) for v in s.split(",") if v)
+      kw["type"] = widths
       kw["default"] = ",".join(str(h) for h in f.default)
     else:
       kw["type"] = {"int": int, "float": float, "str": str}.get(str(f.type), str)
@@ -129,9 +173,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "configuration in RUN_DIR/config.json (only --episodes may differ: "
                         "a larger value extends the run)")
   run.add_argument("--checkpoint-every", type=int, default=10, metavar="K",
-                   help="checkpoint every K chunks (0 = only at the end and on SIGINT/SIGTERM)")
+                   help="checkpoint every K chunks (0 = only at the end and on SIGINT/SIGTERM; "
+                        "--resume keeps the run's unless given)")
   run.add_argument("--keep-checkpoints", type=int, default=3, metavar="N",
-                   help="checkpoints kept, the latest N (0 = all)")
+                   help="checkpoints kept, the latest N (0 = all; --resume keeps the run's "
+                        "unless given)")
   run.add_argument("--threads", default="1",
                    help="XLA CPU threading: 1 = pin to one core (fastest at these sizes), "
                         "auto = XLA's default, N = pin to N cores")
@@ -147,16 +193,17 @@ def parse(argv) -> tuple[argparse.Namespace, TrainConfig, HParams]:
   args = p.parse_args(argv)
   cfg_kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)}
   for name in TUPLES:
-    if isinstance(cfg_kw[name], str):
-      cfg_kw[name] = tuple(int(v) for v in cfg_kw[name].split(",") if v)
+    if isinstance(cfg_kw[name], str):  # the default
+      cfg_kw[name] = widths(cfg_kw[name])
   cfg = TrainConfig(**cfg_kw)
   hp = HParams(**{k: getattr(args, k) for k in HParams._fields})
   return args, cfg, hp
 
 
 def given(argv) -> set[str]:
-  """The static and hyperparameter options given explicitly in argv (as field names)."""
+  """The static, hyperparameter and run options given explicitly in argv (dest names)."""
   names = [f.name for f in dataclasses.fields(TrainConfig)] + list(HParams._fields)
+  names += RUN_OPTIONS
   # argparse fills in a default only where the namespace lacks the attribute.
   unset = object()
   args = build_parser().parse_args(argv, argparse.Namespace(**dict.fromkeys(names, unset)))
@@ -168,7 +215,8 @@ def resumed_config(args, argv, cfg: TrainConfig, hp: HParams) -> tuple[TrainConf
 
   Any other option given explicitly must agree with the run: a resumed run is the same
   program with the same hyperparameters (they live in the checkpointed state). Only the
-  fields in checkpoint.EXTENDABLE (episodes: the training length) may change.
+  fields in checkpoint.EXTENDABLE (episodes: the training length) may change. The run
+  options (RUN_OPTIONS) not given again are set on `args` from the run's record.
   """
   run_dir = args.resume
   if args.run_dir and os.path.abspath(args.run_dir) != os.path.abspath(run_dir):
@@ -182,8 +230,9 @@ def resumed_config(args, argv, cfg: TrainConfig, hp: HParams) -> tuple[TrainConf
     with open(path) as f:
       saved = json.load(f)
     kw = dict(saved["config"])
-    kw["hidden"] = tuple(kw["hidden"])
+    kw.update({name: tuple(kw[name]) for name in TUPLES if name in kw})  # JSON lists
     run_cfg, run_hp = TrainConfig(**kw), HParams(**saved["hparams"])
+    run_options = dict(saved.get("run", {}))
   except (OSError, ValueError, KeyError, TypeError) as e:
     raise UsageError(f"resume: {path} is unreadable ({type(e).__name__}: {e})")
   from jaxnaf.checkpoint import EXTENDABLE
@@ -191,7 +240,7 @@ def resumed_config(args, argv, cfg: TrainConfig, hp: HParams) -> tuple[TrainConf
   fields = {f.name for f in dataclasses.fields(TrainConfig)}
   explicit = given(argv)
   differ = []
-  for name in sorted(explicit - set(EXTENDABLE)):
+  for name in sorted(explicit - set(EXTENDABLE) - set(RUN_OPTIONS)):
     ours, run = (cfg, run_cfg) if name in fields else (hp, run_hp)
     if getattr(ours, name) != getattr(run, name):
       differ.append(f"{name} {_show(getattr(ours, name))} (the run's is "
@@ -200,6 +249,9 @@ def resumed_config(args, argv, cfg: TrainConfig, hp: HParams) -> tuple[TrainConf
     raise UsageError(f"resume: {', '.join(differ)}: a resumed run keeps the configuration "
                      f"in {path}; only --episodes may change")
   extended = {k: getattr(cfg, k) for k in explicit & set(EXTENDABLE)}  # e.g. more episodes
+  for name in set(RUN_OPTIONS) - explicit:  # the run's own, unless given again
+    if isinstance(run_options.get(name), int):
+      setattr(args, name, run_options[name])
   return dataclasses.replace(run_cfg, **extended), run_hp
 
 
@@ -209,27 +261,55 @@ def _show(v) -> str:
 
 class StopSignals:
   """SIGINT / SIGTERM set `signum` instead of killing the process, so the driver can
-  finish the chunk in flight and checkpoint; a second signal acts as usual at once."""
+  finish the chunk in flight and checkpoint; a second signal ends the process at once
+  with 128 + signal, the last checkpoint staying as it is.
+
+  "At once" holds during a compiled chunk or a compile too, when the main thread is
+  inside XLA and Python-level handlers cannot run until it returns: the C-level handler
+  writes each signal's number to a wakeup pipe, and a watcher thread reads it.
+  """
 
   SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
   def __init__(self):
     self.signum = None
-    self._previous = {}
+    self.hint = ""  # appended to the second signal's line (how to resume)
+    self._previous, self._wakeup = {}, None
 
   def __enter__(self):
-    if threading.current_thread() is threading.main_thread():  # only it may set handlers
-      for sig in self.SIGNALS:
-        self._previous[sig] = signal.signal(sig, self._handle)
+    if threading.current_thread() is not threading.main_thread():  # only it sets handlers
+      return self
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+    for sig in self.SIGNALS:
+      self._previous[sig] = signal.signal(sig, self._handle)
+    self._wakeup = (signal.set_wakeup_fd(w, warn_on_full_buffer=False), w)
+    threading.Thread(target=self._watch, args=(r,), daemon=True).start()
     return self
 
-  def _handle(self, signum, frame):
-    self.signum = signum
-    signal.signal(signum, self._previous[signum])
+  def _handle(self, signum, frame):  # runs in the main thread, once it is back in Python
+    self.signum = self.signum or signum
+
+  def _watch(self, r):
+    seen = 0
+    with os.fdopen(r, "rb", buffering=0) as pipe:
+      while byte := pipe.read(1):
+        if byte[0] not in self.SIGNALS:
+          continue
+        seen += 1
+        self.signum = self.signum or byte[0]
+        if seen == 2:
+          print(f"jaxnaf-train: stopped at once by a second {signal.Signals(byte[0]).name}"
+                f"{self.hint}", file=runtime.stderr(), flush=True)
+          os._exit(128 + byte[0])
 
   def __exit__(self, *exc):
     for sig, handler in self._previous.items():
       signal.signal(sig, handler)
+    if self._wakeup is not None:
+      old, w = self._wakeup
+      signal.set_wakeup_fd(old)
+      os.close(w)  # the watcher reads EOF and ends
 
 
 def compile_fns(tr, state):
@@ -265,24 +345,38 @@ def list_envs() -> None:
 
 def run(args, cfg: TrainConfig, hp: HParams) -> int:
   """Trains (with args.resume: continues) one run; returns the exit code."""
-  with StopSignals() as stop:  # from here on a signal ends the run at a chunk boundary
-    return _train(args, cfg, hp, stop)
+  from jaxnaf import rundir
+
+  run_dir = args.resume or args.run_dir or os.path.join(
+      "runs", f"{cfg.env}-{cfg.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
+  # From here on a signal ends the run at a chunk boundary; one writer per run directory.
+  with StopSignals() as stop, rundir.claim(run_dir) as claim:
+    stop.hint = "; no checkpoint was written"
+    try:
+      return _train(args, cfg, hp, stop, run_dir)
+    except (ValueError, UsageError):
+      claim.release_if_empty()  # bad input leaves no empty run directory behind
+      raise
 
 
-def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals) -> int:
+# A run that skipped more than this fraction of its updates (non-finite loss or gradient)
+# has diverged: its done line says so and it exits 1, though every saved state is finite.
+DIVERGED_FRACTION = 0.1
+
+
+def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals, run_dir: str) -> int:
   import jax
   import numpy as np
 
-  from jaxnaf import checkpoint, trainer
+  from jaxnaf import checkpoint, rundir, trainer
   from jaxnaf.runlog import RunLogger
 
   resume = bool(args.resume)
-  run_dir = args.resume or args.run_dir or os.path.join(
-      "runs", f"{cfg.env}-{cfg.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
+  rundir.remove_stale_tmp(checkpoint.directory(run_dir))  # saves a killed process left
   saved_steps = checkpoint.steps(run_dir)
   if not resume and saved_steps:
     raise UsageError(f"run-dir: {run_dir} already holds a run's checkpoints; continue it "
-                     f"with --resume {run_dir} or choose another --run-dir")
+                     f"with --resume {shlex.quote(run_dir)} or choose another --run-dir")
   if resume and not saved_steps:
     raise UsageError(f"resume: no checkpoint in {checkpoint.directory(run_dir)}")
   episodes = cfg.episodes or DEFAULT_EPISODES.get(cfg.env, DEFAULT_EPISODES_OTHER)
@@ -293,28 +387,30 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals) -> int:
   progress = {"chunk": 0, "next_eval": 0, "evals": [], "wall_s": 0.0}
   mngr = checkpoint.LazyManager(run_dir, keep=args.keep_checkpoints)
   if resume:  # checked before building anything: a mismatch or a finished run is quick
-    where = checkpoint.path(mngr, saved_steps[-1])
-    meta = checkpoint.read_meta(mngr, saved_steps[-1])
-    checkpoint.check_config(meta, static, hparams, where)
-    if not isinstance(meta.get("progress"), dict) or set(progress) - set(meta["progress"]):
-      raise checkpoint.CheckpointError(f"checkpoint {where} lacks the driver's progress "
-                                       f"({', '.join(progress)})")
-    if meta["progress"]["chunk"] >= n_chunks:
-      print(f"jaxnaf-train: {run_dir} is complete ({meta['progress']['chunk']} chunks of "
-            f"{cfg.episodes_per_chunk} episodes); a larger --episodes extends it", flush=True)
-      return 0
+    meta = _resume_meta(mngr, saved_steps[-1], static, hparams, progress)
+    done = meta["progress"]["chunk"]
+    if done > n_chunks:
+      raise UsageError(f"episodes: {run_dir} has trained {done * cfg.episodes_per_chunk} "
+                       f"episodes; --episodes {episodes} is fewer (a resumed run can only "
+                       f"be extended)")
+    if done == n_chunks:
+      return _complete(cfg, run_dir, meta["progress"])
   tr = trainer.make(cfg)
   T = tr.task.horizon
   if resume:
     template = jax.eval_shape(tr.init, key, hp)
+    _check_memory(template)
     # A corrupt checkpoint's late library callbacks print tracebacks: see quiet_stderr.
     with runtime.quiet_stderr(stay_on=(checkpoint.CheckpointError,)):
       state, meta = checkpoint.restore(mngr, saved_steps[-1], template, static, hparams)
     progress = meta["progress"]
   chunk = progress["chunk"]
+  if resume:
+    stop.hint = _resume_hint(mngr, chunk, run_dir)
   log = RunLogger(run_dir, cfg, hp, quiet=args.quiet, total_steps=n_chunks * tr.steps_per_chunk,
                   resume_rows=chunk if resume else None,
-                  completed_steps=chunk * tr.steps_per_chunk)
+                  completed_steps=chunk * tr.steps_per_chunk,
+                  run_options={k: getattr(args, k) for k in RUN_OPTIONS})
   log.info(f"{cfg.env} ({tr.task.backend}, T={T}, obs {tr.task.obs_size}, act "
            f"{tr.task.action_size}) {cfg.algo}: {n_chunks * cfg.episodes_per_chunk} episodes "
            f"of {T} steps -> {run_dir}" + (f" (resumed at chunk {chunk})" if resume else ""))
@@ -322,21 +418,27 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals) -> int:
   t0 = time.perf_counter()
   with compile_cache.Watch() as cached:
     if not resume:
-      state = jax.jit(tr.init)(key, hp)
+      lowered = jax.jit(tr.init).lower(key, hp)
+      _check_memory(lowered.out_info)
+      state = lowered.compile()(key, hp)
     step, pending_evaluate = compile_fns(tr, state)
   # init and the step; the test episodes compile in the background
   log.info(f"compiled in {time.perf_counter() - t0:.1f} s{cached.suffix()}")
   evaluate = None
-  eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
+  eval_key = jax.random.PRNGKey(cfg.seed + EVAL_KEY_OFFSET)
 
   evals = [tuple(e) for e in progress["evals"]]  # (episodes, env_steps, test return)
   next_eval = progress["next_eval"]
   t_start = time.perf_counter() - progress["wall_s"]  # wall_s counts every session's training
 
   def save(chunks_done):
-    checkpoint.save(mngr, chunks_done, state, static, hparams, {
-        "chunk": chunks_done, "next_eval": next_eval, "evals": evals,
-        "wall_s": time.perf_counter() - t_start})
+    # A failed write (a full disk) prints asyncio tracebacks from tensorstore's threads
+    # before and after it raises: the one error line is all that reaches the terminal.
+    with runtime.quiet_stderr(stay_on=(OSError,)):
+      checkpoint.save(mngr, chunks_done, state, static, hparams, {
+          "chunk": chunks_done, "next_eval": next_eval, "evals": evals,
+          "wall_s": time.perf_counter() - t_start})
+    stop.hint = _resume_hint(mngr, chunks_done, run_dir)
 
   m = None
   while chunk < n_chunks and stop.signum is None:
@@ -375,25 +477,115 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals) -> int:
   if chunk < n_chunks:
     log.close()
     name = signal.Signals(stop.signum).name
-    print(f"jaxnaf-train: stopped by {name} after chunk {chunk} of {n_chunks}; checkpoint "
-          f"{checkpoint.path(mngr, chunk)}; continue with: jaxnaf-train --resume {run_dir}",
+    print(f"jaxnaf-train: stopped by {name} after chunk {chunk} of {n_chunks}{stop.hint}",
           file=sys.stderr, flush=True)
     return 128 + stop.signum
+  summary = summarize(cfg, m, evals, run_dir)
+  log.finish(summary, evals)
+  return _verdict(summary)
+
+
+def _resume_hint(mngr, step: int, run_dir: str) -> str:
+  from jaxnaf import checkpoint
+
+  return (f"; checkpoint {checkpoint.path(mngr, step)}; continue with: jaxnaf-train "
+          f"--resume {shlex.quote(run_dir)}")
+
+
+def _resume_meta(mngr, step: int, static: dict, hparams: dict, progress: dict) -> dict:
+  """Checkpoint `step`'s meta, checked against the run's configuration and for the
+  driver's progress record (CheckpointError otherwise)."""
+  from jaxnaf import checkpoint
+
+  where = checkpoint.path(mngr, step)
+  meta = checkpoint.read_meta(mngr, step)
+  checkpoint.check_config(meta, static, hparams, where)
+  if not isinstance(meta.get("progress"), dict) or set(progress) - set(meta["progress"]):
+    raise checkpoint.CheckpointError(f"checkpoint {where} lacks the driver's progress "
+                                     f"({', '.join(progress)})")
+  return meta
+
+
+def _check_memory(shapes) -> None:
+  """Refuses a state (replay buffer included) larger than this machine's memory, before
+  anything is allocated: one line naming the buffer instead of an allocator failure."""
+  import jax
+  import numpy as np
+
+  nbytes = sum(int(np.prod(s.shape)) * np.dtype(s.dtype).itemsize
+               for s in jax.tree.leaves(shapes))
+  try:
+    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+  except (ValueError, OSError):
+    return
+  if nbytes > total:
+    raise UsageError(f"buffer_capacity: the training state (replay buffer included) needs "
+                     f"{nbytes / 2**30:.1f} GiB, more than this machine's "
+                     f"{total / 2**30:.1f} GiB; lower --buffer-capacity")
+
+
+def summarize(cfg: TrainConfig, m: dict, evals, run_dir: str) -> dict:
+  """summary.json's record from the last chunk's metrics `m` and the test history."""
+  from jaxnaf import trainer
 
   eps, steps, rets = zip(*evals)
   best, at = trainer.paper_metric(eps, rets)
+  total = m["updates"] + m["nonfinite"]
   summary = {
       "env": cfg.env, "algo": cfg.algo, "episodes": m["episodes"], "env_steps": m["env_steps"],
       "final_test_return": rets[-1], "best_test_return": best,
       "episodes_to_within_5pct_of_best": at, "env_steps_per_s": m["env_steps_per_s"],
-      "wall_s": m["wall_s"], "skipped_updates": m["nonfinite"], "run_dir": run_dir,
-      "model": cfg.model,
+      "wall_s": m["wall_s"], "updates": m["updates"], "skipped_updates": m["nonfinite"],
+      "skipped_fraction": m["nonfinite"] / total if total else 0.0,
+      "diverged": bool(total and m["nonfinite"] > DIVERGED_FRACTION * total),
+      "run_dir": run_dir, "model": cfg.model,
   }
   if cfg.model != "none":
     summary.update(imagined=m["imagined"], fictional_updates=m["fictional_updates"],
                    refits=m["refits"])
-  log.finish(summary, evals)
-  return 0
+  return summary
+
+
+def _verdict(summary: dict) -> int:
+  """0, or 1 with one line when the run diverged (see DIVERGED_FRACTION)."""
+  if not summary["diverged"]:
+    return 0
+  print(f"jaxnaf-train: error: diverged: {summary['skipped_updates']:.0f} of "
+        f"{summary['updates'] + summary['skipped_updates']:.0f} updates "
+        f"({100 * summary['skipped_fraction']:.1f}%) were skipped for a non-finite loss or "
+        f"gradient (more than {100 * DIVERGED_FRACTION:.0f}%): {summary['run_dir']} holds no "
+        f"trained policy", file=runtime.stderr(), flush=True)
+  return 1
+
+
+def _complete(cfg: TrainConfig, run_dir: str, progress: dict) -> int:
+  """A finished run resumed: says so; rebuilds summary.json and curve.png from metrics.csv
+  and the checkpointed test history if a process killed after its final checkpoint left
+  them unwritten; the exit code is the run's verdict."""
+  from jaxnaf import runlog
+
+  print(f"jaxnaf-train: {run_dir} is complete ({progress['chunk']} chunks of "
+        f"{cfg.episodes_per_chunk} episodes); a larger --episodes extends it", flush=True)
+  path = os.path.join(run_dir, "summary.json")
+  if os.path.exists(path) and os.path.exists(os.path.join(run_dir, "curve.png")):
+    try:
+      with open(path) as f:
+        return _verdict(dict({"diverged": False}, **json.load(f)))
+    except (OSError, ValueError):
+      pass  # unreadable: rebuilt below
+  rows = runlog.read_metrics(run_dir, progress["chunk"])
+  if len(rows) < progress["chunk"]:
+    raise UsageError(f"resume: {run_dir}/metrics.csv holds {len(rows)} of the run's "
+                     f"{progress['chunk']} chunks; summary.json cannot be rebuilt")
+  summary = summarize(cfg, rows[-1], [tuple(e) for e in progress["evals"]], run_dir)
+  runlog.finish(run_dir, summary, progress["evals"], rebuilt=True)
+  return _verdict(summary)
+
+
+def _os_error(e: OSError) -> str:
+  """An OSError as one line: what failed, on which path."""
+  where = " -> ".join(str(f) for f in (e.filename, e.filename2) if f)
+  return f"{e.strerror or e}" + (f": {where}" if where else "")
 
 
 def main(argv=None) -> int:
@@ -403,7 +595,7 @@ def main(argv=None) -> int:
     if args.list_envs:
       list_envs()
       return 0
-    for name in ("checkpoint_every", "keep_checkpoints"):
+    for name in RUN_OPTIONS:
       if getattr(args, name) < 0:
         raise UsageError(f"{name}: must be >= 0, got {getattr(args, name)}")
     if args.resume:
@@ -416,6 +608,9 @@ def main(argv=None) -> int:
   except (ValueError, UsageError) as e:  # checkpoint.CheckpointError is a ValueError
     print(f"jaxnaf-train: error: {e}", file=runtime.stderr())
     return 2
+  except OSError as e:  # the file system: not writable, full, not a directory, ...
+    print(f"jaxnaf-train: error: {_os_error(e)}", file=runtime.stderr())
+    return EXIT_OS
   except RuntimeError as e:
     from jaxnaf.checkpoint import NonFiniteError
 

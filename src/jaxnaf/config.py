@@ -20,6 +20,18 @@ ALGOS = ("naf", "ddpg")
 EXPLORATIONS = ("gaussian", "ou", "pinv")
 BACKENDS = ("mjx", "generalized", "positional", "spring")
 MODELS = ("none", "fitted", "true", "nn")
+# A run's test episodes draw from PRNGKey(seed + EVAL_KEY_OFFSET), a stream its training
+# never touches. Seeds are int32 (x64 off): a larger one would alias a smaller seed's run.
+EVAL_KEY_OFFSET = 1_000_003
+SEED_MAX = 2**31 - 1 - EVAL_KEY_OFFSET
+INDEX_MAX = 2**31 - 1  # replay and buffer positions are int32
+
+
+def seed_error(seed) -> str | None:
+  """Why `seed` is not a usable seed, or None: every command accepts [0, SEED_MAX]."""
+  if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
+    return f"must be an integer in [0, {SEED_MAX}] (2^31 - 1 - {EVAL_KEY_OFFSET}), got {seed}"
+  return None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,6 +98,11 @@ class TrainConfig:
               "eval_every", "eval_episodes"):
       if getattr(self, f) < 1:
         bad(f, f"must be >= 1, got {getattr(self, f)}")
+    for f in ("buffer_capacity", "fictional_capacity", "model_buffer", "batch_size"):
+      if getattr(self, f) > INDEX_MAX:
+        bad(f, f"at most {INDEX_MAX} (positions are int32), got {getattr(self, f)}")
+    if (why := seed_error(self.seed)) is not None:
+      bad("seed", why)
     if not self.hidden or any(h < 1 for h in self.hidden):
       bad("hidden", f"needs one or more positive layer widths, got {self.hidden}")
     if self.algo == "ddpg" and len(self.hidden) < 2:

@@ -9,6 +9,8 @@ import os
 import platform
 from importlib import metadata
 
+from jaxnaf import rundir
+
 
 def versions() -> dict:
   out = {"python": platform.python_version()}
@@ -26,11 +28,14 @@ class RunLogger:
   resume_rows: continue a run whose checkpoint holds this many chunks: metrics.csv keeps
   its header and first resume_rows rows (later ones were written after that checkpoint)
   and is appended to; config.json keeps its contents, takes the config's `episodes` (a
-  run may be extended) and records the resume under "resumed".
+  run may be extended) and records the resume under "resumed". run_options: the driver's
+  options that are not part of the program (checkpointing), kept under "run" so that a
+  resume goes on with them.
   """
 
   def __init__(self, run_dir: str, cfg, hp, quiet: bool = False, total_steps: int = 0,
-               resume_rows: int | None = None, completed_steps: int = 0):
+               resume_rows: int | None = None, completed_steps: int = 0,
+               run_options: dict | None = None):
     os.makedirs(run_dir, exist_ok=True)
     self.run_dir = run_dir
     self.quiet = quiet
@@ -44,10 +49,9 @@ class RunLogger:
         record = json.load(f)
       record["config"]["episodes"] = cfg.episodes
       record.setdefault("resumed", []).append({"at_chunk": resume_rows, "versions": versions()})
-    tmp = config_path + ".tmp"
-    with open(tmp, "w") as f:
-      json.dump(record, f, indent=2)
-    os.replace(tmp, config_path)  # a crash mid-write must not lose the run's config
+    if run_options is not None:
+      record["run"] = dict(run_options)
+    rundir.write_json(config_path, record)  # a crash mid-write must not lose the run's config
     self._csv_path = os.path.join(run_dir, "metrics.csv")
     self._csv = None
     self._writer = None
@@ -119,34 +123,59 @@ class RunLogger:
 
   def finish(self, summary: dict, evals) -> None:
     self.close()
-    with open(os.path.join(self.run_dir, "summary.json"), "w") as f:
-      json.dump(summary, f, indent=2)
-    self.plot(evals)
-    print(f"done: {summary['env']} {summary['algo']}: best test return "
-          f"{summary['best_test_return']:.2f} (within 5% at episode "
-          f"{summary['episodes_to_within_5pct_of_best']:.0f}), final "
-          f"{summary['final_test_return']:.2f}, {summary['env_steps']:.0f} env steps at "
-          f"{summary['env_steps_per_s']:.0f}/s -> {self.run_dir}", flush=True)
+    finish(self.run_dir, summary, evals)
 
-  def plot(self, evals) -> None:
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def read_metrics(run_dir: str, rows: int) -> list[dict]:
+  """The first `rows` rows of RUN_DIR/metrics.csv as {column: float} (blank: NaN)."""
+  path = os.path.join(run_dir, "metrics.csv")
+  if not os.path.exists(path):
+    return []
+  with open(path, newline="") as f:
+    out = [{k: float(v) if v not in ("", None) else float("nan") for k, v in r.items()}
+           for _, r in zip(range(rows), csv.DictReader(f))]
+  return out
 
-    rows = list(csv.DictReader(open(self._csv_path))) if os.path.exists(self._csv_path) else []
-    fig, ax = plt.subplots(figsize=(6, 4))
-    tr = [(float(r["episodes"]), float(r["train_return"])) for r in rows
-          if r.get("train_return") not in ("", "nan")]
-    if tr:
-      ax.plot(*zip(*tr), color="0.6", lw=1, label="train (with noise)")
-    if evals:
-      ax.plot([e[0] for e in evals], [e[2] for e in evals], "o-", color="C0", ms=3,
-              label="test mu(x)")
-    ax.set_xlabel("episodes")
-    ax.set_ylabel("return")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(os.path.join(self.run_dir, "curve.png"), dpi=110)
-    plt.close(fig)
+
+def finish(run_dir: str, summary: dict, evals, rebuilt: bool = False) -> None:
+  """Writes summary.json (atomically) and curve.png, and prints the run's `done:` line."""
+  rundir.write_json(os.path.join(run_dir, "summary.json"), summary)
+  plot(run_dir, evals)
+  skipped = summary["skipped_updates"]
+  print(f"done: {summary['env']} {summary['algo']}: best test return "
+        f"{summary['best_test_return']:.2f} (within 5% at episode "
+        f"{summary['episodes_to_within_5pct_of_best']:.0f}), final "
+        f"{summary['final_test_return']:.2f}, {summary['env_steps']:.0f} env steps at "
+        f"{summary['env_steps_per_s']:.0f}/s, {skipped:.0f} of "
+        f"{summary['updates'] + skipped:.0f} updates skipped "
+        f"({100 * summary['skipped_fraction']:.1f}%"
+        f"{', DIVERGED' if summary['diverged'] else ''}) -> {run_dir}"
+        + (" (summary rebuilt)" if rebuilt else ""), flush=True)
+
+
+def plot(run_dir: str, evals) -> None:
+  """RUN_DIR/curve.png: training returns (metrics.csv) and test returns against episodes."""
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  path = os.path.join(run_dir, "metrics.csv")
+  rows = list(csv.DictReader(open(path))) if os.path.exists(path) else []
+  fig, ax = plt.subplots(figsize=(6, 4))
+  tr = [(float(r["episodes"]), float(r["train_return"])) for r in rows
+        if r.get("train_return") not in ("", "nan")]
+  if tr:
+    ax.plot(*zip(*tr), color="0.6", lw=1, label="train (with noise)")
+  if evals:
+    ax.plot([e[0] for e in evals], [e[2] for e in evals], "o-", color="C0", ms=3,
+            label="test mu(x)")
+  ax.set_xlabel("episodes")
+  ax.set_ylabel("return")
+  ax.legend()
+  ax.grid(alpha=0.3)
+  fig.tight_layout()
+  tmp = os.path.join(run_dir, f".curve-{os.getpid()}.png")
+  fig.savefig(tmp, dpi=110)
+  plt.close(fig)
+  os.replace(tmp, os.path.join(run_dir, "curve.png"))

@@ -50,11 +50,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxnaf.config import HParams, TrainConfig
+from jaxnaf.config import EVAL_KEY_OFFSET, HParams, TrainConfig
 from jaxnaf.trainer import Trainer, TrainState
 
 SWEEP_AXIS = "sweep"
-EVAL_KEY_OFFSET = 1_000_003  # jaxnaf-train's test-episode key: PRNGKey(seed + offset)
 # Sampled log-uniformly by `sample` (scale parameters); the others uniformly.
 LOG_UNIFORM = ("lr", "actor_lr", "tau", "weight_decay", "pinv_temperature")
 

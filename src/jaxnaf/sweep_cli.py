@@ -25,7 +25,7 @@ import sys
 import time
 
 from jaxnaf import cli, compile_cache
-from jaxnaf.config import HParams, TrainConfig
+from jaxnaf.config import HParams, TrainConfig, seed_error
 
 PROG = "jaxnaf-sweep"
 ALIASES = {"noise_scale": ["--noise"]}
@@ -42,7 +42,7 @@ class UsageError(ValueError):
 
 
 def build_parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(
+  p = cli.Parser(
       prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   g = p.add_argument_group(
       "static configuration (comma lists: one compiled program per combination; "
@@ -53,7 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
     default = ",".join(map(str, f.default)) if f.name == "hidden" else f.default
     if f.type in ("bool", bool):
       g.add_argument(cli._flag(f.name), dest=f.name, nargs="?", const="on", default=None,
-                     metavar="on,off", help=f"{cli.HELP.get(f.name, f.name)} (default: off)")
+                     metavar="on,off", help=f"{cli.HELP.get(f.name, f.name)} (default: "
+                          f"{'on' if f.default else 'off'})")
       g.add_argument("--no-" + f.name.replace("_", "-"), dest=f.name, action="store_const",
                      const="off", help=argparse.SUPPRESS)
     else:
@@ -220,8 +221,9 @@ def plan(args) -> Plan:
     if count < 1:
       raise UsageError(f"seeds: needs a count >= 1, got {count}")
     seeds = list(range(args.seed, args.seed + count))
-  if any(s < 0 or s >= 2**31 - sweep.EVAL_KEY_OFFSET for s in seeds):
-    raise UsageError(f"seeds: must be in [0, 2^31 - {sweep.EVAL_KEY_OFFSET}), got {seeds}")
+  for s in seeds:
+    if (why := seed_error(s)) is not None:
+      raise UsageError(f"seeds: {why}")
   ep = configs[0].episodes or cli.DEFAULT_EPISODES.get(configs[0].env,
                                                         cli.DEFAULT_EPISODES_OTHER)
   return Plan(configs, list(varied), settings, hp_swept, seeds, ep)
@@ -270,13 +272,13 @@ def run(args, pl: Plan) -> list[dict]:
   import jax
   import numpy as np
 
-  from jaxnaf import checkpoint, sweep
+  from jaxnaf import checkpoint, rundir, sweep
   from jaxnaf.runlog import versions
 
   cfg0 = pl.configs[0]
   run_dir = args.run_dir or os.path.join(
       "runs", f"sweep-{cfg0.env}-{cfg0.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
-  os.makedirs(run_dir, exist_ok=True)
+  rundir.claim(run_dir)  # one writer per run directory, until this process ends
   n_chunks = math.ceil(pl.episodes / cfg0.episodes_per_chunk)
   members = sweep.members(pl.settings, pl.seeds)
   K = len(pl.configs)
@@ -505,6 +507,9 @@ def main(argv=None) -> int:
   except (ValueError, UsageError, cli.UsageError) as e:
     print(f"{PROG}: error: {e}", file=sys.stderr)
     return 2
+  except OSError as e:
+    print(f"{PROG}: error: {cli._os_error(e)}", file=sys.stderr)
+    return cli.EXIT_OS
   except RuntimeError as e:
     from jaxnaf.checkpoint import NonFiniteError
 

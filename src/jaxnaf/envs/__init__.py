@@ -15,14 +15,37 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import warnings
 from collections.abc import Callable
 from typing import Any
 
 import jax
 import numpy as np
 
-from jaxnaf.envs.brax_envs import BRAX_TASKS, UNIT_ACTION, make_brax
-from jaxnaf.envs.models import ModelSpec, make_spec
+
+def _import_mjx_quietly() -> None:
+  """Imports mujoco.mjx (which brax imports) without its 'Failed to import warp' lines:
+  it prints them to stdout whenever the optional GPU package `warp` is absent, as on
+  every CPU install, into every command's output. Any other line it prints goes through."""
+  import contextlib
+  import io
+
+  buf = io.StringIO()
+  with contextlib.redirect_stdout(buf):
+    import mujoco.mjx  # noqa: F401
+  for line in buf.getvalue().splitlines():
+    if not line.startswith(("Failed to import warp", "Failed to import mujoco_warp")):
+      print(line)
+
+
+_import_mjx_quietly()
+# Brax warns at every model load that it is "not actively being maintained": a note for
+# its own users, not a problem of any run here.
+warnings.filterwarnings("ignore", message="Brax System, piplines and environments",
+                        category=UserWarning)
+
+from jaxnaf.envs.brax_envs import BRAX_TASKS, UNIT_ACTION, make_brax  # noqa: E402
+from jaxnaf.envs.models import ModelSpec, make_spec  # noqa: E402
 
 
 def names() -> list[str]:
@@ -69,22 +92,24 @@ def make(name: str, backend: str = "mjx", horizon: int = 0) -> Task:
 
   if name not in BRAX_TASKS and name not in suite.TASKS:
     raise ValueError(f"env: unknown environment {name!r}; valid: {', '.join(names())}")
+  # Brax's `observation_size` runs reset op by op (hundreds of small compiles, ~30 s for
+  # the MJX pendulum); the shapes alone come from tracing it, once (seconds for MJX).
   if name in suite.TASKS:
     if backend != "mjx":
       raise ValueError(f"backend: env {name!r} runs on mjx, not {backend!r}")
     env = suite.make_suite(name)
+    template = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
     default_t, terminates, spec = env.task.horizon, False, suite.make_suite_spec(env)
   else:
     env, backend, default_t, terminates = make_brax(name, backend)
-    spec = make_spec(name, env)
+    template = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    spec = make_spec(name, env, template)
   ctrl = np.asarray(env.sys.mj_model.actuator_ctrlrange, np.float32)
   limited = np.asarray(env.sys.mj_model.actuator_ctrllimited, bool)
   # Unlimited actuators, and envs that rescale their input themselves, get [-1, 1].
   low = np.where(limited & (name not in UNIT_ACTION), ctrl[:, 0], -1.0).astype(np.float32)
   high = np.where(limited & (name not in UNIT_ACTION), ctrl[:, 1], 1.0).astype(np.float32)
-  # Brax's `observation_size` runs reset op by op (hundreds of small compiles, ~30 s for
-  # the MJX pendulum); its shape alone comes from tracing.
-  obs = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
+  obs = template.obs
   return Task(
       name=name,
       backend=backend,

@@ -187,8 +187,11 @@ SPECS = {
 }
 
 
-def make_spec(name: str, env) -> ModelSpec | None:
-  """The task's `ModelSpec`, or None where model-based training is not supported."""
+def make_spec(name: str, env, template=None) -> ModelSpec | None:
+  """The task's `ModelSpec`, or None where model-based training is not supported.
+
+  template: `jax.eval_shape(env.reset, key)` if the caller has it (tracing an MJX reset
+  takes seconds)."""
   if name not in SPECS:
     return None
   features, n_features, obs, reward, terminal = SPECS[name](env)
@@ -198,7 +201,8 @@ def make_spec(name: str, env) -> ModelSpec | None:
     parts = [ps.q, ps.qd] + ([features(ps)] if features is not None else [])
     return jnp.concatenate(parts)
 
-  template = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+  if template is None:
+    template = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
 
   def simulate(x, u):
     """Restarts the simulator at (q, qd) = x and takes one env step with u (env units)."""

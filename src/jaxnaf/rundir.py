@@ -1,0 +1,122 @@
+"""A run directory's ownership and its atomic files.
+
+One process at a time writes a run directory: `claim` takes an exclusive `fcntl.flock`
+on RUN_DIR/.lock while the run is in progress (the kernel drops it when the process ends,
+however it ends, so a killed run never leaves a stale lock) and writes its pid there for
+the refusal message. Two `jaxnaf-train --resume DIR` started together, or two fresh
+runs into one directory, would otherwise both train, interleave metrics.csv and prune
+each other's checkpoints.
+
+Files the driver rewrites (config.json, summary.json) go through `write_json`: a
+temporary file in the same directory, fsynced, then `os.replace`d over the old one, so a
+crash leaves the old file or the new one, never half of either.
+
+Not jittable: host-side I/O.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import json
+import os
+import shutil
+
+LOCK = ".lock"
+_held: dict[str, int] = {}  # abspath -> fd of the locks this process holds
+
+
+class InUse(ValueError):
+  """Another live process holds the run directory (the CLI's exit-2 path)."""
+
+
+class Claim:
+  """The lock on one run directory; a context manager that releases it on exit (or the
+  process's end does). A nested claim of a directory this process holds is a no-op.
+
+  created: whether `claim` made the directory. A run that fails on bad input before it
+  trains calls `release_if_empty()` so that no empty directory is left behind.
+  """
+
+  # What a run writes before its first chunk: the lock and its configuration.
+  BEFORE_TRAINING = {LOCK, "config.json"}
+
+  def __init__(self, run_dir: str, created: bool, owner: bool = True):
+    self.run_dir, self.created, self.owner = run_dir, created, owner
+
+  def __enter__(self):
+    return self
+
+  def __exit__(self, *exc):
+    self.release()
+
+  def release(self) -> None:
+    fd = _held.pop(os.path.abspath(self.run_dir), None) if self.owner else None
+    if fd is not None:
+      os.close(fd)
+
+  def release_if_empty(self) -> None:
+    """Removes the directory if `claim` made it and it holds nothing a trained chunk
+    wrote (this process made every file in it, holding the lock)."""
+    path = os.path.abspath(self.run_dir)
+    if (self.owner and path in _held and self.created and os.path.isdir(path)
+        and set(os.listdir(path)) <= self.BEFORE_TRAINING):
+      self.release()
+      shutil.rmtree(path, ignore_errors=True)
+
+
+def claim(run_dir: str) -> Claim:
+  """Locks `run_dir` (made if missing) for this process; raises InUse naming the pid of
+  the process that holds it, OSError if the directory cannot be made or written."""
+  path = os.path.abspath(run_dir)
+  if path in _held:
+    return Claim(run_dir, created=False, owner=False)
+  created = not os.path.exists(path)
+  try:
+    if not created and not os.path.isdir(path):
+      raise NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR))
+    os.makedirs(path, exist_ok=True)
+    fd = os.open(os.path.join(path, LOCK), os.O_RDWR | os.O_CREAT, 0o644)
+  except OSError as e:  # one line naming the option and the path
+    raise type(e)(e.errno, f"run-dir: cannot write to {run_dir} ({e.strerror})") from None
+  try:
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+  except BlockingIOError:
+    pid = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+    os.close(fd)
+    raise InUse(f"run-dir: {run_dir} is in use by pid {pid} (another jaxnaf-train or "
+                f"jaxnaf-sweep); wait for it to end or choose another directory") from None
+  except BaseException:
+    os.close(fd)
+    raise
+  os.ftruncate(fd, 0)
+  os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+  _held[path] = fd
+  return Claim(run_dir, created)
+
+
+def write_json(path: str, obj) -> None:
+  """`obj` as indented JSON at `path`, atomically (temporary file, fsync, rename)."""
+  tmp = f"{path}.tmp-{os.getpid()}"
+  try:
+    with open(tmp, "w") as f:
+      json.dump(obj, f, indent=2)
+      f.flush()
+      os.fsync(f.fileno())
+    os.replace(tmp, path)
+  except BaseException:
+    if os.path.exists(tmp):
+      os.remove(tmp)
+    raise
+
+
+def remove_stale_tmp(checkpoint_dir: str) -> list[str]:
+  """Removes the temporary directories that saves killed mid-write left in
+  `checkpoint_dir` (never finalized, never listed as checkpoints); returns their names.
+  Only safe while this process holds the run directory's lock: no save is in flight."""
+  if not os.path.isdir(checkpoint_dir):
+    return []
+  stale = sorted(d for d in os.listdir(checkpoint_dir) if ".orbax-checkpoint-tmp" in d)
+  for d in stale:
+    shutil.rmtree(os.path.join(checkpoint_dir, d), ignore_errors=True)
+  return stale
