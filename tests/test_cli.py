@@ -61,13 +61,17 @@ def test_list_envs():
   assert p.returncode == 0
   for name in ("ant", "inverted_pendulum", "swimmer", "gripper_mobile"):
     assert name in p.stdout
+  (ant,) = [ln.split() for ln in p.stdout.splitlines() if ln.startswith("ant ")]
+  assert ant[2:6] == ["27", "8", "1000", "yes"]
 
 
 def test_tiny_run_writes_run_directory(tmp_path):
   run_dir = tmp_path / "run"
+  # test_checkpoint's tiny configuration: its program is in the run's compile cache
   p = _run("--env", "inverted_pendulum", "--horizon", "20", "--episodes", "3",
-           "--hidden", "16,16", "--buffer-capacity", "200", "--batch-size", "8",
-           "--eval-every", "2", "--eval-episodes", "2", "--quiet", "--run-dir", str(run_dir))
+           "--hidden", "16,16", "--buffer-capacity", "1000", "--batch-size", "8",
+           "--updates-per-step", "1", "--eval-every", "3", "--eval-episodes", "2", "--quiet",
+           "--run-dir", str(run_dir))
   assert p.returncode == 0, p.stderr[-3000:]
   for f in ("config.json", "metrics.csv", "curve.png", "summary.json"):
     assert (run_dir / f).exists(), f

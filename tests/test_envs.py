@@ -7,6 +7,7 @@ import pytest
 from rollouts import KEYS, STEPS, random_rollouts
 
 from jaxnaf import envs
+from jaxnaf.envs.catalog import CATALOG
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -20,6 +21,8 @@ def _allow_brax_broadcasting():
 def test_task_resets_and_steps_under_jit_and_vmap(name):
   task = envs.make(name)
   assert task.backend in envs.backends(name)
+  # what --list-envs prints without building the task
+  assert CATALOG[name] == (task.obs_size, task.action_size, task.horizon, task.terminates)
   assert task.action_low.shape == task.action_high.shape == (task.action_size,)
   assert np.all(task.action_low < task.action_high)
   rows = random_rollouts(name)  # jit(vmap(reset, then a scan of steps))
@@ -35,6 +38,10 @@ def test_task_resets_and_steps_under_jit_and_vmap(name):
 
 
 FIXED_START = {"reacher_single", "reacher3_single"}
+
+
+def test_catalog_lists_every_task():
+  assert sorted(CATALOG) == envs.names()
 
 
 def test_unknown_env_lists_valid_names():

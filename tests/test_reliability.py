@@ -390,3 +390,32 @@ def test_no_warp_line_on_stdout():
   p = subprocess.run([sys.executable, "-c", "from jaxnaf import envs; print('ok')"],
                      capture_output=True, text=True, timeout=120)
   assert p.stdout == "ok\n", p.stdout
+
+
+# --- an untrained policy's score is never presented as the run's result ------------------
+
+
+def _summary(tmp_path, capsys, rets, skipped=0):
+  m = {"episodes": 3.0 * len(rets), "env_steps": 60.0 * len(rets), "env_steps_per_s": 100.0,
+       "wall_s": 1.0, "updates": 100.0 - skipped, "nonfinite": float(skipped)}
+  evals = [(1 + 3 * i, 20 + 60 * i, r) for i, r in enumerate(rets)]
+  cfg = cli.parse(["--env", "ant"])[1]
+  summary = cli.summarize(cfg, m, evals, str(tmp_path))
+  from jaxnaf import runlog
+
+  runlog.finish(str(tmp_path), summary, evals)
+  (done,) = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("done:")]
+  return summary, done
+
+
+def test_a_best_at_the_first_test_is_flagged(tmp_path, capsys):
+  """The ant of the issue: 975.5 standing still at the first test, 40-180 later, 381.9 at
+  the end."""
+  summary, done = _summary(tmp_path, capsys, [975.5, 40.0, 180.0, 381.9])
+  assert summary["best_at_first_test"] and summary["first_test_return"] == 975.5
+  assert "best test return 975.50 (within 5% at episode 1; the first test's (episode 1): " \
+         "training never beat it), first 975.50, final 381.90" in done
+  summary, done = _summary(tmp_path, capsys, [10.0, 40.0, 980.0, 381.9], skipped=20)
+  assert not summary["best_at_first_test"] and "never beat" not in done
+  assert "20 of 100 updates skipped (20.0%, DIVERGED)" in done and summary["diverged"]
+  assert cli._verdict(summary) == 1

@@ -332,15 +332,14 @@ def compile_fns(tr, state):
 def list_envs() -> None:
   """Every task with its backends, observation and action sizes and default horizon T."""
   from jaxnaf import envs
+  from jaxnaf.envs.catalog import CATALOG
 
   models = set(envs.model_names())
   print(f"{'env':26s} {'backends':34s} {'obs':>4s} {'act':>4s} {'T':>5s}  terminates  --model")
   for name in envs.names():
-    backends = envs.backends(name)
-    task = envs.make(name, backends[0])
-    print(f"{name:26s} {','.join(backends):34s} {task.obs_size:4d} {task.action_size:4d} "
-          f"{task.horizon:5d}  {'yes' if task.terminates else 'no ':10s}"
-          f"  {'fitted,true,nn' if name in models else '-'}")
+    obs, act, horizon, terminates = CATALOG[name]
+    print(f"{name:26s} {','.join(envs.backends(name)):34s} {obs:4d} {act:4d} {horizon:5d}  "
+          f"{'yes' if terminates else 'no ':10s}  {'fitted,true,nn' if name in models else '-'}")
 
 
 def run(args, cfg: TrainConfig, hp: HParams) -> int:
@@ -533,7 +532,10 @@ def summarize(cfg: TrainConfig, m: dict, evals, run_dir: str) -> dict:
   total = m["updates"] + m["nonfinite"]
   summary = {
       "env": cfg.env, "algo": cfg.algo, "episodes": m["episodes"], "env_steps": m["env_steps"],
+      "first_test_return": rets[0], "first_test_episode": eps[0],
       "final_test_return": rets[-1], "best_test_return": best,
+      # Training never beat the first test (after one episode: a barely trained policy).
+      "best_at_first_test": len(rets) > 1 and rets[0] >= max(rets[1:]),
       "episodes_to_within_5pct_of_best": at, "env_steps_per_s": m["env_steps_per_s"],
       "wall_s": m["wall_s"], "updates": m["updates"], "skipped_updates": m["nonfinite"],
       "skipped_fraction": m["nonfinite"] / total if total else 0.0,
@@ -608,6 +610,9 @@ def main(argv=None) -> int:
   except (ValueError, UsageError) as e:  # checkpoint.CheckpointError is a ValueError
     print(f"jaxnaf-train: error: {e}", file=runtime.stderr())
     return 2
+  except BrokenPipeError:  # `jaxnaf-train --list-envs | head`: the reader has had enough
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    return 0
   except OSError as e:  # the file system: not writable, full, not a directory, ...
     print(f"jaxnaf-train: error: {_os_error(e)}", file=runtime.stderr())
     return EXIT_OS

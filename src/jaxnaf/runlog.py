@@ -142,9 +142,12 @@ def finish(run_dir: str, summary: dict, evals, rebuilt: bool = False) -> None:
   rundir.write_json(os.path.join(run_dir, "summary.json"), summary)
   plot(run_dir, evals)
   skipped = summary["skipped_updates"]
+  first = (f"; the first test's (episode {summary['first_test_episode']:.0f}): training "
+           f"never beat it" if summary["best_at_first_test"] else "")
   print(f"done: {summary['env']} {summary['algo']}: best test return "
         f"{summary['best_test_return']:.2f} (within 5% at episode "
-        f"{summary['episodes_to_within_5pct_of_best']:.0f}), final "
+        f"{summary['episodes_to_within_5pct_of_best']:.0f}{first}), first "
+        f"{summary['first_test_return']:.2f}, final "
         f"{summary['final_test_return']:.2f}, {summary['env_steps']:.0f} env steps at "
         f"{summary['env_steps_per_s']:.0f}/s, {skipped:.0f} of "
         f"{summary['updates'] + skipped:.0f} updates skipped "
