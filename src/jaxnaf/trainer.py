@@ -88,6 +88,10 @@ class Trainer(NamedTuple):
   train_step: Callable
   evaluate: Callable
   steps_per_chunk: int
+  # (state, key, n) -> (returns [n], q [n, T, nq], running [n, T]): n test episodes as
+  # `evaluate` runs them (the same returns for the same key when n = cfg.eval_episodes),
+  # with the physics positions after every step, for rendering. n is static.
+  record: Callable | None = None
 
 
 def make_learner(cfg: TrainConfig, task: envs.Task) -> Learner:
@@ -384,22 +388,30 @@ def make(cfg: TrainConfig, episode_scan: bool | None = None) -> Trainer:
                        ilqg_failures=state.mb.ilqg_failures.astype(jnp.float32))
     return state, metrics
 
+  def test_episode(state: TrainState, k: jax.Array, record: bool):
+    """One episode under the deterministic mu(x): (return, per step (q, running) or None)."""
+    def step(carry, _):
+      env_state, alive, total = carry
+      u = learner.policy(state.learner, env_state.obs[None])[0]
+      nxt = task.step(env_state, to_env(task, u))
+      total = total + alive * nxt.reward
+      done = nxt.done if task.terminates else jnp.zeros(())
+      return (nxt, alive * (1.0 - done), total), (nxt.pipeline_state.q, alive) if record else None
+    (_, _, total), rows = jax.lax.scan(step, (task.reset(k), jnp.ones(()), jnp.zeros(())),
+                                       None, length=T)
+    return total, rows
+
   def evaluate(state: TrainState, key: jax.Array) -> jax.Array:
     """Returns of cfg.eval_episodes test episodes under the deterministic mu(x): [E]."""
-    def episode(k):
-      def step(carry, _):
-        env_state, alive, total = carry
-        u = learner.policy(state.learner, env_state.obs[None])[0]
-        nxt = task.step(env_state, to_env(task, u))
-        total = total + alive * nxt.reward
-        done = nxt.done if task.terminates else jnp.zeros(())
-        return (nxt, alive * (1.0 - done), total), None
-      (_, _, total), _ = jax.lax.scan(step, (task.reset(k), jnp.ones(()), jnp.zeros(())),
-                                      None, length=T)
-      return total
-    return jax.vmap(episode)(jax.random.split(key, cfg.eval_episodes))
+    return jax.vmap(lambda k: test_episode(state, k, False)[0])(
+        jax.random.split(key, cfg.eval_episodes))
 
-  return Trainer(cfg, task, learner, init, train_step, evaluate, steps_per_chunk)
+  def record(state: TrainState, key: jax.Array, n: int):
+    total, (q, running) = jax.vmap(lambda k: test_episode(state, k, True))(
+        jax.random.split(key, n))
+    return total, q, running
+
+  return Trainer(cfg, task, learner, init, train_step, evaluate, steps_per_chunk, record)
 
 
 def paper_metric(episodes, test_returns, tolerance: float = 0.05):

@@ -26,10 +26,15 @@ import numpy as np
 def _import_mjx_quietly() -> None:
   """Imports mujoco.mjx (which brax imports) without its 'Failed to import warp' lines:
   it prints them to stdout whenever the optional GPU package `warp` is absent, as on
-  every CPU install, into every command's output. Any other line it prints goes through."""
+  every CPU install, into every command's output. Any other line it prints goes through.
+
+  mujoco picks its OpenGL backend at import: headless EGL unless MUJOCO_GL says
+  otherwise (osmesa, glfw), so that rendering (jaxnaf.render) needs no display."""
   import contextlib
   import io
+  import os
 
+  os.environ.setdefault("MUJOCO_GL", "egl")
   buf = io.StringIO()
   with contextlib.redirect_stdout(buf):
     import mujoco.mjx  # noqa: F401
@@ -46,6 +51,10 @@ warnings.filterwarnings("ignore", message="Brax System, piplines and environment
 
 from jaxnaf.envs.brax_envs import BRAX_TASKS, UNIT_ACTION, make_brax  # noqa: E402
 from jaxnaf.envs.models import ModelSpec, make_spec  # noqa: E402
+
+# Tasks whose body travels: rendered with a camera that follows the root body.
+TRACKED = frozenset({"ant", "halfcheetah", "hopper", "walker2d", "humanoid", "swimmer",
+                     "swimmer6"})
 
 
 def names() -> list[str]:
@@ -75,6 +84,8 @@ class Task:
   reset: Callable[[Any], Any]
   step: Callable[[Any, Any], Any]
   model: ModelSpec | None = None  # None: no model-based training on this task
+  mj_model: Any = None  # the MuJoCo model (mujoco.MjModel): rendering (jaxnaf.render)
+  tracked: bool = False  # locomotion: a camera follows the root body
 
 
 def model_names() -> list[str]:
@@ -123,6 +134,8 @@ def make(name: str, backend: str = "mjx", horizon: int = 0) -> Task:
       reset=lambda key: _canonical(env.reset(key)),
       step=lambda state, u: _canonical(env.step(state, u)),
       model=spec,
+      mj_model=env.sys.mj_model,
+      tracked=name in TRACKED,
   )
 
 
