@@ -39,10 +39,10 @@ def test_directory_follows_the_environment(monkeypatch, tmp_path):
 def test_flag_parses_and_every_command_documents_it(capsys):
   assert cli.parse(["--no-compile-cache"])[0].compile_cache is False
   assert cli.parse([])[0].compile_cache is True
-  from jaxnaf import bench, sweep_cli
+  from jaxnaf import bench, eval_cli, sweep_cli
 
   assert sweep_cli.build_parser().parse_args(["--no-compile-cache"]).compile_cache is False
-  for main in (cli.main, sweep_cli.main, bench.main):
+  for main in (cli.main, sweep_cli.main, bench.main, eval_cli.main):
     with pytest.raises(SystemExit):
       main(["--help"])
     assert "compile-cache" in capsys.readouterr().out

@@ -53,8 +53,12 @@ def directory(run_dir: str) -> str:
 
 def manager(run_dir: str, keep: int = 3, read_only: bool = False):
   """An orbax CheckpointManager over RUN_DIR/checkpoints; keep: last k kept (0 = all)."""
+  import logging
+
   import orbax.checkpoint as ocp
 
+  if read_only:  # orbax logs two warnings saying what read_only means
+    logging.getLogger("absl").setLevel(logging.ERROR)
   opts = ocp.CheckpointManagerOptions(
       max_to_keep=(keep or None) if not read_only else None, create=not read_only,
       read_only=read_only, enable_async_checkpointing=False)

@@ -210,6 +210,24 @@ def given(argv) -> set[str]:
   return {n for n in names if getattr(args, n) is not unset}
 
 
+def load_run(run_dir: str, what: str) -> tuple[TrainConfig, HParams, dict]:
+  """(config, hparams, the whole record) of RUN_DIR/config.json; UsageError naming `what`
+  (the option that named the directory) when it is missing or unreadable."""
+  if not os.path.isdir(run_dir):
+    raise UsageError(f"{what}: no run directory {run_dir!r}")
+  path = os.path.join(run_dir, "config.json")
+  if not os.path.isfile(path):
+    raise UsageError(f"{what}: {run_dir} has no config.json (not a jaxnaf-train run directory)")
+  try:
+    with open(path) as f:
+      saved = json.load(f)
+    kw = dict(saved["config"])
+    kw.update({name: tuple(kw[name]) for name in TUPLES if name in kw})  # JSON lists
+    return TrainConfig(**kw), HParams(**saved["hparams"]), saved
+  except (OSError, ValueError, KeyError, TypeError) as e:
+    raise UsageError(f"{what}: {path} is unreadable ({type(e).__name__}: {e})")
+
+
 def resumed_config(args, argv, cfg: TrainConfig, hp: HParams) -> tuple[TrainConfig, HParams]:
   """The run's (config, hparams) from RUN_DIR/config.json, `episodes` as given.
 
@@ -221,20 +239,9 @@ def resumed_config(args, argv, cfg: TrainConfig, hp: HParams) -> tuple[TrainConf
   run_dir = args.resume
   if args.run_dir and os.path.abspath(args.run_dir) != os.path.abspath(run_dir):
     raise UsageError("run-dir: --resume continues RUN_DIR in place; leave out --run-dir")
-  if not os.path.isdir(run_dir):
-    raise UsageError(f"resume: no run directory {run_dir!r}")
+  run_cfg, run_hp, saved = load_run(run_dir, "resume")
   path = os.path.join(run_dir, "config.json")
-  if not os.path.isfile(path):
-    raise UsageError(f"resume: {run_dir} has no config.json (not a jaxnaf-train run directory)")
-  try:
-    with open(path) as f:
-      saved = json.load(f)
-    kw = dict(saved["config"])
-    kw.update({name: tuple(kw[name]) for name in TUPLES if name in kw})  # JSON lists
-    run_cfg, run_hp = TrainConfig(**kw), HParams(**saved["hparams"])
-    run_options = dict(saved.get("run", {}))
-  except (OSError, ValueError, KeyError, TypeError) as e:
-    raise UsageError(f"resume: {path} is unreadable ({type(e).__name__}: {e})")
+  run_options = dict(saved.get("run", {}))
   from jaxnaf.checkpoint import EXTENDABLE
 
   fields = {f.name for f in dataclasses.fields(TrainConfig)}

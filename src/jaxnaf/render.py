@@ -93,10 +93,16 @@ def write_video(path: str, frames_: np.ndarray, fps_: float) -> None:
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
   tmp = os.path.join(os.path.dirname(os.path.abspath(path)), f".{os.getpid()}-" +
                      os.path.basename(path))
-  with imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps_, codec="libx264",
-                          macro_block_size=8, ffmpeg_log_level="error") as w:
-    for f in frames_:
-      w.append_data(f)
+  import warnings
+
+  with warnings.catch_warnings():
+    # ffmpeg runs as a subprocess: fork then exec, no Python in the child, so JAX's threads
+    # cannot deadlock it as the warning fears.
+    warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
+    with imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps_, codec="libx264",
+                            macro_block_size=8, ffmpeg_log_level="error") as w:
+      for f in frames_:
+        w.append_data(f)
   os.replace(tmp, path)
 
 

@@ -1,0 +1,151 @@
+"""`jaxnaf-eval RUN_DIR`: test a trained run's policy again, and watch it.
+
+Restores the latest checkpoint of a `jaxnaf-train` run (or `--checkpoint N`), runs
+`--episodes E` test episodes of the deterministic policy mu(x) in one compiled program
+(`Trainer.record`: the same episodes `jaxnaf-train`'s tests run), prints the mean ± std
+of their returns and writes RUN_DIR/eval.json; `--video PATH` renders the first
+`--video-episodes` of them headlessly (`jaxnaf.render`) into an mp4.
+
+Keys: `--seed S` draws the episodes from PRNGKey(S) (default 0), a stream no training
+or test of any run uses; `--last-test` instead replays the run's own last test before
+the checkpoint (its key and its episode count), which reproduces that test's return.
+
+Exit codes as `jaxnaf-train`: 0, 2 bad input (no such run or checkpoint), 3 an
+operating-system error (the video or eval.json cannot be written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+from jaxnaf import cli, compile_cache, runtime
+
+PROG = "jaxnaf-eval"
+
+
+def build_parser() -> argparse.ArgumentParser:
+  p = cli.Parser(prog=PROG, description=__doc__,
+                 formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("run_dir", metavar="RUN_DIR", help="a jaxnaf-train run directory")
+  p.add_argument("--checkpoint", type=int, default=None, metavar="N",
+                 help="the checkpoint after N chunks (default: the latest)")
+  p.add_argument("--episodes", type=int, default=10, metavar="E", help="test episodes")
+  p.add_argument("--seed", type=int, default=0, help="the episodes' key: PRNGKey(seed)")
+  p.add_argument("--last-test", action="store_true",
+                 help="replay the run's last test before the checkpoint instead (its key "
+                      "and episode count): reproduces its return")
+  p.add_argument("--video", default="", metavar="PATH", help="render episodes into this mp4")
+  p.add_argument("--video-episodes", type=int, default=1, metavar="K",
+                 help="episodes in the video, one after the other")
+  p.add_argument("--threads", default="1", help="XLA CPU threading (see jaxnaf-train)")
+  p.add_argument("--no-compile-cache", dest="compile_cache", action="store_false",
+                 help=compile_cache.FLAG_HELP)
+  return p
+
+
+def _key(args, cfg, tr, meta, step: int):
+  """(key, episodes, what) of the evaluation."""
+  import jax
+
+  from jaxnaf.config import EVAL_KEY_OFFSET, seed_error
+
+  if not args.last_test:
+    if (why := seed_error(args.seed)) is not None:
+      raise cli.UsageError(f"seed: {why}")
+    return jax.random.PRNGKey(args.seed), args.episodes, f"PRNGKey({args.seed})"
+  evals = meta["progress"]["evals"]
+  # A test runs after chunk index c with key fold_in(eval key, c): the last test before
+  # the checkpoint is on its state only if it ran after the checkpoint's last chunk.
+  if not evals or evals[-1][1] != step * tr.steps_per_chunk:
+    raise cli.UsageError(f"last-test: checkpoint {step} was not written right after a test "
+                         f"(its last test ran at env step "
+                         f"{evals[-1][1] if evals else 'none'}); use --seed")
+  key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed + EVAL_KEY_OFFSET), step - 1)
+  return key, cfg.eval_episodes, f"the run's test after chunk {step} (return {evals[-1][2]:.6g})"
+
+
+def run(args) -> dict:
+  import jax
+  import numpy as np
+
+  from jaxnaf import checkpoint, rundir, trainer
+
+  cfg, hp, _ = cli.load_run(args.run_dir, "run_dir")
+  avail = checkpoint.steps(args.run_dir)
+  if not avail:
+    raise cli.UsageError(f"run_dir: no checkpoint in {checkpoint.directory(args.run_dir)}")
+  step = avail[-1] if args.checkpoint is None else args.checkpoint
+  if step not in avail:
+    raise cli.UsageError(f"checkpoint: {args.run_dir} has checkpoints "
+                         f"{', '.join(map(str, avail))}, not {step}")
+  for name in ("episodes", "video_episodes"):
+    if getattr(args, name) < 1:
+      raise cli.UsageError(f"{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
+  tr = trainer.make(cfg)
+  mngr = checkpoint.manager(args.run_dir, read_only=True)
+  template = jax.eval_shape(tr.init, jax.random.PRNGKey(cfg.seed), hp)
+  with runtime.quiet_stderr(stay_on=(checkpoint.CheckpointError,)):
+    state, meta = checkpoint.restore(mngr, step, template, checkpoint._jsonable(cfg),
+                                     {k: float(v) for k, v in hp._asdict().items()})
+  key, n, what = _key(args, cfg, tr, meta, step)
+  t0 = time.perf_counter()
+  returns, q, running = jax.device_get(
+      jax.jit(tr.record, static_argnums=2)(state, key, n))
+  lengths = running.sum(axis=1).astype(int)
+  out = {
+      "run_dir": args.run_dir, "checkpoint": step, "env": cfg.env, "algo": cfg.algo,
+      "env_steps": float(meta["progress"]["evals"][-1][1]) if meta["progress"]["evals"]
+      else None, "key": what, "episodes": n, "returns": [float(r) for r in returns],
+      "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
+      "episode_lengths": lengths.tolist(), "eval_s": time.perf_counter() - t0,
+  }
+  print(f"{PROG}: {cfg.env} {cfg.algo}, checkpoint {step} of {args.run_dir}, {n} episodes "
+        f"from {what}: test return {out['mean_return']:.2f} ± {out['std_return']:.2f} "
+        f"(min {np.min(returns):.2f}, max {np.max(returns):.2f})", flush=True)
+  if args.video:
+    from jaxnaf import render
+
+    k = min(args.video_episodes, n)
+    t0 = time.perf_counter()
+    frames = np.concatenate([render.frames(tr.task, q[i, :lengths[i]]) for i in range(k)])
+    render.write_video(args.video, frames, render.fps(tr.task))
+    out.update(video=args.video, video_frames=len(frames),
+               video_s=time.perf_counter() - t0)
+    print(f"{PROG}: {len(frames)} frames of {k} episode{'s' if k > 1 else ''} -> "
+          f"{args.video} ({out['video_s']:.1f} s)", flush=True)
+  rundir.write_json(os.path.join(args.run_dir, "eval.json"), out)
+  return out
+
+
+def main(argv=None) -> int:
+  argv = sys.argv[1:] if argv is None else argv
+  try:
+    args = build_parser().parse_args(argv)
+    runtime.configure_threads(args.threads)
+    compile_cache.enable(disable=not args.compile_cache)
+    run(args)
+    return 0
+  except (ValueError, cli.UsageError) as e:  # checkpoint.CheckpointError is a ValueError
+    print(f"{PROG}: error: {e}", file=runtime.stderr())
+    return 2
+  except OSError as e:
+    print(f"{PROG}: error: {cli._os_error(e)}", file=runtime.stderr())
+    return cli.EXIT_OS
+  except RuntimeError as e:
+    from jaxnaf.render import RenderError
+
+    if not isinstance(e, RenderError):
+      raise
+    print(f"{PROG}: error: {e}", file=runtime.stderr())
+    return 2
+
+
+def entry() -> None:
+  runtime.exit_process(main())
+
+
+if __name__ == "__main__":
+  entry()

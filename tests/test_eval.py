@@ -1,0 +1,119 @@
+"""jaxnaf-eval and rendering: a tiny run's last test is replayed exactly from its
+checkpoint and rendered headlessly to an mp4 that decodes back to one frame per step; a
+suite task renders too; bad input is one line."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from jaxnaf import eval_cli, render, trainer
+from jaxnaf.config import HParams, TrainConfig
+
+# test_checkpoint's tiny configuration: its program is in the run's compile cache
+TINY = ["--env", "inverted_pendulum", "--horizon", "20", "--hidden", "16,16",
+        "--buffer-capacity", "1000", "--batch-size", "8", "--updates-per-step", "1",
+        "--eval-every", "3", "--eval-episodes", "2", "--quiet"]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _allow_brax_broadcasting():
+  before = jax.config.jax_numpy_rank_promotion
+  jax.config.update("jax_numpy_rank_promotion", "allow")
+  yield
+  jax.config.update("jax_numpy_rank_promotion", before)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+  """3 episodes, a checkpoint after each; tests after chunks 1 and 3."""
+  d = tmp_path_factory.mktemp("eval") / "run"
+  p = subprocess.run([sys.executable, "-m", "jaxnaf.cli", *TINY, "--episodes", "3",
+                      "--checkpoint-every", "1", "--run-dir", str(d)], capture_output=True,
+                     text=True, timeout=600)
+  assert p.returncode == 0, p.stderr[-3000:]
+  return d
+
+
+def _frames_differ(frames):
+  return float(np.abs(frames.astype(float) - frames[:1].astype(float)).max()) > 0
+
+
+def test_eval_replays_the_last_test_and_renders_it(run_dir, tmp_path):
+  video = tmp_path / "v.mp4"
+  p = subprocess.run([sys.executable, "-m", "jaxnaf.eval_cli", str(run_dir), "--last-test",
+                      "--video", str(video)], capture_output=True, text=True, timeout=600)
+  assert p.returncode == 0, p.stderr[-3000:]
+  assert not p.stderr.strip(), p.stderr  # no library warnings either
+  summary = json.loads((run_dir / "summary.json").read_text())
+  out = json.loads((run_dir / "eval.json").read_text())
+  assert out["checkpoint"] == 3 and out["episodes"] == 2
+  assert out["mean_return"] == pytest.approx(summary["final_test_return"], abs=1e-5)
+  length = out["episode_lengths"][0]
+  assert 1 <= length <= 20 and out["video_frames"] == length
+  frames = render.read_video(str(video))
+  assert frames.shape == (length, 240, 320, 3) and _frames_differ(frames)
+  assert "test return" in p.stdout and f"{length} frames of 1 episode" in p.stdout
+
+
+def test_eval_with_a_fresh_key(run_dir, capsys):
+  rc = eval_cli.main([str(run_dir), "--checkpoint", "2", "--episodes", "3", "--seed", "7",
+                      "--threads", "auto"])
+  assert rc == 0
+  out = json.loads((run_dir / "eval.json").read_text())
+  assert out["checkpoint"] == 2 and len(out["returns"]) == 3 and out["key"] == "PRNGKey(7)"
+  assert "from PRNGKey(7)" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["NOPE"], "run_dir: no run directory"),
+    (["RUN", "--checkpoint", "9"], "checkpoint: RUN has checkpoints 1, 2, 3, not 9"),
+    (["RUN", "--checkpoint", "2", "--last-test"], "last-test: checkpoint 2 was not written "
+                                                 "right after a test"),
+    (["RUN", "--episodes", "0"], "episodes: must be >= 1, got 0"),
+    (["RUN", "--seed", "-3"], "seed: must be an integer in"),
+])
+def test_bad_input_is_one_line_exit_2(run_dir, tmp_path, capsys, args, needle):
+  args = [str(run_dir) if a == "RUN" else str(tmp_path / a) if a == "NOPE" else a
+          for a in args]
+  needle = needle.replace("RUN", str(run_dir))
+  assert eval_cli.main([*args, "--threads", "auto"]) == 2
+  lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("jaxnaf-eval")]
+  assert len(lines) == 1 and needle in lines[0], lines
+
+
+@pytest.fixture(scope="module")
+def reacher3():
+  """A suite task's trainer, an untrained state and 2 recorded test episodes of key 4."""
+  cfg = TrainConfig(env="reacher3", horizon=12, hidden=(16, 16), buffer_capacity=100,
+                    batch_size=8, eval_episodes=2)
+  tr = trainer.make(cfg)
+  state = jax.jit(tr.init)(jax.random.PRNGKey(0), HParams())
+  key = jax.random.PRNGKey(4)
+  return tr, state, key, jax.device_get(jax.jit(tr.record, static_argnums=2)(state, key, 2))
+
+
+def test_record_equals_evaluate_for_the_same_key(reacher3):
+  tr, state, key, (returns, _, _) = reacher3
+  np.testing.assert_allclose(returns, jax.jit(tr.evaluate)(state, key), rtol=1e-6)
+
+
+def test_a_suite_task_renders_one_frame_per_step(reacher3, tmp_path):
+  tr, _, _, (_, q, running) = reacher3
+  assert q.shape == (2, 12, tr.task.mj_model.nq) and running.all()  # never terminates
+  frames = render.frames(tr.task, q[0])
+  assert frames.shape == (12, 240, 320, 3) and frames.dtype == np.uint8
+  assert _frames_differ(frames) and frames.std() > 1  # the arm moves; not a blank image
+  path = str(tmp_path / "r.mp4")
+  render.write_video(path, frames, render.fps(tr.task))
+  assert render.read_video(path).shape == frames.shape
+  assert os.listdir(tmp_path) == ["r.mp4"]  # no temporary file left
+
+
+def test_bad_positions_are_refused(reacher3):
+  with pytest.raises(ValueError, match=r"^q: expected \[T, 3\] positions, got shape \(4, 2\)"):
+    render.frames(reacher3[0].task, np.zeros((4, 2)))
