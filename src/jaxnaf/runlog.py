@@ -22,6 +22,15 @@ def versions() -> dict:
   return out
 
 
+TB_DIR = "tb"  # TensorBoard event files, in the run directory: tensorboard --logdir runs
+
+
+def tb_tag(metric: str) -> str:
+  """metrics.csv column -> TensorBoard tag: test/return, train/return, train/loss, ..."""
+  return {"test_return": "test/return", "train_return": "train/return"}.get(
+      metric, f"train/{metric}")
+
+
 class RunLogger:
   """Writes one run directory; shows a progress bar unless quiet.
 
@@ -58,6 +67,12 @@ class RunLogger:
     self._progress = None
     if resume_rows is not None and os.path.exists(self._csv_path):
       self._reopen(resume_rows)
+    from tensorboardX import SummaryWriter
+
+    # A resumed run's events from after its checkpoint were also cut from metrics.csv:
+    # purge_step tells TensorBoard to drop them.
+    self._tb = SummaryWriter(os.path.join(run_dir, TB_DIR), flush_secs=10,
+                             purge_step=completed_steps if resume_rows is not None else None)
     if not quiet:
       from rich.progress import (
         BarColumn,
@@ -90,7 +105,11 @@ class RunLogger:
     self._writer = csv.DictWriter(self._csv, fieldnames=self._fields, extrasaction="ignore")
 
   def close(self) -> None:
-    """Stops the progress bar and closes metrics.csv (an interrupted run: no summary)."""
+    """Stops the progress bar and closes metrics.csv and the TensorBoard events (an
+    interrupted run: no summary)."""
+    if self._tb is not None:
+      self._tb.close()
+      self._tb = None
     if self._progress is not None:
       self._progress.stop()
       self._progress = None
@@ -114,6 +133,10 @@ class RunLogger:
       self._writer.writeheader()
     self._writer.writerow({k: m.get(k, "") for k in self._fields})
     self._csv.flush()
+    step = int(m["env_steps"])
+    for k, v in m.items():
+      if v == v:  # NaN: no value this chunk (no test, no update yet)
+        self._tb.add_scalar(tb_tag(k), v, step)
     if "test_return" in m:
       self._last_test = f"{m['test_return']:.1f}"
     if self._progress is not None:
