@@ -117,3 +117,19 @@ def test_a_suite_task_renders_one_frame_per_step(reacher3, tmp_path):
 def test_bad_positions_are_refused(reacher3):
   with pytest.raises(ValueError, match=r"^q: expected \[T, 3\] positions, got shape \(4, 2\)"):
     render.frames(reacher3[0].task, np.zeros((4, 2)))
+
+
+def test_train_video_every_writes_every_kth_test(tmp_path):
+  """Tests after chunks 1, 4, 7; --video-every 2: the first and the third."""
+  run_dir = tmp_path / "run"
+  p = subprocess.run([sys.executable, "-m", "jaxnaf.cli", *TINY, "--episodes", "7",
+                      "--video-every", "2", "--run-dir", str(run_dir)], capture_output=True,
+                     text=True, timeout=600)
+  assert p.returncode == 0, p.stderr[-3000:]
+  names = sorted(os.listdir(run_dir / "videos"))
+  assert len(names) == 2 and all(n.startswith("episode-") and n.endswith(".mp4") for n in names)
+  for n in names:
+    frames = render.read_video(str(run_dir / "videos" / n))
+    assert 1 <= len(frames) <= 20 and frames.shape[1:] == (240, 320, 3)
+  assert "videos: 2 in" in p.stdout
+  assert json.loads((run_dir / "config.json").read_text())["run"]["video_every"] == 2

@@ -32,7 +32,7 @@ import sys
 import threading
 import time
 
-from jaxnaf import compile_cache, runtime
+from jaxnaf import compile_cache, runtime, videos
 from jaxnaf.config import (
   ALGOS,
   BACKENDS,
@@ -140,7 +140,7 @@ def _flag(name: str) -> str:
 
 
 # Run options (not part of the program), recorded in config.json and kept by --resume.
-RUN_OPTIONS = ("checkpoint_every", "keep_checkpoints")
+RUN_OPTIONS = ("checkpoint_every", "keep_checkpoints", "video_every")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -178,6 +178,9 @@ def build_parser() -> argparse.ArgumentParser:
   run.add_argument("--keep-checkpoints", type=int, default=3, metavar="N",
                    help="checkpoints kept, the latest N (0 = all; --resume keeps the run's "
                         "unless given)")
+  run.add_argument("--video-every", type=int, default=0, metavar="K",
+                   help="every K-th test also writes one test episode as an mp4 into "
+                        "RUN_DIR/videos/ (rendered on the spare core; 0 = no videos)")
   run.add_argument("--threads", default="1",
                    help="XLA CPU threading: 1 = pin to one core (fastest at these sizes), "
                         "auto = XLA's default, N = pin to N cores")
@@ -319,6 +322,13 @@ class StopSignals:
       os.close(w)  # the watcher reads EOF and ends
 
 
+def _shapes(state):
+  import jax
+
+  return jax.tree.map(
+      lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type), state)
+
+
 def compile_fns(tr, state):
   """(train_step donating its state, evaluate), compiled for `state`'s shapes.
 
@@ -328,8 +338,7 @@ def compile_fns(tr, state):
   step's first call donates the state's buffers."""
   import jax
 
-  shapes = jax.tree.map(
-      lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type), state)
+  shapes = _shapes(state)
   step = jax.jit(tr.train_step, donate_argnums=0).lower(state).compile()
   evaluate = runtime.Background(
       lambda: jax.jit(tr.evaluate).lower(shapes, jax.random.PRNGKey(0)).compile())
@@ -428,6 +437,8 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals, run_dir: str)
       _check_memory(lowered.out_info)
       state = lowered.compile()(key, hp)
     step, pending_evaluate = compile_fns(tr, state)
+    recorder = videos.Recorder(tr, _shapes(state), run_dir, args.video_every, log.info) \
+        if args.video_every else None
   # init and the step; the test episodes compile in the background
   log.info(f"compiled in {time.perf_counter() - t0:.1f} s{cached.suffix()}")
   evaluate = None
@@ -464,9 +475,12 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals, run_dir: str)
         wait = time.perf_counter()
         evaluate = pending_evaluate.result()
         t_start += time.perf_counter() - wait
-      test = np.asarray(evaluate(state, jax.random.fold_in(eval_key, chunk)))
+      test_key = jax.random.fold_in(eval_key, chunk)
+      test = np.asarray(evaluate(state, test_key))
       m["test_return"] = float(test.mean())
       evals.append((m["episodes"], m["env_steps"], m["test_return"]))
+      if recorder is not None:
+        recorder.after_test(len(evals), state, test_key, m["episodes"])
       if done_eps >= next_eval:  # the extra test at the end leaves the schedule as it is
         next_eval = done_eps + cfg.eval_every
     if m["nonfinite"] > 0 and not all(map(math.isfinite, (m["loss"], m["q"]))):
@@ -480,6 +494,8 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals, run_dir: str)
       save(chunk)
   if chunk not in mngr.all_steps():
     save(chunk)  # the final checkpoint: the end, or the chunk a signal let finish
+  if recorder is not None:
+    recorder.finish()
   if chunk < n_chunks:
     log.close()
     name = signal.Signals(stop.signum).name

@@ -61,6 +61,9 @@ class Background:
     except BaseException as e:  # handed to the caller by result()
       self._error = e
 
+  def done(self) -> bool:
+    return not self._thread.is_alive()
+
   def result(self):
     self._thread.join()
     if self._error is not None:
