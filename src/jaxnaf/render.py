@@ -61,6 +61,7 @@ def frames(task, q: np.ndarray, height: int = 240, width: int = 320) -> np.ndarr
         f"cannot render ({type(e).__name__}: {' '.join(str(e).split())}); rendering needs "
         f"OpenGL: MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}, try MUJOCO_GL=egl (libEGL, "
         "e.g. Mesa) or MUJOCO_GL=osmesa (libOSMesa)") from None
+  SLOW = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION)
   data = mujoco.MjData(model)
   cam = _camera(task, mujoco)
   # Not every MJCF lights its scene: a headlight (a rendering setting, not physics).
@@ -74,6 +75,8 @@ def frames(task, q: np.ndarray, height: int = 240, width: int = 320) -> np.ndarr
       mujoco.mj_kinematics(model, data)
       mujoco.mj_camlight(model, data)
       renderer.update_scene(data, camera=cam)
+      for flag in SLOW:  # software OpenGL (Mesa on a CPU): ant 14 vs 95 ms a frame
+        renderer.scene.flags[flag] = 0
       out[t] = renderer.render()
   finally:
     renderer.close()
