@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import pytest
+from tbevents import scalars
 
 from jaxnaf import cli, runlog
 from jaxnaf.config import HParams, TrainConfig
@@ -87,7 +88,7 @@ def test_tiny_run_writes_run_directory(tmp_path):
   assert os.path.getsize(run_dir / "curve.png") > 1000
   assert summary["first_test_return"] >= 1 and isinstance(summary["best_at_first_test"], bool)
   # TensorBoard's event files hold what metrics.csv holds (float32), step = env steps.
-  events = _scalars(run_dir / runlog.TB_DIR)
+  events = scalars(run_dir / runlog.TB_DIR)
   with open(run_dir / "metrics.csv", newline="") as f:
     rows = list(csv.DictReader(f))
   expect = {(runlog.tb_tag(k), int(float(r["env_steps"]))): float(v)
@@ -96,22 +97,3 @@ def test_tiny_run_writes_run_directory(tmp_path):
   assert set(events) == set(expect)
   for key, v in expect.items():
     assert events[key] == pytest.approx(v, rel=1e-6, abs=1e-30), key
-
-
-def _scalars(log_dir) -> dict:
-  """{(tag, step): value} of every scalar in the TFRecord event files under log_dir."""
-  import struct
-
-  from tensorboardX.proto import event_pb2
-
-  out = {}
-  for name in sorted(os.listdir(log_dir)):
-    data = (log_dir / name).read_bytes()
-    i = 0
-    while i < len(data):  # records: u64 length, u32 crc, payload, u32 crc
-      (n,) = struct.unpack("<Q", data[i:i + 8])
-      event = event_pb2.Event.FromString(data[i + 12:i + 12 + n])
-      i += 12 + n + 4
-      for v in event.summary.value:
-        out[(v.tag, event.step)] = v.simple_value
-  return out

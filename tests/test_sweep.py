@@ -17,6 +17,7 @@ import types
 import jax
 import numpy as np
 import pytest
+from tbevents import scalars
 
 from jaxnaf import sweep, trainer
 from jaxnaf.config import HParams, TrainConfig
@@ -177,6 +178,17 @@ def test_cli_sharded_padded_run_matches_unsharded(background, swept):
   assert all(1 <= float(m["best_test_return"]) <= 20 for m in members)
   assert len(list(csv.DictReader(open(os.path.join(run_dir, "members.csv"))))) == 3 * CHUNKS
   assert "best first" in text and "| 0.01 |" in text, text[-2000:]
+  # TensorBoard: one run per member holding its test returns, and its hparams record.
+  for m in range(3):
+    board = os.path.join(run_dir, "tb", f"p0-m{m:04d}")
+    events = scalars(board)
+    got = {step: v for (tag, step), v in events.items() if tag == "test/return"}
+    want = {int(float(e["env_steps"])): float(e["test_return"]) for e in evals
+            if int(e["member"]) == m}
+    assert got.keys() == want.keys() and all(
+        got[k] == pytest.approx(v, rel=1e-6) for k, v in want.items()), (got, want)
+    assert scalars(os.path.join(board, "hparams"))[("hparam/best_test_return", 0)] == \
+        pytest.approx(float(members[m]["best_test_return"]), rel=1e-6)
 
 
 def test_cli_no_pad_refuses_uneven_members(background):

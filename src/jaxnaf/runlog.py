@@ -149,6 +149,38 @@ class RunLogger:
     finish(self.run_dir, summary, evals)
 
 
+class SweepBoard:
+  """A sweep's TensorBoard event files: one run per member, RUN_DIR/tb/p{P}-m{IIII},
+  written live every chunk (step: env steps), and at the end the hparams plugin's record
+  of each member (its hyperparameters, static choices and seed beside its best and final
+  test return), so TensorBoard's HPARAMS tab compares the members."""
+
+  def __init__(self, run_dir: str, program: int, n: int):
+    from tensorboardX import SummaryWriter
+
+    self.writers = [SummaryWriter(os.path.join(run_dir, TB_DIR, f"p{program}-m{i:04d}"),
+                                  flush_secs=30) for i in range(n)]
+
+  def chunk(self, m: dict, test) -> None:
+    """m: {metric: [N]} of one chunk; test: [N] test returns or None."""
+    for i, w in enumerate(self.writers):
+      step = int(m["env_steps"][i])
+      for k, v in m.items():
+        if v[i] == v[i]:
+          w.add_scalar(tb_tag(k), float(v[i]), step)
+      if test is not None:
+        w.add_scalar("test/return", float(test[i]), step)
+
+  def finish(self, members: list[dict], summaries: list[dict]) -> None:
+    """members[i]: member i's identity (setting, seed, hyperparameters, static choices);
+    summaries[i]: its best_test_return, final_test_return."""
+    for w, ident, summ in zip(self.writers, members, summaries):
+      hp = {k: v for k, v in ident.items() if isinstance(v, int | float | str | bool)}
+      w.add_hparams(hp, {f"hparam/{k}": float(summ[k]) for k in
+                         ("best_test_return", "final_test_return")}, name="hparams")
+      w.close()
+
+
 def read_metrics(run_dir: str, rows: int) -> list[dict]:
   """The first `rows` rows of RUN_DIR/metrics.csv as {column: float} (blank: NaN)."""
   path = os.path.join(run_dir, "metrics.csv")

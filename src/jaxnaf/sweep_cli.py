@@ -272,7 +272,7 @@ def run(args, pl: Plan) -> list[dict]:
   import jax
   import numpy as np
 
-  from jaxnaf import checkpoint, rundir, sweep
+  from jaxnaf import checkpoint, rundir, runlog, sweep
   from jaxnaf.runlog import versions
 
   cfg0 = pl.configs[0]
@@ -320,7 +320,10 @@ def run(args, pl: Plan) -> list[dict]:
     t_prog = time.perf_counter()
     best_seen = [-math.inf]
 
+    board = runlog.SweepBoard(run_dir, p_i, members.n)
+
     def on_chunk(chunk, m, test, _tag=tag):
+      board.chunk(m, test)
       if test is not None:
         best_seen[0] = max(best_seen[0], float(np.nanmax(test)))
       if progress is not None:
@@ -369,10 +372,12 @@ def run(args, pl: Plan) -> list[dict]:
     say(f"{tag}: compiled in {compile_s:.1f} s{cached.suffix()}, trained in {hist.wall_s:.1f} s "
         f"({programs[-1]['aggregate_env_steps_per_s']:.0f} env-steps/s aggregate)")
     hp_names = HParams._fields
+    idents = []
     for i in range(members.n):
       ident = {"program": p_i, "member": i, "setting": int(members.setting[i]),
                "seed": int(members.seeds[i]), **{k: _fmt(v) for k, v in static_label.items()},
                **{n: float(pl.settings[members.setting[i]][j]) for j, n in enumerate(hp_names)}}
+      idents.append(ident)
       k_eval = 0
       for c in range(chunks_done):
         row = dict(ident, chunk=c, **{k: float(v[c][i]) for k, v in hist.metrics.items()})
@@ -388,6 +393,7 @@ def run(args, pl: Plan) -> list[dict]:
       summary_rows.append(dict(ident, best_test_return=float(best[i]),
                                episodes_to_within_5pct_of_best=float(at[i]),
                                final_test_return=float(hist.test_returns[-1, i])))
+    board.finish(idents, summary_rows[-members.n:])
   if progress is not None:
     progress.stop()
 
