@@ -178,6 +178,16 @@ def test_cli_sharded_padded_run_matches_unsharded(background, swept):
   assert all(1 <= float(m["best_test_return"]) <= 20 for m in members)
   assert len(list(csv.DictReader(open(os.path.join(run_dir, "members.csv"))))) == 3 * CHUNKS
   assert "best first" in text and "| 0.01 |" in text, text[-2000:]
+  # jaxnaf-eval --member: a member's saved policy replays the sweep's last test of it.
+  from jaxnaf import eval_cli
+
+  for m in (0, 1):
+    assert eval_cli.main([run_dir, "--member", str(m), "--last-test", "--threads", "auto"]) == 0
+    out = json.load(open(os.path.join(run_dir, f"eval-p0-m{m}.json")))
+    last = [float(e["test_return"]) for e in evals if int(e["member"]) == m][-1]
+    assert out["mean_return"] == pytest.approx(last, rel=1e-5) and out["episodes"] == 2
+  assert eval_cli.main([run_dir, "--threads", "auto"]) == 2  # a sweep needs --member
+  assert eval_cli.main([run_dir, "--member", "3", "--threads", "auto"]) == 2  # 3 members
   # TensorBoard: one run per member holding its test returns, and its hparams record.
   for m in range(3):
     board = os.path.join(run_dir, "tb", f"p0-m{m:04d}")

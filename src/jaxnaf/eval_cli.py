@@ -10,6 +10,10 @@ Keys: `--seed S` draws the episodes from PRNGKey(S) (default 0), a stream no tra
 or test of any run uses; `--last-test` instead replays the run's own last test before
 the checkpoint (its key and its episode count), which reproduces that test's return.
 
+A `jaxnaf-sweep` run directory takes `--member I` (and `--program P`, default 0): the
+member's final policy, from the parameters `jaxnaf-sweep --save-params` kept; its
+`--last-test` is the sweep's last test of that member.
+
 Exit codes as `jaxnaf-train`: 0, 2 bad input (no such run or checkpoint), 3 an
 operating-system error (the video or eval.json cannot be written).
 """
@@ -32,6 +36,11 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("run_dir", metavar="RUN_DIR", help="a jaxnaf-train run directory")
   p.add_argument("--checkpoint", type=int, default=None, metavar="N",
                  help="the checkpoint after N chunks (default: the latest)")
+  p.add_argument("--member", type=int, default=None, metavar="I",
+                 help="a jaxnaf-sweep run directory: member I's final policy (the sweep "
+                      "must have run with --save-params)")
+  p.add_argument("--program", type=int, default=0, metavar="P",
+                 help="with --member: the sweep's program P (its static combination)")
   p.add_argument("--episodes", type=int, default=10, metavar="E", help="test episodes")
   p.add_argument("--seed", type=int, default=0, help="the episodes' key: PRNGKey(seed)")
   p.add_argument("--last-test", action="store_true",
@@ -67,11 +76,11 @@ def _key(args, cfg, tr, meta, step: int):
   return key, cfg.eval_episodes, f"the run's test after chunk {step} (return {evals[-1][2]:.6g})"
 
 
-def run(args) -> dict:
+def _run_state(args):
+  """(trainer, state, key, episodes, what, checkpoint step) of a jaxnaf-train run."""
   import jax
-  import numpy as np
 
-  from jaxnaf import checkpoint, rundir, trainer
+  from jaxnaf import checkpoint, trainer
 
   cfg, hp, _ = cli.load_run(args.run_dir, "run_dir")
   avail = checkpoint.steps(args.run_dir)
@@ -81,9 +90,6 @@ def run(args) -> dict:
   if step not in avail:
     raise cli.UsageError(f"checkpoint: {args.run_dir} has checkpoints "
                          f"{', '.join(map(str, avail))}, not {step}")
-  for name in ("episodes", "video_episodes"):
-    if getattr(args, name) < 1:
-      raise cli.UsageError(f"{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
   tr = trainer.make(cfg)
   mngr = checkpoint.manager(args.run_dir, read_only=True)
   template = jax.eval_shape(tr.init, jax.random.PRNGKey(cfg.seed), hp)
@@ -91,18 +97,88 @@ def run(args) -> dict:
     state, meta = checkpoint.restore(mngr, step, template, checkpoint._jsonable(cfg),
                                      {k: float(v) for k, v in hp._asdict().items()})
   key, n, what = _key(args, cfg, tr, meta, step)
+  return tr, state, key, n, what, step
+
+
+def _member_state(args):
+  """(trainer, state, key, episodes, what, None) of sweep member --member: a fresh state
+  of the member's config, seed and hyperparameters, with its saved mu(x) parameters."""
+  import csv
+  import json
+
+  import jax
+  import numpy as np
+
+  from jaxnaf import trainer
+  from jaxnaf.config import EVAL_KEY_OFFSET, HParams, TrainConfig
+
+  path = os.path.join(args.run_dir, "sweep.json")
+  try:
+    with open(path) as f:
+      info = json.load(f)
+    kw = dict(info["programs"][args.program]["config"])
+    kw.update({k: tuple(kw[k]) for k in cli.TUPLES})
+    cfg = TrainConfig(**kw)
+    n_seeds = len(info["seeds"])
+    setting, seed = divmod(args.member, n_seeds)
+    if not 0 <= args.member < n_seeds * len(info["settings"]):
+      raise IndexError(f"member {args.member} of {n_seeds * len(info['settings'])}")
+    hp, seed = HParams(**info["settings"][setting]), int(info["seeds"][seed])
+  except (OSError, ValueError, KeyError, IndexError, TypeError) as e:
+    raise cli.UsageError(f"member: {path} does not hold program {args.program} member "
+                         f"{args.member} ({type(e).__name__}: {e})")
+  saved = os.path.join(args.run_dir, f"params-{args.program}.npz")
+  if not os.path.isfile(saved):
+    raise cli.UsageError(f"member: {saved} is missing: run the sweep with --save-params")
+  tr = trainer.make(cfg)
+  state = jax.jit(tr.init)(jax.random.PRNGKey(seed), hp)
+  with np.load(saved) as z:
+    def load(tree, prefix):
+      leaves, treedef = jax.tree.flatten(tree)
+      return treedef.unflatten([jax.numpy.asarray(z[f"{prefix}{j}"][args.member])
+                                for j in range(len(leaves))])
+    learner = state.learner._replace(params=load(state.learner.params, "leaf"),
+                                     stats=load(state.learner.stats, "stats"))
+  state = state._replace(learner=learner)
+  if not args.last_test:
+    return tr, state, jax.random.PRNGKey(args.seed), args.episodes, f"PRNGKey({args.seed})", None
+  with open(os.path.join(args.run_dir, "evals.csv"), newline="") as f:
+    last = [r for r in csv.DictReader(f) if int(r["program"]) == args.program
+            and int(r["member"]) == args.member][-1]
+  chunk = round(float(last["env_steps"]) / tr.steps_per_chunk) - 1
+  key = jax.random.fold_in(jax.random.PRNGKey(seed + EVAL_KEY_OFFSET), chunk)
+  return (tr, state, key, cfg.eval_episodes,
+          f"the sweep's last test of member {args.member} (return "
+          f"{float(last['test_return']):.6g})", None)
+
+
+def run(args) -> dict:
+  import jax
+  import numpy as np
+
+  from jaxnaf import rundir
+
+  for name in ("episodes", "video_episodes"):
+    if getattr(args, name) < 1:
+      raise cli.UsageError(f"{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
+  if args.member is None and os.path.isfile(os.path.join(args.run_dir, "sweep.json")):
+    raise cli.UsageError(f"member: {args.run_dir} is a jaxnaf-sweep run: name a --member")
+  tr, state, key, n, what, step = (_member_state if args.member is not None
+                                   else _run_state)(args)
+  cfg = tr.cfg
   t0 = time.perf_counter()
   returns, q, running = jax.device_get(
       jax.jit(tr.record, static_argnums=2)(state, key, n))
   lengths = running.sum(axis=1).astype(int)
   out = {
-      "run_dir": args.run_dir, "checkpoint": step, "env": cfg.env, "algo": cfg.algo,
-      "env_steps": float(meta["progress"]["evals"][-1][1]) if meta["progress"]["evals"]
-      else None, "key": what, "episodes": n, "returns": [float(r) for r in returns],
+      "run_dir": args.run_dir, "checkpoint": step, "member": args.member,
+      "program": args.program if args.member is not None else None, "env": cfg.env,
+      "algo": cfg.algo, "key": what, "episodes": n, "returns": [float(r) for r in returns],
       "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
       "episode_lengths": lengths.tolist(), "eval_s": time.perf_counter() - t0,
   }
-  print(f"{PROG}: {cfg.env} {cfg.algo}, checkpoint {step} of {args.run_dir}, {n} episodes "
+  which = f"checkpoint {step}" if step is not None else f"member {args.member}"
+  print(f"{PROG}: {cfg.env} {cfg.algo}, {which} of {args.run_dir}, {n} episodes "
         f"from {what}: test return {out['mean_return']:.2f} ± {out['std_return']:.2f} "
         f"(min {np.min(returns):.2f}, max {np.max(returns):.2f})", flush=True)
   if args.video:
@@ -116,7 +192,8 @@ def run(args) -> dict:
                video_s=time.perf_counter() - t0)
     print(f"{PROG}: {len(frames)} frames of {k} episode{'s' if k > 1 else ''} -> "
           f"{args.video} ({out['video_s']:.1f} s)", flush=True)
-  rundir.write_json(os.path.join(args.run_dir, "eval.json"), out)
+  name = "eval.json" if args.member is None else f"eval-p{args.program}-m{args.member}.json"
+  rundir.write_json(os.path.join(args.run_dir, name), out)
   return out
 
 

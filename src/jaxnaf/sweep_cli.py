@@ -352,10 +352,12 @@ def run(args, pl: Plan) -> list[dict]:
         progress.stop()
       raise checkpoint.NonFiniteError(f"{tag}: {e}") from None
     best, at = sweep.member_summary(hist)
-    if args.save_params:
-      leaves = jax.device_get(jax.tree.leaves(state.learner.params))
+    if args.save_params:  # mu(x)'s parameters and batch-norm moments: jaxnaf-eval --member
+      params, stats = jax.device_get((jax.tree.leaves(state.learner.params),
+                                      jax.tree.leaves(state.learner.stats)))
       np.savez(os.path.join(run_dir, f"params-{p_i}.npz"),
-               **{f"leaf{j}": np.asarray(v)[:members.n] for j, v in enumerate(leaves)})
+               **{f"leaf{j}": np.asarray(v)[:members.n] for j, v in enumerate(params)},
+               **{f"stats{j}": np.asarray(v)[:members.n] for j, v in enumerate(stats)})
     env_steps = float(hist.metrics["env_steps"][-1][0])
     chunks_done = len(hist.metrics["env_steps"])
     programs.append({"episodes_done": float(hist.metrics["episodes"][-1][0]),
