@@ -98,16 +98,23 @@ def reacher3():
 
 
 def test_record_equals_evaluate_for_the_same_key(reacher3):
-  tr, state, key, (returns, _, _) = reacher3
+  tr, state, key, (returns, _, _, _) = reacher3
   np.testing.assert_allclose(returns, jax.jit(tr.evaluate)(state, key), rtol=1e-6)
 
 
 def test_a_suite_task_renders_one_frame_per_step(reacher3, tmp_path):
-  tr, _, _, (_, q, running) = reacher3
+  tr, _, _, (_, q, running, goal) = reacher3
   assert q.shape == (2, 12, tr.task.mj_model.nq) and running.all()  # never terminates
-  frames = render.frames(tr.task, q[0])
+  frames = render.frames(tr.task, q[0], goal[0])
   assert frames.shape == (12, 240, 320, 3) and frames.dtype == np.uint8
   assert _frames_differ(frames) and frames.std() > 1  # the arm moves; not a blank image
+  # The episode's target (x's last two entries, fixed per episode) is drawn in red.
+  assert np.all(goal[0] == goal[0, :1]) and np.abs(goal[0, 0, :2]).max() > 0
+  red = (frames[..., 0] > 150) & (frames[..., 1] < 80) & (frames[..., 2] < 80)
+  assert red.sum(axis=(1, 2)).min() > 10
+  plain = render.frames(tr.task, q[0])
+  red_plain = (plain[..., 0] > 150) & (plain[..., 1] < 80) & (plain[..., 2] < 80)
+  assert red_plain.sum() == 0
   path = str(tmp_path / "r.mp4")
   render.write_video(path, frames, render.fps(tr.task))
   assert render.read_video(path).shape == frames.shape

@@ -167,8 +167,9 @@ def run(args) -> dict:
                                    else _run_state)(args)
   cfg = tr.cfg
   t0 = time.perf_counter()
-  returns, q, running = jax.device_get(
+  returns, q, running, goal = jax.device_get(
       jax.jit(tr.record, static_argnums=2)(state, key, n))
+  goal = goal if tr.task.target is not None else None
   lengths = running.sum(axis=1).astype(int)
   out = {
       "run_dir": args.run_dir, "checkpoint": step, "member": args.member,
@@ -186,7 +187,9 @@ def run(args) -> dict:
 
     k = min(args.video_episodes, n)
     t0 = time.perf_counter()
-    frames = np.concatenate([render.frames(tr.task, q[i, :lengths[i]]) for i in range(k)])
+    frames = np.concatenate([
+        render.frames(tr.task, q[i, :lengths[i]], None if goal is None else goal[i, :lengths[i]])
+        for i in range(k)])
     render.write_video(args.video, frames, render.fps(tr.task))
     out.update(video=args.video, video_frames=len(frames),
                video_s=time.perf_counter() - t0)

@@ -44,8 +44,12 @@ def _camera(task, mujoco):
   return cam
 
 
-def frames(task, q: np.ndarray, height: int = 240, width: int = 320) -> np.ndarray:
-  """q [T, nq] physics positions -> [T, height, width, 3] uint8 RGB frames."""
+def frames(task, q: np.ndarray, goal: np.ndarray | None = None, height: int = 240,
+           width: int = 320) -> np.ndarray:
+  """q [T, nq] physics positions -> [T, height, width, 3] uint8 RGB frames.
+
+  goal [T, 3]: where to draw the task's target (a red sphere), for tasks whose target is
+  not a body of the model (`Task.target`); None: none."""
   import mujoco
 
   model = task.mj_model
@@ -75,12 +79,28 @@ def frames(task, q: np.ndarray, height: int = 240, width: int = 320) -> np.ndarr
       mujoco.mj_kinematics(model, data)
       mujoco.mj_camlight(model, data)
       renderer.update_scene(data, camera=cam)
+      if goal is not None:
+        _sphere(mujoco, renderer.scene, goal[t])
       for flag in SLOW:  # software OpenGL (Mesa on a CPU): ant 14 vs 95 ms a frame
         renderer.scene.flags[flag] = 0
       out[t] = renderer.render()
   finally:
     renderer.close()
   return out
+
+
+GOAL_RADIUS = 0.02  # metres
+GOAL_RGBA = (0.9, 0.15, 0.1, 0.9)
+
+
+def _sphere(mujoco, scene, pos) -> None:
+  """Adds a decorative (no physics) sphere at `pos` to the scene being drawn."""
+  if scene.ngeom >= scene.maxgeom:
+    return
+  mujoco.mjv_initGeom(scene.geoms[scene.ngeom], mujoco.mjtGeom.mjGEOM_SPHERE,
+                      np.array([GOAL_RADIUS, 0, 0]), np.asarray(pos, np.float64),
+                      np.eye(3).ravel(), np.asarray(GOAL_RGBA, np.float32))
+  scene.ngeom += 1
 
 
 def fps(task) -> float:

@@ -88,9 +88,10 @@ class Trainer(NamedTuple):
   train_step: Callable
   evaluate: Callable
   steps_per_chunk: int
-  # (state, key, n) -> (returns [n], q [n, T, nq], running [n, T]): n test episodes as
-  # `evaluate` runs them (the same returns for the same key when n = cfg.eval_episodes),
-  # with the physics positions after every step, for rendering. n is static.
+  # (state, key, n) -> (returns [n], q [n, T, nq], running [n, T], goal [n, T, 3]): n test
+  # episodes as `evaluate` runs them (the same returns for the same key when
+  # n = cfg.eval_episodes), with the physics positions after every step and the task's
+  # goal (zeros where it has none), for rendering. n is static.
   record: Callable | None = None
 
 
@@ -396,7 +397,10 @@ def make(cfg: TrainConfig, episode_scan: bool | None = None) -> Trainer:
       nxt = task.step(env_state, to_env(task, u))
       total = total + alive * nxt.reward
       done = nxt.done if task.terminates else jnp.zeros(())
-      return (nxt, alive * (1.0 - done), total), (nxt.pipeline_state.q, alive) if record else None
+      if not record:
+        return (nxt, alive * (1.0 - done), total), None
+      goal = task.target(nxt) if task.target is not None else jnp.zeros(3)
+      return (nxt, alive * (1.0 - done), total), (nxt.pipeline_state.q, alive, goal)
     (_, _, total), rows = jax.lax.scan(step, (task.reset(k), jnp.ones(()), jnp.zeros(())),
                                        None, length=T)
     return total, rows
@@ -407,9 +411,9 @@ def make(cfg: TrainConfig, episode_scan: bool | None = None) -> Trainer:
         jax.random.split(key, cfg.eval_episodes))
 
   def record(state: TrainState, key: jax.Array, n: int):
-    total, (q, running) = jax.vmap(lambda k: test_episode(state, k, True))(
+    total, (q, running, goal) = jax.vmap(lambda k: test_episode(state, k, True))(
         jax.random.split(key, n))
-    return total, q, running
+    return total, q, running, goal
 
   return Trainer(cfg, task, learner, init, train_step, evaluate, steps_per_chunk, record)
 

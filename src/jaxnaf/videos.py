@@ -41,16 +41,17 @@ class Recorder:
       return
     import jax
 
-    _, q, running = jax.device_get(self._compiled.result()(state, key))
-    q = q[0, :int(running[0].sum())]
+    _, q, running, goal = jax.device_get(self._compiled.result()(state, key))
+    length = int(running[0].sum())
+    q, goal = q[0, :length], goal[0, :length] if self.task.target is not None else None
     path = os.path.join(self.dir, f"episode-{int(episodes):06d}.mp4")
-    self.jobs.append((path, runtime.Background(lambda: self._write(path, q))))
+    self.jobs.append((path, runtime.Background(lambda: self._write(path, q, goal))))
 
-  def _write(self, path: str, q) -> None:
+  def _write(self, path: str, q, goal) -> None:
     from jaxnaf import render
 
     t0 = time.perf_counter()
-    render.write_video(path, render.frames(self.task, q), render.fps(self.task))
+    render.write_video(path, render.frames(self.task, q, goal), render.fps(self.task))
     self.seconds.append(time.perf_counter() - t0)
 
   def _reap(self, wait: bool) -> None:

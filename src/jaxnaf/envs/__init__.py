@@ -28,13 +28,18 @@ def _import_mjx_quietly() -> None:
   it prints them to stdout whenever the optional GPU package `warp` is absent, as on
   every CPU install, into every command's output. Any other line it prints goes through.
 
-  mujoco picks its OpenGL backend at import: headless EGL unless MUJOCO_GL says
-  otherwise (osmesa, glfw), so that rendering (jaxnaf.render) needs no display."""
+  mujoco picks its OpenGL backend at import: unless MUJOCO_GL says otherwise, headless
+  EGL, or OSMesa where only it is installed, so that rendering (jaxnaf.render) needs no
+  display; with neither, rendering fails with one line naming both."""
   import contextlib
   import io
   import os
 
-  os.environ.setdefault("MUJOCO_GL", "egl")
+  if "MUJOCO_GL" not in os.environ:  # EGL, else OSMesa (both headless)
+    import ctypes.util
+
+    have = lambda lib: ctypes.util.find_library(lib) is not None  # noqa: E731
+    os.environ["MUJOCO_GL"] = "osmesa" if not have("EGL") and have("OSMesa") else "egl"
   buf = io.StringIO()
   with contextlib.redirect_stdout(buf):
     import mujoco.mjx  # noqa: F401
@@ -86,6 +91,7 @@ class Task:
   model: ModelSpec | None = None  # None: no model-based training on this task
   mj_model: Any = None  # the MuJoCo model (mujoco.MjModel): rendering (jaxnaf.render)
   tracked: bool = False  # locomotion: a camera follows the root body
+  target: Callable | None = None  # State -> [3]: the goal rendering draws (suite tasks)
 
 
 def model_names() -> list[str]:
@@ -136,6 +142,8 @@ def make(name: str, backend: str = "mjx", horizon: int = 0) -> Task:
       model=spec,
       mj_model=env.sys.mj_model,
       tracked=name in TRACKED,
+      target=(lambda state: env.task.target(env.state_vector(state)))
+      if name in suite.TASKS and env.task.target is not None else None,
   )
 
 

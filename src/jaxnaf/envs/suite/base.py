@@ -30,6 +30,14 @@ class TaskDef:
   reward: Callable  # (x [dx], u [du], x_next [dx]) -> r []
   nc: int = 0  # size of the episode constants c
   fixed_start: bool = False  # init ignores its key
+  target: Callable | None = None  # x [dx] -> [3] world position of the goal (rendering)
+
+
+def in_plane(xy, plane: str = "xy"):
+  """A planar task's 2-D point as a 3-D world position (plane: the one it moves in)."""
+  a, b = xy[0], xy[1]
+  zero = jnp.zeros((), jnp.result_type(a))
+  return jnp.stack([a, b, zero] if plane == "xy" else [a, zero, b])
 
 
 def dist(d, eps: float = 1e-4):

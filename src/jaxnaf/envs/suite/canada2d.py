@@ -21,7 +21,7 @@ Success: the puck ends within SUCCESS = 0.05 m of g (it starts 0.1 m or more awa
 import jax
 import jax.numpy as jnp
 
-from jaxnaf.envs.suite.base import TaskDef, dist, planar_chain
+from jaxnaf.envs.suite.base import TaskDef, dist, in_plane, planar_chain
 
 LINKS = (0.2, 0.2)  # the arm's links
 STICK = 0.1  # the stick's length beyond the second link
@@ -92,4 +92,5 @@ def init(key):
           puck + r * jnp.stack([jnp.cos(a), jnp.sin(a)]))
 
 
-TASK = TaskDef(xml=XML, n_frames=2, horizon=150, init=init, obs=obs, reward=reward, nc=2)
+TASK = TaskDef(xml=XML, n_frames=2, horizon=150, init=init, obs=obs, reward=reward, nc=2,
+               target=lambda x: in_plane(x[8:10]))

@@ -23,7 +23,7 @@ with eps = 1e-4. Success: the block's centre ends within SUCCESS = 0.01 m of g.
 import jax
 import jax.numpy as jnp
 
-from jaxnaf.envs.suite.base import TaskDef, dist
+from jaxnaf.envs.suite.base import TaskDef, dist, in_plane
 
 HALF = 0.02  # the block's half size
 TARGET = (0.15, 0.1)
@@ -125,4 +125,5 @@ def init(key):
   return q, jnp.zeros(7), jnp.zeros((0,))
 
 
-TASK = TaskDef(xml=XML, n_frames=2, horizon=150, init=init, obs=obs, reward=reward)
+TASK = TaskDef(xml=XML, n_frames=2, horizon=150, init=init, obs=obs, reward=reward,
+               target=lambda x: in_plane(jnp.asarray(TARGET, x.dtype), "xz"))

@@ -24,7 +24,7 @@ with eps = 1e-4. Success: the block's centre ends within SUCCESS = 0.01 m of g.
 import jax
 import jax.numpy as jnp
 
-from jaxnaf.envs.suite.base import TaskDef
+from jaxnaf.envs.suite.base import TaskDef, in_plane
 from jaxnaf.envs.suite.gripper import GRASP, HALF, HAND_Z0, carry_obs, carry_reward, gripper_xml
 
 TARGET = (0.5, 0.1)  # 8 cm above the block's rest height, ~0.5 m along the floor
@@ -73,4 +73,5 @@ def init(key):
   return q, jnp.zeros(8), jnp.zeros((0,))
 
 
-TASK = TaskDef(xml=XML, n_frames=2, horizon=200, init=init, obs=obs, reward=reward)
+TASK = TaskDef(xml=XML, n_frames=2, horizon=200, init=init, obs=obs, reward=reward,
+               target=lambda x: in_plane(jnp.asarray(TARGET, x.dtype), "xz"))

@@ -15,7 +15,7 @@ along x), g = (0.1, 0.15). Success: ||p - g|| < 0.02.
 import jax
 import jax.numpy as jnp
 
-from jaxnaf.envs.suite.base import TaskDef, dist, planar_chain
+from jaxnaf.envs.suite.base import TaskDef, dist, in_plane, planar_chain
 
 LENGTHS = (0.1, 0.1, 0.1)
 SINGLE_TARGET = (0.1, 0.15)
@@ -95,6 +95,8 @@ def init_single(key):
   return jnp.zeros(3), jnp.zeros(3), jnp.asarray(SINGLE_TARGET)
 
 
-TASK = TaskDef(xml=XML, n_frames=2, horizon=100, init=init, obs=obs, reward=reward, nc=2)
+TASK = TaskDef(xml=XML, n_frames=2, horizon=100, init=init, obs=obs, reward=reward, nc=2,
+               target=lambda x: in_plane(x[6:8]))
 TASK_SINGLE = TaskDef(xml=XML, n_frames=2, horizon=100, init=init_single, obs=obs,
-                      reward=reward, nc=2, fixed_start=True)
+                      reward=reward, nc=2, fixed_start=True,
+                      target=lambda x: in_plane(x[6:8]))

@@ -17,7 +17,7 @@ Success: the nose comes within 0.1 m of g.
 import jax
 import jax.numpy as jnp
 
-from jaxnaf.envs.suite.base import TaskDef, dist
+from jaxnaf.envs.suite.base import TaskDef, dist, in_plane
 
 N_JOINTS = 6
 TARGET = (0.6, 0.0)
@@ -81,4 +81,5 @@ def init(key):
   return q, jnp.zeros(NQ), jnp.zeros((0,))
 
 
-TASK = TaskDef(xml=XML, n_frames=4, horizon=500, init=init, obs=obs, reward=reward)
+TASK = TaskDef(xml=XML, n_frames=4, horizon=500, init=init, obs=obs, reward=reward,
+               target=lambda x: in_plane(jnp.asarray(TARGET, x.dtype)))
