@@ -98,12 +98,14 @@ def reacher3():
 
 
 def test_record_equals_evaluate_for_the_same_key(reacher3):
-  tr, state, key, (returns, _, _, _) = reacher3
-  np.testing.assert_allclose(returns, jax.jit(tr.evaluate)(state, key), rtol=1e-6)
+  tr, state, key, rec = reacher3
+  np.testing.assert_allclose(rec["returns"], jax.jit(tr.evaluate)(state, key), rtol=1e-6)
+  assert tr.task.success is None and not rec["success"].any()  # reacher3 has no test
 
 
 def test_a_suite_task_renders_one_frame_per_step(reacher3, tmp_path):
-  tr, _, _, (_, q, running, goal) = reacher3
+  tr, _, _, rec = reacher3
+  q, running, goal = rec["q"], rec["running"], rec["goal"]
   assert q.shape == (2, 12, tr.task.mj_model.nq) and running.all()  # never terminates
   frames = render.frames(tr.task, q[0], goal[0])
   assert frames.shape == (12, 240, 320, 3) and frames.dtype == np.uint8
@@ -140,3 +142,21 @@ def test_train_video_every_writes_every_kth_test(tmp_path):
     assert 1 <= len(frames) <= 20 and frames.shape[1:] == (240, 320, 3)
   assert "videos: 2 in" in p.stdout
   assert json.loads((run_dir / "config.json").read_text())["run"]["video_every"] == 2
+
+
+def test_success_tests_of_the_suite_tasks():
+  """canada2d's puck, the grippers' block: within SUCCESS of the target at T (their module
+  docstrings), on hand-made final states x."""
+  import jax.numpy as jnp
+
+  from jaxnaf.envs.suite import canada2d, gripper, gripper_mobile
+
+  x = jnp.zeros(10).at[2:4].set(jnp.array([0.3, 0.1])).at[8:10].set(jnp.array([0.3, 0.14]))
+  assert bool(canada2d.TASK.success(x)) and not bool(canada2d.TASK.success(x.at[3].set(0.0)))
+  g = jnp.asarray(gripper.TARGET)
+  x = jnp.zeros(14).at[4:6].set(g + 0.005)
+  assert bool(gripper.TASK.success(x)) and not bool(gripper.TASK.success(x.at[5].add(0.02)))
+  g = jnp.asarray(gripper_mobile.TARGET)
+  x = jnp.zeros(16).at[5:7].set(g - 0.005)
+  assert bool(gripper_mobile.TASK.success(x))
+  assert not bool(gripper_mobile.TASK.success(x.at[5].add(0.05)))

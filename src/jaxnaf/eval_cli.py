@@ -167,9 +167,9 @@ def run(args) -> dict:
                                    else _run_state)(args)
   cfg = tr.cfg
   t0 = time.perf_counter()
-  returns, q, running, goal = jax.device_get(
-      jax.jit(tr.record, static_argnums=2)(state, key, n))
-  goal = goal if tr.task.target is not None else None
+  rec = jax.device_get(jax.jit(tr.record, static_argnums=2)(state, key, n))
+  returns, q, running = rec["returns"], rec["q"], rec["running"]
+  goal = rec["goal"] if tr.task.target is not None else None
   lengths = running.sum(axis=1).astype(int)
   out = {
       "run_dir": args.run_dir, "checkpoint": step, "member": args.member,
@@ -178,10 +178,13 @@ def run(args) -> dict:
       "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
       "episode_lengths": lengths.tolist(), "eval_s": time.perf_counter() - t0,
   }
+  if tr.task.success is not None:  # the task's own test at T (see its module)
+    out.update(successes=int(rec["success"].sum()), success=rec["success"].tolist())
   which = f"checkpoint {step}" if step is not None else f"member {args.member}"
   print(f"{PROG}: {cfg.env} {cfg.algo}, {which} of {args.run_dir}, {n} episodes "
         f"from {what}: test return {out['mean_return']:.2f} ± {out['std_return']:.2f} "
-        f"(min {np.min(returns):.2f}, max {np.max(returns):.2f})", flush=True)
+        f"(min {np.min(returns):.2f}, max {np.max(returns):.2f})"
+        + (f", success {out['successes']}/{n}" if "successes" in out else ""), flush=True)
   if args.video:
     from jaxnaf import render
 

@@ -88,10 +88,11 @@ class Trainer(NamedTuple):
   train_step: Callable
   evaluate: Callable
   steps_per_chunk: int
-  # (state, key, n) -> (returns [n], q [n, T, nq], running [n, T], goal [n, T, 3]): n test
-  # episodes as `evaluate` runs them (the same returns for the same key when
-  # n = cfg.eval_episodes), with the physics positions after every step and the task's
-  # goal (zeros where it has none), for rendering. n is static.
+  # (state, key, n) -> {returns [n], q [n, T, nq], running [n, T], goal [n, T, 3],
+  # success [n]}: n test episodes as `evaluate` runs them (the same returns for the same
+  # key when n = cfg.eval_episodes), with the physics positions after every step and the
+  # task's goal (zeros where it has none), for rendering, and its success test at the end
+  # (False where it has none). n is static.
   record: Callable | None = None
 
 
@@ -401,8 +402,10 @@ def make(cfg: TrainConfig, episode_scan: bool | None = None) -> Trainer:
         return (nxt, alive * (1.0 - done), total), None
       goal = task.target(nxt) if task.target is not None else jnp.zeros(3)
       return (nxt, alive * (1.0 - done), total), (nxt.pipeline_state.q, alive, goal)
-    (_, _, total), rows = jax.lax.scan(step, (task.reset(k), jnp.ones(()), jnp.zeros(())),
-                                       None, length=T)
+    (last, _, total), rows = jax.lax.scan(step, (task.reset(k), jnp.ones(()), jnp.zeros(())),
+                                          None, length=T)
+    if record:
+      rows += (task.success(last) if task.success is not None else jnp.zeros((), bool),)
     return total, rows
 
   def evaluate(state: TrainState, key: jax.Array) -> jax.Array:
@@ -411,9 +414,9 @@ def make(cfg: TrainConfig, episode_scan: bool | None = None) -> Trainer:
         jax.random.split(key, cfg.eval_episodes))
 
   def record(state: TrainState, key: jax.Array, n: int):
-    total, (q, running, goal) = jax.vmap(lambda k: test_episode(state, k, True))(
+    total, (q, running, goal, success) = jax.vmap(lambda k: test_episode(state, k, True))(
         jax.random.split(key, n))
-    return total, q, running, goal
+    return dict(returns=total, q=q, running=running, goal=goal, success=success)
 
   return Trainer(cfg, task, learner, init, train_step, evaluate, steps_per_chunk, record)
 

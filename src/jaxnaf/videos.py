@@ -41,9 +41,10 @@ class Recorder:
       return
     import jax
 
-    _, q, running, goal = jax.device_get(self._compiled.result()(state, key))
-    length = int(running[0].sum())
-    q, goal = q[0, :length], goal[0, :length] if self.task.target is not None else None
+    rec = jax.device_get(self._compiled.result()(state, key))
+    length = int(rec["running"][0].sum())
+    q = rec["q"][0, :length]
+    goal = rec["goal"][0, :length] if self.task.target is not None else None
     path = os.path.join(self.dir, f"episode-{int(episodes):06d}.mp4")
     self.jobs.append((path, runtime.Background(lambda: self._write(path, q, goal))))
 

@@ -92,6 +92,7 @@ class Task:
   mj_model: Any = None  # the MuJoCo model (mujoco.MjModel): rendering (jaxnaf.render)
   tracked: bool = False  # locomotion: a camera follows the root body
   target: Callable | None = None  # State -> [3]: the goal rendering draws (suite tasks)
+  success: Callable | None = None  # final State -> bool: the task's success test, if any
 
 
 def model_names() -> list[str]:
@@ -142,9 +143,15 @@ def make(name: str, backend: str = "mjx", horizon: int = 0) -> Task:
       model=spec,
       mj_model=env.sys.mj_model,
       tracked=name in TRACKED,
-      target=(lambda state: env.task.target(env.state_vector(state)))
-      if name in suite.TASKS and env.task.target is not None else None,
+      target=_of_state(env, "target"),
+      success=_of_state(env, "success"),
   )
+
+
+def _of_state(env, field: str):
+  """A suite TaskDef's function of x as a function of the env State (None elsewhere)."""
+  fn = getattr(getattr(env, "task", None), field, None)
+  return None if fn is None else (lambda state: fn(env.state_vector(state)))
 
 
 def _canonical(state):

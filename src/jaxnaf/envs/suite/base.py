@@ -31,6 +31,7 @@ class TaskDef:
   nc: int = 0  # size of the episode constants c
   fixed_start: bool = False  # init ignores its key
   target: Callable | None = None  # x [dx] -> [3] world position of the goal (rendering)
+  success: Callable | None = None  # x_T [dx] -> bool: the task's own success test at T
 
 
 def in_plane(xy, plane: str = "xy"):

@@ -93,4 +93,5 @@ def init(key):
 
 
 TASK = TaskDef(xml=XML, n_frames=2, horizon=150, init=init, obs=obs, reward=reward, nc=2,
-               target=lambda x: in_plane(x[8:10]))
+               target=lambda x: in_plane(x[8:10]),
+               success=lambda x: jnp.linalg.norm(x[2:4] - x[8:10]) < SUCCESS)

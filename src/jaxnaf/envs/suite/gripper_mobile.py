@@ -74,4 +74,5 @@ def init(key):
 
 
 TASK = TaskDef(xml=XML, n_frames=2, horizon=200, init=init, obs=obs, reward=reward,
-               target=lambda x: in_plane(jnp.asarray(TARGET, x.dtype), "xz"))
+               target=lambda x: in_plane(jnp.asarray(TARGET, x.dtype), "xz"),
+               success=lambda x: jnp.linalg.norm(x[5:7] - jnp.asarray(TARGET)) < SUCCESS)
