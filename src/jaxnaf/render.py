@@ -45,11 +45,12 @@ def _camera(task, mujoco):
 
 
 def frames(task, q: np.ndarray, goal: np.ndarray | None = None, height: int = 240,
-           width: int = 320) -> np.ndarray:
+           width: int = 320, keep_slow: bool = False) -> np.ndarray:
   """q [T, nq] physics positions -> [T, height, width, 3] uint8 RGB frames.
 
   goal [T, 3]: where to draw the task's target (a red sphere), for tasks whose target is
-  not a body of the model (`Task.target`); None: none."""
+  not a body of the model (`Task.target`); None: none. keep_slow: draw the shadows and
+  reflections too (benchmarks/render.py measures what they cost)."""
   import mujoco
 
   model = task.mj_model
@@ -65,7 +66,8 @@ def frames(task, q: np.ndarray, goal: np.ndarray | None = None, height: int = 24
         f"cannot render ({type(e).__name__}: {' '.join(str(e).split())}); rendering needs "
         f"OpenGL: MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}, try MUJOCO_GL=egl (libEGL, "
         "e.g. Mesa) or MUJOCO_GL=osmesa (libOSMesa)") from None
-  SLOW = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION)
+  slow = () if keep_slow else (mujoco.mjtRndFlag.mjRND_SHADOW,
+                                mujoco.mjtRndFlag.mjRND_REFLECTION)
   data = mujoco.MjData(model)
   cam = _camera(task, mujoco)
   # Not every MJCF lights its scene: a headlight (a rendering setting, not physics).
@@ -81,7 +83,7 @@ def frames(task, q: np.ndarray, goal: np.ndarray | None = None, height: int = 24
       renderer.update_scene(data, camera=cam)
       if goal is not None:
         _sphere(mujoco, renderer.scene, goal[t])
-      for flag in SLOW:  # software OpenGL (Mesa on a CPU): ant 14 vs 95 ms a frame
+      for flag in slow:  # software OpenGL (Mesa on a CPU): ant 6 vs 66 ms a frame
         renderer.scene.flags[flag] = 0
       out[t] = renderer.render()
   finally:
