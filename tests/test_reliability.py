@@ -75,29 +75,25 @@ def _wait_for(predicate, proc, what, timeout=300):
 
 
 def test_a_run_directory_in_use_is_refused_to_a_second_process(tmp_path):
-  """While a run trains, a `--resume` of its directory and a fresh run into it are both
-  refused, naming the owner's pid; once the owner has ended the lock is free again."""
+  """While a run holds its directory (from before it compiles to its end), a `--resume`
+  of it and a fresh run into it are both refused, naming the owner's pid; the owner
+  killed with SIGKILL leaves no stale lock behind."""
   run_dir = tmp_path / "run"
   owner = _popen(*TINY, "--episodes", "100000", "--checkpoint-every", "0",
                  "--run-dir", str(run_dir))
+  lock = run_dir / rundir.LOCK
   try:
-    metrics = run_dir / "metrics.csv"
-    _wait_for(lambda: metrics.exists() and len(metrics.read_text().splitlines()) >= 3, owner,
-              "training chunk")
+    _wait_for(lambda: lock.exists() and lock.read_text().strip() == str(owner.pid), owner,
+              "lock taken")
     for args in (["--resume", str(run_dir)], [*TINY, "--run-dir", str(run_dir)]):
       p = _cli(*args, "--quiet", timeout=120)
       assert p.returncode == 2, p.stderr[-2000:]
       (line,) = _lines(p.stderr)
       assert f"run-dir: {run_dir} is in use by pid {owner.pid}" in line
-    rows = len(metrics.read_text().splitlines())
-    owner.send_signal(signal.SIGTERM)
-    _, err = owner.communicate(timeout=300)
-    assert owner.returncode == 128 + signal.SIGTERM, err[-2000:]
-    # The refused processes wrote nothing: metrics.csv has the owner's rows only.
-    assert len(metrics.read_text().splitlines()) >= rows
+    assert owner.poll() is None  # the owner was running all along
   finally:
-    if owner.poll() is None:
-      owner.kill()
+    owner.kill()
+    owner.communicate(timeout=60)
   probe = subprocess.run([sys.executable, "-c", "import sys; from jaxnaf import rundir; "
                           "rundir.claim(sys.argv[1]); print('free')", str(run_dir)],
                          capture_output=True, text=True, timeout=60)
