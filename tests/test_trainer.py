@@ -127,7 +127,8 @@ def test_vmapped_step_matches_single():
   c = Compiled(CONFIGS["naf"])
   hps = [HParams(lr=1e-3), HParams(lr=1e-2, noise_scale=0.1)]
   keys = [jax.random.PRNGKey(11), jax.random.PRNGKey(12)]
-  batched = jax.vmap(c.tr.init)(jnp.stack(keys), jax.tree.map(lambda *v: jnp.asarray(v), *hps))
+  batched = jax.jit(jax.vmap(c.tr.init))(jnp.stack(keys),
+                                        jax.tree.map(lambda *v: jnp.asarray(v), *hps))
   batched, _ = jax.jit(jax.vmap(c.tr.train_step))(batched)
   for i in range(2):
     single, _ = c.step(c.init(keys[i], hps[i]))
