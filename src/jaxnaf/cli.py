@@ -624,6 +624,9 @@ def main(argv=None) -> int:
       if getattr(args, name) < 0:
         raise UsageError(f"{name}: must be >= 0, got {getattr(args, name)}")
     if args.resume:
+      from jaxnaf import rundir
+
+      rundir.check_free(args.resume)  # before reading what its owner may still be writing
       cfg, hp = resumed_config(args, argv, cfg, hp)
     runtime.configure_threads(args.threads)
     compile_cache.enable(disable=not args.compile_cache)

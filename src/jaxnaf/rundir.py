@@ -66,6 +66,32 @@ class Claim:
       shutil.rmtree(path, ignore_errors=True)
 
 
+def _in_use(run_dir: str, fd: int) -> InUse:
+  pid = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+  return InUse(f"run-dir: {run_dir} is in use by pid {pid} (another jaxnaf-train or "
+               f"jaxnaf-sweep); wait for it to end or choose another directory")
+
+
+def check_free(run_dir: str) -> None:
+  """Raises InUse if another process holds `run_dir`; creates nothing. For checks that
+  read the directory before `claim` (a resume reads config.json first): the holder may
+  not have written it yet, and "in use" is then the true reason."""
+  path = os.path.join(os.path.abspath(run_dir), LOCK)
+  if os.path.abspath(run_dir) in _held or not os.path.isfile(path):
+    return
+  try:
+    fd = os.open(path, os.O_RDONLY)
+  except OSError:
+    return
+  try:
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    fcntl.flock(fd, fcntl.LOCK_UN)
+  except BlockingIOError:
+    raise _in_use(run_dir, fd) from None
+  finally:
+    os.close(fd)
+
+
 def claim(run_dir: str) -> Claim:
   """Locks `run_dir` (made if missing) for this process; raises InUse naming the pid of
   the process that holds it, OSError if the directory cannot be made or written."""
@@ -83,10 +109,9 @@ def claim(run_dir: str) -> Claim:
   try:
     fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
   except BlockingIOError:
-    pid = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+    error = _in_use(run_dir, fd)
     os.close(fd)
-    raise InUse(f"run-dir: {run_dir} is in use by pid {pid} (another jaxnaf-train or "
-                f"jaxnaf-sweep); wait for it to end or choose another directory") from None
+    raise error from None
   except BaseException:
     os.close(fd)
     raise
