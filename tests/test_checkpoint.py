@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import tiny
 
 from jaxnaf import checkpoint, cli
 from jaxnaf.config import HParams, TrainConfig
@@ -35,9 +36,7 @@ def _allow_brax_broadcasting():
 
 
 N = 200  # chunks of one 20-step episode: long enough for a SIGTERM to land mid-run
-TINY = ["--env", "inverted_pendulum", "--horizon", "20", "--hidden", "16,16",
-        "--buffer-capacity", "1000", "--batch-size", "8", "--updates-per-step", "1",
-        "--eval-every", "3", "--eval-episodes", "2", "--checkpoint-every", "50", "--quiet"]
+TINY = [*tiny.TINY, "--checkpoint-every", "50"]
 WALL = ("wall_s", "env_steps_per_s")  # the only metrics that depend on the clock
 
 

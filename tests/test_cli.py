@@ -10,6 +10,7 @@ import sys
 
 import pytest
 from tbevents import scalars
+from tiny import TINY
 
 from jaxnaf import cli, runlog
 from jaxnaf.config import HParams, TrainConfig
@@ -69,11 +70,7 @@ def test_list_envs():
 
 def test_tiny_run_writes_run_directory(tmp_path):
   run_dir = tmp_path / "run"
-  # test_checkpoint's tiny configuration: its program is in the run's compile cache
-  p = _run("--env", "inverted_pendulum", "--horizon", "20", "--episodes", "3",
-           "--hidden", "16,16", "--buffer-capacity", "1000", "--batch-size", "8",
-           "--updates-per-step", "1", "--eval-every", "3", "--eval-episodes", "2", "--quiet",
-           "--run-dir", str(run_dir))
+  p = _run(*TINY, "--episodes", "3", "--run-dir", str(run_dir))
   assert p.returncode == 0, p.stderr[-3000:]
   for f in ("config.json", "metrics.csv", "curve.png", "summary.json"):
     assert (run_dir / f).exists(), f

@@ -10,14 +10,10 @@ import sys
 import jax
 import numpy as np
 import pytest
+from tiny import TINY
 
 from jaxnaf import eval_cli, render, trainer
 from jaxnaf.config import HParams, TrainConfig
-
-# test_checkpoint's tiny configuration: its program is in the run's compile cache
-TINY = ["--env", "inverted_pendulum", "--horizon", "20", "--hidden", "16,16",
-        "--buffer-capacity", "1000", "--batch-size", "8", "--updates-per-step", "1",
-        "--eval-every", "3", "--eval-episodes", "2", "--quiet"]
 
 
 @pytest.fixture(autouse=True, scope="module")

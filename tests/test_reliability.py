@@ -6,7 +6,7 @@ the option parser are one line.
 
 Process-level cases run the real command in subprocesses (two processes, signals, a
 full or read-only tmpfs where this machine can mount one). They use the tiny
-inverted-pendulum configuration of test_checkpoint.py, whose program the run's shared
+inverted-pendulum configuration of tests/tiny.py, whose program the run's shared
 compile cache holds after its first compile.
 """
 
@@ -22,13 +22,10 @@ import types
 import jax
 import numpy as np
 import pytest
+from tiny import TINY
 
 from jaxnaf import bench, checkpoint, cli, rundir, sweep_cli
 from jaxnaf.config import SEED_MAX
-
-TINY = ["--env", "inverted_pendulum", "--horizon", "20", "--hidden", "16,16",
-        "--buffer-capacity", "1000", "--batch-size", "8", "--updates-per-step", "1",
-        "--eval-every", "3", "--eval-episodes", "2", "--quiet"]
 
 
 @pytest.fixture(autouse=True, scope="module")
