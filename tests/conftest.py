@@ -15,13 +15,14 @@ import functools
 import os
 import types
 
-# XLA's classic CPU fusion emitters compile these programs about twice as fast as the
-# default (newer) emitters, whose code runs faster: the trade the suite wants, since it
-# compiles far more than it runs. Set before JAX starts its CPU client, and inherited by
-# every command a test starts. What a test checks does not depend on the emitter;
-# test_compile_cache.py's cold/cached pair runs with the default emitters, so the
-# programs users run are still trained and compared end to end.
-TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false"
+# The suite compiles far more than it runs, so it asks XLA for code that compiles fast
+# and runs slower: the classic CPU fusion emitters (about twice as fast to compile as the
+# default, newer ones) and LLVM at -O0 (halves what is left: humanoid's rollout 15 -> 8 s;
+# test_trainer.py + test_model_based.py 301 -> 197 s, side by side on one core each).
+# Set before JAX starts its CPU client, and inherited by every command a test starts.
+# What a test checks does not depend on them; test_compile_cache.py's cold/cached pair
+# runs without them, so the programs users run are still trained and compared end to end.
+TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
 if TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
 
@@ -58,6 +59,43 @@ def pytest_configure(config):
   os.environ[compile_cache.ENV] = path
   compile_cache.enable(path=path)
   os.environ["JAXNAF_TEST_SHARED"] = os.path.join(root, "shared")  # tests/rollouts.py
+
+
+# Seconds per file in a full run (cold cache, both workers busy; pytest --junitxml's
+# testcase times summed per file), heaviest first. xdist's loadfile hands out whole files
+# in collection order (pyproject turns off its reordering by test count), so the long
+# files start first and the short ones fill in at the end: longest-first scheduling, which
+# keeps one worker from starting a long file while the other runs out of work.
+# test_envs.py goes after test_suite.py: it checks the suite tasks' rollouts too
+# (tests/rollouts.py), which test_suite.py has computed by then, instead of one worker
+# waiting on the other's. A file missing here runs after these, in collection order.
+FILE_SECONDS = {
+    "test_suite.py": 192, "test_model_based.py": 129, "test_sweep.py": 103,
+    "test_envs.py": 100, "test_reliability.py": 79, "test_eval.py": 68,
+    "test_compile_cache.py": 65, "test_trainer.py": 62, "test_checkpoint.py": 53,
+    "test_naf.py": 43, "test_cli.py": 32, "test_ddpg.py": 18, "test_dynamics.py": 13,
+    "test_models.py": 8, "test_ilqg.py": 7, "test_exploration.py": 5,
+}
+
+
+def pytest_collection_modifyitems(items):
+  """Files heaviest first (FILE_SECONDS); a stable sort keeps each file's tests together
+  and in their order."""
+  items.sort(key=lambda item: -FILE_SECONDS.get(item.path.name, 0))
+
+
+def fingerprint(tree) -> list[float]:
+  """sum |v| of each leaf of `tree`, in float64: a short signature of its values, for
+  pinning a run's results (tests that guard behaviour across a refactor)."""
+  return [float(np.sum(np.abs(np.asarray(leaf, np.float64)))) for leaf in jax.tree.leaves(tree)]
+
+
+def assert_pinned(got: list[float], pinned: list[float], what: str):
+  """`got` equals the pinned signature to 1e-3 (relative): another XLA build or CPU rounds
+  a few ulps apart; a moved PRNG split or reordered update changes the first digits."""
+  assert len(got) == len(pinned), f"{what}: {len(got)} values, pinned {len(pinned)}; got {got}"
+  np.testing.assert_allclose(got, pinned, rtol=1e-3, atol=1e-6,
+                             err_msg=f"{what}: results moved; got {got}")
 
 
 def lenient(fn):

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import assert_pinned, fingerprint
 
 from jaxnaf import envs, imagination, trainer
 from jaxnaf.config import HParams, TrainConfig
@@ -126,6 +127,32 @@ def test_ilqg_episodes_mix_in(run):
     if int(s.mb.refits) == 0:
       assert not bool(s.mb.use_ilqg)
   assert ms[-1]["ilqg_iterations"] >= 1
+
+
+# The `run` fixture's final state per model, from the code as it was before Algorithm 2
+# became a component of the step: the learner's parameters (sum |w| per leaf), the model
+# (fitted: F, f, N; nn: its parameters), the iLQG controller, and the counters.
+PINNED = {
+    "fitted": [0.07864962518, 1.02862343, 0.01644554175, 0.3419857391, 16.17962426, 50.91160005,
+        8.741388717, 107.5806967, 0.09544109553, 1.628127651, 174.2693455, 0.02733726345,
+        0.0005790432778, 0.2088653453, 0.01784465043, 5.91834696e-05, 0.3752923855, 0.5575824957,
+        0.2399999835, 2.190890163, 1666.66687, 286, 17, 8, 87, 93, 7],
+    "nn": [0.07891582698, 0.9923180693, 0.01893047802, 0.2563925444, 16.08526714, 50.59085078,
+        8.735675127, 106.9398155, 0.09470927715, 1.483621854, 3.149423495, 20.54743368,
+        2.353280611, 36.1105719, 0.4765611812, 10.24955497, 262, 22, 11, 71, 69, 0],
+    "true": [0.0768500641, 0.9782416055, 0.01696765795, 0.3402435654, 16.10006513, 50.87390072,
+        8.71528404, 107.7777183, 0.09530823678, 1.6556825, 292, 18, 9, 109, 99, 0],
+}
+
+
+def test_results_are_pinned(run):
+  model, _, _, state, _ = run
+  mb = state.mb
+  dyn = {"fitted": mb.dynamics, "true": (), "nn": getattr(mb.dynamics, "params", ())}[model]
+  got = fingerprint(state.learner.params) + fingerprint(dyn) + fingerprint(mb.controller) + [
+      float(v) for v in (state.learner.updates, state.episodes, mb.refits, mb.imagined,
+                         mb.fictional_updates, mb.ilqg_episodes)]
+  assert_pinned(got, PINNED.get(model, []), model)
 
 
 def test_true_model_rollout_reproduces_real_steps():

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import assert_pinned, fingerprint
 
 from jaxnaf import trainer
 from jaxnaf.config import HParams, TrainConfig
@@ -88,6 +89,30 @@ def test_same_seed_same_result_other_seed_differs(compiled):
   diff = [not np.array_equal(a, b) for a, b in
           zip(jax.tree.leaves(s1.learner.params), jax.tree.leaves(s3.learner.params))]
   assert any(diff)
+
+
+# Two chunks from seed 0 and a test with PRNGKey(5), per config, from the code as it was
+# before Algorithm 2 became a component of the step: the learner's parameters (sum |w|
+# per leaf), its update counters and the test returns. The same seeds must keep giving
+# the same results.
+PINNED = {
+    "ddpg": [0.0047464706, 0.0703090874, 6.683935158, 31.63851578, 2.863662833, 92.23219882,
+        0.06471886486, 1.816454416, 8.711618476, 32.39194196, 4.335586669, 99.50065941, 130, 5,
+        42],
+    "naf": [0.04445794597, 1.482243657, 0.003532407107, 0.5678861302, 29.73734387, 99.55602993,
+        11.05823608, 285.1052685, 0.06705525517, 1.855560793, 130, 7, 38],
+    "naf_pinv": [0.04520554841, 1.460833549, 0.005579612218, 0.6985008838, 29.77228398,
+        99.65462882, 11.06996134, 284.9759367, 0.06680378318, 1.840474038, 130, 9, 20],
+}
+
+
+def test_results_are_pinned(compiled):
+  name, c = compiled
+  state, _ = _run(c, 0, 2)
+  got = fingerprint(state.learner.params) + [
+      float(state.learner.updates), float(state.episodes)] + fingerprint(
+      c.evaluate(state, jax.random.PRNGKey(5)))
+  assert_pinned(got, PINNED.get(name, []), name)
 
 
 def test_transitions_are_consistent(compiled):
