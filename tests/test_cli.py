@@ -2,7 +2,6 @@
 whole run directory; --help documents every option; every default validates."""
 
 import csv
-import dataclasses
 import json
 import os
 import subprocess
@@ -39,14 +38,6 @@ def test_bad_input_is_one_line_exit_2(args, needle):
 def test_unknown_option_exit_2():
   p = _run("--no-such-option", timeout=120)
   assert p.returncode == 2 and "unrecognized arguments" in p.stderr
-
-
-def test_help_documents_every_option():
-  text = cli.build_parser().format_help()
-  for f in dataclasses.fields(TrainConfig):
-    assert cli._flag(f.name) in text, f.name
-  for name in HParams._fields:
-    assert cli._flag(name) in text, name
 
 
 def test_defaults_validate_and_parse_roundtrip():

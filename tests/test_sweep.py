@@ -245,7 +245,7 @@ def test_cli_time_limit_writes_the_episodes_done(background):
 @pytest.mark.parametrize("args,needle", [
     (["--lr", "1e-3,-1"], "lr: must be > 0, got -1.0"),
     (["--noise", "0.1,x"], "noise_scale: expected a number, got 'x'"),
-    (["--hidden", "16,16:8,q"], "hidden: expected widths"),
+    (["--hidden", "16,16:8,q"], "hidden: expected comma-separated positive layer widths"),
     (["--batch-norm", "on,maybe"], "batch_norm: expected on/off"),
     (["--env", "nope"], "env: unknown environment 'nope'"),
     (["--seeds", "0"], "seeds: needs a count >= 1"),

@@ -32,81 +32,10 @@ import sys
 import threading
 import time
 
-from jaxnaf import compile_cache, runtime, videos
-from jaxnaf.config import (
-  ALGOS,
-  BACKENDS,
-  EVAL_KEY_OFFSET,
-  EXPLORATIONS,
-  MODELS,
-  HParams,
-  TrainConfig,
-)
+from jaxnaf import compile_cache, options, runtime, videos
+from jaxnaf.config import EVAL_KEY_OFFSET, HParams, TrainConfig
 
 EXIT_OS = 3  # an operating-system error: a path not writable, a full disk, ...
-
-# Per-task training length when --episodes is not given (episodes of T steps).
-DEFAULT_EPISODES = {"inverted_pendulum": 60, "inverted_double_pendulum": 100, "reacher": 400,
-                    "reacher_single": 200, "pusher": 300}
-DEFAULT_EPISODES_OTHER = 200
-
-HELP = {
-    "env": "task name (see --list-envs)",
-    "backend": "Brax physics backend",
-    "horizon": "episode length T in env steps (0 = the task's default)",
-    "episodes": "training length in episodes of T env steps (0 = a per-task default)",
-    "episodes_per_chunk": "episodes per compiled train_step call (progress/logging grain)",
-    "buffer_capacity": "replay buffer R capacity (transitions)",
-    "batch_size": "minibatch size",
-    "updates_per_step": "I: gradient updates per env step",
-    "min_replay": "transitions in R before the first update (0 = batch size)",
-    "hidden": "hidden layer widths of every net, e.g. 200,200",
-    "batch_norm": "batch normalisation on the nets' inputs and hidden layers",
-    "shared_trunk": "NAF: one trunk for V, mu and L instead of three separate nets",
-    "algo": "learner",
-    "exploration": "noise on mu(x): gaussian, ou (Ornstein-Uhlenbeck), pinv (OU with "
-                   "N(0, c P(x)^-1) innovations, NAF only)",
-    "pinv_start_step": "pinv: env steps of plain OU noise before P^-1 innovations start",
-    "l_diag_bound": "NAF: bound on L's diagonal pre-activation before exp",
-    "model": "model-based acceleration (Algorithm 2): imagination rollouts under the fitted "
-             "time-varying linear-Gaussian model, the true simulator, or a global NN model",
-    "rollout_length": "l: steps per imagination rollout (the paper: 10 on reacher, 5 on "
-                      "gripper/cheetah)",
-    "rollout_every": "m: every m env steps, m rollouts start from B_old (0 = batch size, "
-                     "as in Algorithm 2)",
-    "refit_episodes": "n: episodes per buffer B; when B is full the model is refitted on it "
-                      "and B_old <- B",
-    "imagination_episodes": "switch imagination (and the fictional updates) off after this "
-                            "many episodes (0 = never)",
-    "fictional_capacity": "fictional buffer R_f capacity (transitions)",
-    "prior_strength": "fitted model: weight of the pooled normal-inverse-Wishart prior, in "
-                      "samples (0 = no prior)",
-    "model_hidden": "nn model: hidden layer widths",
-    "model_buffer": "nn model: capacity of its buffer of real state transitions",
-    "imagine": "imagination rollouts with the model (--no-imagine: the fitted model serves "
-               "iLQG only)",
-    "ilqg_mix": "iLQG-guided exploration (needs --model fitted): the fraction of episodes "
-                "that act with the iLQG controller, 1 - p in Algorithm 2 (0 = off)",
-    "kl_step": "iLQG trust region: sum_t KL(new || previous controller) = kl_step * T",
-    "eval_every": "episodes between test episodes with the deterministic policy mu(x)",
-    "eval_episodes": "test episodes per evaluation",
-    "seed": "PRNG seed",
-    "lr": "Adam learning rate (NAF's Q, DDPG's critic)",
-    "actor_lr": "Adam learning rate of DDPG's actor",
-    "tau": "soft target update rate",
-    "gamma": "discount factor",
-    "noise_scale": "exploration: u = mu(x) + noise_scale * n_t",
-    "ou_theta": "OU mean reversion per env step",
-    "ou_sigma": "OU diffusion (stationary variance sigma^2 / (2 theta))",
-    "pinv_temperature": "pinv: c in N(0, c P^-1); 0 rescales c so tr(c P^-1)/du = 1",
-    "weight_decay": "L2 penalty on the Q-network's weights",
-    "mu_reg": "penalty mu_reg * mean(pre^2) on mu's pre-tanh activation: keeps the policy "
-              "out of tanh saturation, where its gradient vanishes",
-    "model_lr": "Adam learning rate of the nn dynamics model",
-}
-CHOICES = {"backend": BACKENDS, "algo": ALGOS, "exploration": EXPLORATIONS, "model": MODELS}
-TUPLES = ("hidden", "model_hidden")
-
 
 class UsageError(Exception):
   pass
@@ -123,22 +52,6 @@ class Parser(argparse.ArgumentParser):
     raise UsageError(f"{message} (see {self.prog} --help)")
 
 
-def widths(text: str) -> tuple[int, ...]:
-  """'200,200' -> (200, 200): layer widths, as an argparse type."""
-  try:
-    out = tuple(int(v) for v in text.split(",") if v.strip())
-  except ValueError:
-    out = ()
-  if not out or min(out) < 1:
-    raise argparse.ArgumentTypeError(
-        f"expected comma-separated positive layer widths such as 200,200, got {text!r}")
-  return out
-
-
-def _flag(name: str) -> str:
-  return "--" + name.replace("_", "-")
-
-
 # Run options (not part of the program), recorded in config.json and kept by --resume.
 RUN_OPTIONS = ("checkpoint_every", "keep_checkpoints", "video_every")
 
@@ -151,21 +64,11 @@ def build_parser() -> argparse.ArgumentParser:
                   "Adam) and DDPG where the paper is silent (tau 1e-3, gamma 0.99, OU noise).",
       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
   cfg_group = p.add_argument_group("static configuration (fixes the compiled program)")
-  for f in dataclasses.fields(TrainConfig):
-    kw = {"help": HELP[f.name], "default": f.default}
-    if f.type in ("bool", bool):
-      kw["action"] = argparse.BooleanOptionalAction
-    elif f.name in TUPLES:
-      kw["type"] = widths
-      kw["default"] = ",".join(str(h) for h in f.default)
-    else:
-      kw["type"] = {"int": int, "float": float, "str": str}.get(str(f.type), str)
-      if f.name in CHOICES:
-        kw["choices"] = CHOICES[f.name]
-    cfg_group.add_argument(_flag(f.name), dest=f.name, **kw)
+  for name in options.STATIC:
+    options.add_single(cfg_group, name)
   hp_group = p.add_argument_group("hyperparameters (traced: one program serves any value)")
-  for name, default in HParams._field_defaults.items():
-    hp_group.add_argument(_flag(name), dest=name, type=float, default=default, help=HELP[name])
+  for name in options.TRACED:
+    options.add_single(hp_group, name)
   run = p.add_argument_group("run")
   run.add_argument("--run-dir", default="", help="output directory (default runs/ENV-ALGO-TIME)")
   run.add_argument("--resume", default="", metavar="RUN_DIR",
@@ -192,21 +95,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def parse(argv) -> tuple[argparse.Namespace, TrainConfig, HParams]:
-  p = build_parser()
-  args = p.parse_args(argv)
-  cfg_kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)}
-  for name in TUPLES:
-    if isinstance(cfg_kw[name], str):  # the default
-      cfg_kw[name] = widths(cfg_kw[name])
-  cfg = TrainConfig(**cfg_kw)
-  hp = HParams(**{k: getattr(args, k) for k in HParams._fields})
-  return args, cfg, hp
+  args = build_parser().parse_args(argv)
+  cfg_kw = {name: getattr(args, name) for name in options.STATIC}
+  for name in options.STATIC:
+    if options.kind(name) == "widths" and isinstance(cfg_kw[name], str):  # the default
+      cfg_kw[name] = options.widths(cfg_kw[name])
+  return args, TrainConfig(**cfg_kw), HParams(**{k: getattr(args, k) for k in options.TRACED})
 
 
 def given(argv) -> set[str]:
   """The static, hyperparameter and run options given explicitly in argv (dest names)."""
-  names = [f.name for f in dataclasses.fields(TrainConfig)] + list(HParams._fields)
-  names += RUN_OPTIONS
+  names = list(options.STATIC) + list(options.TRACED) + list(RUN_OPTIONS)
   # argparse fills in a default only where the namespace lacks the attribute.
   unset = object()
   args = build_parser().parse_args(argv, argparse.Namespace(**dict.fromkeys(names, unset)))
@@ -224,9 +123,8 @@ def load_run(run_dir: str, what: str) -> tuple[TrainConfig, HParams, dict]:
   try:
     with open(path) as f:
       saved = json.load(f)
-    kw = dict(saved["config"])
-    kw.update({name: tuple(kw[name]) for name in TUPLES if name in kw})  # JSON lists
-    return TrainConfig(**kw), HParams(**saved["hparams"]), saved
+    return (TrainConfig(**options.from_saved(saved["config"])), HParams(**saved["hparams"]),
+            saved)
   except (OSError, ValueError, KeyError, TypeError) as e:
     raise UsageError(f"{what}: {path} is unreadable ({type(e).__name__}: {e})")
 
@@ -247,14 +145,13 @@ def resumed_config(args, argv, cfg: TrainConfig, hp: HParams) -> tuple[TrainConf
   run_options = dict(saved.get("run", {}))
   from jaxnaf.checkpoint import EXTENDABLE
 
-  fields = {f.name for f in dataclasses.fields(TrainConfig)}
   explicit = given(argv)
   differ = []
   for name in sorted(explicit - set(EXTENDABLE) - set(RUN_OPTIONS)):
-    ours, run = (cfg, run_cfg) if name in fields else (hp, run_hp)
+    ours, run = (cfg, run_cfg) if name in options.STATIC else (hp, run_hp)
     if getattr(ours, name) != getattr(run, name):
-      differ.append(f"{name} {_show(getattr(ours, name))} (the run's is "
-                    f"{_show(getattr(run, name))})")
+      differ.append(f"{name} {options.show(getattr(ours, name))} (the run's is "
+                    f"{options.show(getattr(run, name))})")
   if differ:
     raise UsageError(f"resume: {', '.join(differ)}: a resumed run keeps the configuration "
                      f"in {path}; only --episodes may change")
@@ -263,10 +160,6 @@ def resumed_config(args, argv, cfg: TrainConfig, hp: HParams) -> tuple[TrainConf
     if isinstance(run_options.get(name), int):
       setattr(args, name, run_options[name])
   return dataclasses.replace(run_cfg, **extended), run_hp
-
-
-def _show(v) -> str:
-  return ",".join(map(str, v)) if isinstance(v, tuple) else str(v)
 
 
 class StopSignals:
@@ -384,6 +277,7 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals, run_dir: str)
   import numpy as np
 
   from jaxnaf import checkpoint, rundir, trainer
+  from jaxnaf.envs import catalog
   from jaxnaf.runlog import RunLogger
 
   resume = bool(args.resume)
@@ -394,7 +288,7 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals, run_dir: str)
                      f"with --resume {shlex.quote(run_dir)} or choose another --run-dir")
   if resume and not saved_steps:
     raise UsageError(f"resume: no checkpoint in {checkpoint.directory(run_dir)}")
-  episodes = cfg.episodes or DEFAULT_EPISODES.get(cfg.env, DEFAULT_EPISODES_OTHER)
+  episodes = cfg.episodes or catalog.default_episodes(cfg.env)
   n_chunks = math.ceil(episodes / cfg.episodes_per_chunk)
   key = jax.random.PRNGKey(cfg.seed)
   static, hparams = dataclasses.asdict(cfg), {k: float(v) for k, v in hp._asdict().items()}

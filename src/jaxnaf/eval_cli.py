@@ -25,7 +25,7 @@ import os
 import sys
 import time
 
-from jaxnaf import cli, compile_cache, runtime
+from jaxnaf import cli, compile_cache, options, runtime
 
 PROG = "jaxnaf-eval"
 
@@ -116,9 +116,7 @@ def _member_state(args):
   try:
     with open(path) as f:
       info = json.load(f)
-    kw = dict(info["programs"][args.program]["config"])
-    kw.update({k: tuple(kw[k]) for k in cli.TUPLES})
-    cfg = TrainConfig(**kw)
+    cfg = TrainConfig(**options.from_saved(info["programs"][args.program]["config"]))
     n_seeds = len(info["seeds"])
     setting, seed = divmod(args.member, n_seeds)
     if not 0 <= args.member < n_seeds * len(info["settings"]):

@@ -24,17 +24,13 @@ import os
 import sys
 import time
 
-from jaxnaf import cli, compile_cache
+from jaxnaf import cli, compile_cache, options
 from jaxnaf.config import HParams, TrainConfig, seed_error
 
 PROG = "jaxnaf-sweep"
-ALIASES = {"noise_scale": ["--noise"]}
-# Random-search ranges used with --random N when no range is given (the paper's grid span).
-DEFAULT_RANGES = {"lr": (1e-4, 1e-2), "noise_scale": (0.1, 1.0)}
 # CPU layout by default: see README "Sweeps" (measured by `jaxnaf-bench --sweep-sizes`).
 DEFAULT_CPU_DEVICES = "cores"
 DEFAULT_THREADS = "flags1"
-_TRUE, _FALSE = ("on", "true", "yes", "1"), ("off", "false", "no", "0")
 
 
 class UsageError(ValueError):
@@ -47,23 +43,12 @@ def build_parser() -> argparse.ArgumentParser:
   g = p.add_argument_group(
       "static configuration (comma lists: one compiled program per combination; "
       "--hidden alternatives are separated by ':')")
-  for f in dataclasses.fields(TrainConfig):
-    if f.name == "seed":
-      continue
-    default = ",".join(map(str, f.default)) if f.name == "hidden" else f.default
-    if f.type in ("bool", bool):
-      g.add_argument(cli._flag(f.name), dest=f.name, nargs="?", const="on", default=None,
-                     metavar="on,off", help=f"{cli.HELP.get(f.name, f.name)} (default: "
-                          f"{'on' if f.default else 'off'})")
-      g.add_argument("--no-" + f.name.replace("_", "-"), dest=f.name, action="store_const",
-                     const="off", help=argparse.SUPPRESS)
-    else:
-      g.add_argument(cli._flag(f.name), dest=f.name, default=None,
-                     help=f"{cli.HELP.get(f.name, f.name)} (default: {default})")
+  for name in options.STATIC:
+    if name != "seed":
+      options.add_list(g, name)
   h = p.add_argument_group("hyperparameters (comma lists: their grid is one program)")
-  for name, default in HParams._field_defaults.items():
-    h.add_argument(cli._flag(name), *ALIASES.get(name, []), dest=name, default=None,
-                   help=f"{cli.HELP.get(name, name)} (default: {default})")
+  for name in options.TRACED:
+    options.add_list(h, name)
   s = p.add_argument_group("sweep")
   s.add_argument("--seeds", default="3",
                  help="a count S (seeds seed..seed+S-1) or a comma list of seeds")
@@ -110,46 +95,6 @@ def _member_batch(text: str):
   return int(text)
 
 
-def _split(name: str, text: str, sep: str = ",") -> list[str]:
-  vals = [v.strip() for v in text.split(sep)]
-  if not vals or any(v == "" for v in vals):
-    raise UsageError(f"{name}: empty value in {text!r}")
-  return vals
-
-
-def _static_values(name: str, text: str, ftype) -> list:
-  if name == "hidden":
-    try:
-      return [tuple(int(w) for w in _split(name, alt)) for alt in _split(name, text, ":")]
-    except ValueError:
-      raise UsageError(f"hidden: expected widths like 200,200 or 200,200:100,100, got {text!r}")
-  out = []
-  for v in _split(name, text):
-    if ftype in ("bool", bool):
-      if v.lower() not in _TRUE + _FALSE:
-        raise UsageError(f"{name}: expected on/off, got {v!r}")
-      out.append(v.lower() in _TRUE)
-    elif ftype in ("int", int):
-      try:
-        out.append(int(v))
-      except ValueError:
-        raise UsageError(f"{name}: expected an integer, got {v!r}")
-    elif ftype in ("float", float):
-      out.append(_float(name, v))
-    else:
-      out.append(v)
-  if len(set(out)) != len(out):
-    raise UsageError(f"{name}: repeated value in {text!r}")
-  return out
-
-
-def _float(name: str, v: str) -> float:
-  try:
-    return float(v)
-  except ValueError:
-    raise UsageError(f"{name}: expected a number, got {v!r}")
-
-
 @dataclasses.dataclass
 class Plan:
   configs: list[TrainConfig]  # one compiled program each
@@ -162,12 +107,8 @@ class Plan:
 
 def plan(args) -> Plan:
   base = TrainConfig(seed=args.seed)
-  static = {}
-  ftypes = {f.name: f.type for f in dataclasses.fields(TrainConfig)}
-  for name in ftypes:
-    text = getattr(args, name, None)
-    if text is not None and name != "seed":
-      static[name] = _static_values(name, text, ftypes[name])
+  static = {name: options.parse_list(name, getattr(args, name)) for name in options.STATIC
+            if name != "seed" and getattr(args, name) is not None}
   fixed = {k: v[0] for k, v in static.items() if len(v) == 1}
   varied = {k: v for k, v in static.items() if len(v) > 1}
   configs = [c.validate() for c in _static(dataclasses.replace(base, **fixed), varied)]
@@ -179,26 +120,21 @@ def plan(args) -> Plan:
     ranges, fixed_hp = {}, {}
     for n, text in hp_text.items():
       if ":" in text:
-        lo, hi = (_float(n, v) for v in _split(n, text, ":"))
-        ranges[n] = (lo, hi)
+        ranges[n] = options.parse_range(n, text)
       elif "," in text:
         raise UsageError(f"{n}: with --random give a range lo:hi or one value, got {text!r}")
       else:
-        fixed_hp[n] = _float(n, text)
-    if not ranges:
-      ranges = {k: v for k, v in DEFAULT_RANGES.items() if k not in fixed_hp}
+        fixed_hp[n] = options.parse(n, text)
+    if not ranges:  # the paper's grid span of the searched options
+      ranges = {k: o.search for k, o in options.OPTIONS.items()
+                if o.search is not None and k not in fixed_hp}
     from jaxnaf import sweep
 
     settings = sweep.sample(args.random, ranges, seed=args.random_seed,
                             base=HParams(**fixed_hp))
     hp_swept = list(ranges)
   else:
-    values = {}
-    for n, text in hp_text.items():
-      vals = [_float(n, v) for v in _split(n, text)]
-      if len(set(vals)) != len(vals):
-        raise UsageError(f"{n}: repeated value in {text!r}")
-      values[n] = vals
+    values = {n: options.parse_list(n, text) for n, text in hp_text.items()}
     from jaxnaf import sweep
 
     settings = sweep.grid(**values)
@@ -208,7 +144,7 @@ def plan(args) -> Plan:
 
   if "," in args.seeds:
     try:
-      seeds = [int(v) for v in _split("seeds", args.seeds)]
+      seeds = [int(v) for v in options.split("seeds", args.seeds)]
     except ValueError:
       raise UsageError(f"seeds: expected a count or a comma list of integers, got {args.seeds!r}")
     if len(set(seeds)) != len(seeds):
@@ -224,8 +160,9 @@ def plan(args) -> Plan:
   for s in seeds:
     if (why := seed_error(s)) is not None:
       raise UsageError(f"seeds: {why}")
-  ep = configs[0].episodes or cli.DEFAULT_EPISODES.get(configs[0].env,
-                                                        cli.DEFAULT_EPISODES_OTHER)
+  from jaxnaf.envs import catalog
+
+  ep = configs[0].episodes or catalog.default_episodes(configs[0].env)
   return Plan(configs, list(varied), settings, hp_swept, seeds, ep)
 
 

@@ -3,6 +3,8 @@ MJX model and traces its reset (1-3 s a task, ~25 s for all of them). Each row i
 against the task `envs.make` builds (tests/test_envs.py), so it cannot drift.
 
 name: (obs size, action size, default horizon T, whether an episode can end early)
+
+`default_episodes(name)`: a run's training length where --episodes is not given.
 """
 
 CATALOG = {
@@ -26,3 +28,13 @@ CATALOG = {
     "swimmer6": (19, 6, 500, False),
     "walker2d": (17, 6, 1000, True),
 }
+
+# Training length (episodes of T steps) where --episodes is not given: enough for the
+# short tasks to learn, DEFAULT_EPISODES_OTHER for the rest.
+DEFAULT_EPISODES = {"inverted_pendulum": 60, "inverted_double_pendulum": 100, "reacher": 400,
+                    "reacher_single": 200, "pusher": 300}
+DEFAULT_EPISODES_OTHER = 200
+
+
+def default_episodes(name: str) -> int:
+  return DEFAULT_EPISODES.get(name, DEFAULT_EPISODES_OTHER)

@@ -1,0 +1,212 @@
+"""Every training option, declared once: its help, how its text parses, how it sweeps.
+
+Each `TrainConfig` and `HParams` field has one `Option` in OPTIONS. `jaxnaf-train` takes
+one value per option (`add_single`); `jaxnaf-sweep` takes comma lists (`add_lists`,
+`parse_list`: a static option's values are separate compiled programs, a hyperparameter's
+a grid, `parse_range` a `--random` range). Layer widths are themselves comma lists, so
+their alternatives are separated by ':' (`--hidden 200,200:100,100`). Adding a field
+means adding its Option here; tests/test_options.py fails for a field without one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from typing import NamedTuple
+
+from jaxnaf.config import ALGOS, BACKENDS, EXPLORATIONS, MODELS, HParams, TrainConfig
+
+
+class Option(NamedTuple):
+  help: str
+  choices: tuple[str, ...] = ()
+  aliases: tuple[str, ...] = ()  # further flags, e.g. --noise for --noise-scale
+  search: tuple[float, float] | None = None  # --random's range where none is given
+
+
+OPTIONS: dict[str, Option] = {
+    "env": Option("task name (see --list-envs)"),
+    "backend": Option("Brax physics backend", BACKENDS),
+    "horizon": Option("episode length T in env steps (0 = the task's default)"),
+    "episodes": Option("training length in episodes of T env steps (0 = a per-task "
+                       "default)"),
+    "episodes_per_chunk": Option("episodes per compiled train_step call (progress/logging "
+                                 "grain)"),
+    "buffer_capacity": Option("replay buffer R capacity (transitions)"),
+    "batch_size": Option("minibatch size"),
+    "updates_per_step": Option("I: gradient updates per env step"),
+    "min_replay": Option("transitions in R before the first update (0 = batch size)"),
+    "hidden": Option("hidden layer widths of every net, e.g. 200,200"),
+    "batch_norm": Option("batch normalisation on the nets' inputs and hidden layers"),
+    "shared_trunk": Option("NAF: one trunk for V, mu and L instead of three separate nets"),
+    "algo": Option("learner", ALGOS),
+    "exploration": Option("noise on mu(x): gaussian, ou (Ornstein-Uhlenbeck), pinv (OU with "
+                          "N(0, c P(x)^-1) innovations, NAF only)", EXPLORATIONS),
+    "pinv_start_step": Option("pinv: env steps of plain OU noise before P^-1 innovations "
+                              "start"),
+    "l_diag_bound": Option("NAF: bound on L's diagonal pre-activation before exp"),
+    "model": Option("model-based acceleration (Algorithm 2): imagination rollouts under the "
+                    "fitted time-varying linear-Gaussian model, the true simulator, or a "
+                    "global NN model", MODELS),
+    "rollout_length": Option("l: steps per imagination rollout (the paper: 10 on reacher, 5 "
+                             "on gripper/cheetah)"),
+    "rollout_every": Option("m: every m env steps, m rollouts start from B_old (0 = batch "
+                            "size, as in Algorithm 2)"),
+    "refit_episodes": Option("n: episodes per buffer B; when B is full the model is refitted "
+                             "on it and B_old <- B"),
+    "imagination_episodes": Option("switch imagination (and the fictional updates) off after "
+                                   "this many episodes (0 = never)"),
+    "fictional_capacity": Option("fictional buffer R_f capacity (transitions)"),
+    "prior_strength": Option("fitted model: weight of the pooled normal-inverse-Wishart "
+                             "prior, in samples (0 = no prior)"),
+    "model_hidden": Option("nn model: hidden layer widths"),
+    "model_buffer": Option("nn model: capacity of its buffer of real state transitions"),
+    "imagine": Option("imagination rollouts with the model (--no-imagine: the fitted model "
+                      "serves iLQG only)"),
+    "ilqg_mix": Option("iLQG-guided exploration (needs --model fitted): the fraction of "
+                       "episodes that act with the iLQG controller, 1 - p in Algorithm 2 "
+                       "(0 = off)"),
+    "kl_step": Option("iLQG trust region: sum_t KL(new || previous controller) = kl_step * T"),
+    "eval_every": Option("episodes between test episodes with the deterministic policy mu(x)"),
+    "eval_episodes": Option("test episodes per evaluation"),
+    "seed": Option("PRNG seed"),
+    # HParams: traced, so a sweep's grid of them is one program.
+    "lr": Option("Adam learning rate (NAF's Q, DDPG's critic)", search=(1e-4, 1e-2)),
+    "actor_lr": Option("Adam learning rate of DDPG's actor"),
+    "tau": Option("soft target update rate"),
+    "gamma": Option("discount factor"),
+    "noise_scale": Option("exploration: u = mu(x) + noise_scale * n_t", aliases=("--noise",),
+                          search=(0.1, 1.0)),
+    "ou_theta": Option("OU mean reversion per env step"),
+    "ou_sigma": Option("OU diffusion (stationary variance sigma^2 / (2 theta))"),
+    "pinv_temperature": Option("pinv: c in N(0, c P^-1); 0 rescales c so tr(c P^-1)/du = 1"),
+    "weight_decay": Option("L2 penalty on the Q-network's weights"),
+    "mu_reg": Option("penalty mu_reg * mean(pre^2) on mu's pre-tanh activation: keeps the "
+                     "policy out of tanh saturation, where its gradient vanishes"),
+    "model_lr": Option("Adam learning rate of the nn dynamics model"),
+}
+
+STATIC = tuple(f.name for f in dataclasses.fields(TrainConfig))
+TRACED = HParams._fields
+_TYPES = {f.name: str(f.type) for f in dataclasses.fields(TrainConfig)}
+TRUE, FALSE = ("on", "true", "yes", "1"), ("off", "false", "no", "0")
+
+
+def kind(name: str) -> str:
+  """'int', 'float', 'str', 'bool' or 'widths' (a tuple of layer widths)."""
+  if name in TRACED:
+    return "float"
+  t = _TYPES[name]
+  return "widths" if t.startswith("tuple") else t
+
+
+def default(name: str):
+  return HParams._field_defaults[name] if name in TRACED else TrainConfig.__dataclass_fields__[
+      name].default
+
+
+def flag(name: str) -> str:
+  return "--" + name.replace("_", "-")
+
+
+def show(v) -> str:
+  """A value as its option text: (200, 200) -> '200,200', True -> 'on'."""
+  if isinstance(v, bool):
+    return "on" if v else "off"
+  if isinstance(v, (tuple, list)):
+    return ",".join(map(str, v))
+  return str(v)
+
+
+def widths(text: str) -> tuple[int, ...]:
+  """'200,200' -> (200, 200): layer widths (an argparse type: its error is the message)."""
+  try:
+    out = tuple(int(v) for v in text.split(",") if v.strip())
+  except ValueError:
+    out = ()
+  if not out or min(out) < 1:
+    raise argparse.ArgumentTypeError(
+        f"expected comma-separated positive layer widths such as 200,200, got {text!r}")
+  return out
+
+
+def parse(name: str, text: str):
+  """One value of option `name` from its text; ValueError 'name: ...' if it is not one."""
+  k, v = kind(name), text.strip()
+  try:
+    if k == "widths":
+      return widths(v)
+    if k == "bool":
+      if v.lower() not in TRUE + FALSE:
+        raise ValueError("expected on/off")
+      return v.lower() in TRUE
+    if k == "int":
+      return int(v)
+    if k == "float":
+      return float(v)
+  except (ValueError, argparse.ArgumentTypeError) as e:
+    why = {"int": "expected an integer", "float": "expected a number",
+           "bool": "expected on/off"}.get(k)
+    raise ValueError(f"{name}: {why}, got {v!r}" if why else f"{name}: {e}") from None
+  if OPTIONS[name].choices and v not in OPTIONS[name].choices:
+    raise ValueError(f"{name}: expected one of {', '.join(OPTIONS[name].choices)}, got {v!r}")
+  return v
+
+
+def split(name: str, text: str, sep: str = ",") -> list[str]:
+  vals = [v.strip() for v in text.split(sep)]
+  if any(v == "" for v in vals):
+    raise ValueError(f"{name}: empty value in {text!r}")
+  return vals
+
+
+def parse_list(name: str, text: str) -> list:
+  """A sweep's values of `name`: a comma list, or for layer widths ':'-separated
+  alternatives ('64,64:32' -> [(64, 64), (32,)]). Repeated values are refused."""
+  sep = ":" if kind(name) == "widths" else ","
+  out = [parse(name, v) for v in split(name, text, sep)]
+  if len(set(out)) != len(out):
+    raise ValueError(f"{name}: repeated value in {text!r}")
+  return out
+
+
+def parse_range(name: str, text: str) -> tuple[float, float]:
+  """'lo:hi' -> (lo, hi): a --random range of a hyperparameter."""
+  lo, hi = (parse(name, v) for v in split(name, text, ":"))
+  return lo, hi
+
+
+def add_single(group, name: str) -> None:
+  """`name` as a jaxnaf-train option: one value, its default shown by --help."""
+  o, k = OPTIONS[name], kind(name)
+  kw = {"help": o.help, "default": default(name)}
+  if k == "bool":
+    kw["action"] = argparse.BooleanOptionalAction
+  elif k == "widths":
+    kw.update(type=widths, default=show(default(name)))  # shown as 200,200; parsed by type
+  else:
+    kw["type"] = {"int": int, "float": float, "str": str}[k]
+    if o.choices:
+      kw["choices"] = o.choices
+  group.add_argument(flag(name), *o.aliases, dest=name, **kw)
+
+
+def add_list(group, name: str) -> None:
+  """`name` as a jaxnaf-sweep option: text kept for `parse_list`; None when not given."""
+  o, k = OPTIONS[name], kind(name)
+  helptext = f"{o.help} (default: {show(default(name))})"
+  if k == "bool":
+    group.add_argument(flag(name), dest=name, nargs="?", const="on", default=None,
+                       metavar="on,off", help=helptext)
+    group.add_argument("--no-" + name.replace("_", "-"), dest=name, action="store_const",
+                       const="off", help=argparse.SUPPRESS)
+  else:
+    metavar = "W,W:W,W" if k == "widths" else None
+    group.add_argument(flag(name), *o.aliases, dest=name, default=None, metavar=metavar,
+                       help=helptext)
+
+
+def from_saved(config: dict) -> dict:
+  """config.json's "config" record -> TrainConfig keywords (JSON lists back to tuples)."""
+  return {k: tuple(v) if kind(k) == "widths" and isinstance(v, list) else v
+          for k, v in config.items()}
