@@ -174,8 +174,8 @@ class StopSignals:
 
   SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-  def __init__(self):
-    self.signum = None
+  def __init__(self, prog: str = "jaxnaf-train"):
+    self.prog, self.signum = prog, None
     self.hint = ""  # appended to the second signal's line (how to resume)
     self._previous, self._wakeup = {}, None
 
@@ -202,7 +202,7 @@ class StopSignals:
         seen += 1
         self.signum = self.signum or byte[0]
         if seen == 2:
-          print(f"jaxnaf-train: stopped at once by a second {signal.Signals(byte[0]).name}"
+          print(f"{self.prog}: stopped at once by a second {signal.Signals(byte[0]).name}"
                 f"{self.hint}", file=runtime.stderr(), flush=True)
           os._exit(128 + byte[0])
 

@@ -38,9 +38,9 @@ class Claim:
   trains calls `release_if_empty()` so that no empty directory is left behind.
   """
 
-  # What a run writes before its first chunk: the lock, its configuration, and the
-  # (empty) TensorBoard directory.
-  BEFORE_TRAINING = {LOCK, "config.json", "tb"}
+  # What a run writes before its first chunk: the lock, its configuration (a sweep's
+  # plan), and the (empty) TensorBoard directory.
+  BEFORE_TRAINING = {LOCK, "config.json", "sweep.json", "tb"}
 
   def __init__(self, run_dir: str, created: bool, owner: bool = True):
     self.run_dir, self.created, self.owner = run_dir, created, owner

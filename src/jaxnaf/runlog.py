@@ -153,13 +153,14 @@ class SweepBoard:
   """A sweep's TensorBoard event files: one run per member, RUN_DIR/tb/p{P}-m{IIII},
   written live every chunk (step: env steps), and at the end the hparams plugin's record
   of each member (its hyperparameters, static choices and seed beside its best and final
-  test return), so TensorBoard's HPARAMS tab compares the members."""
+  test return), so TensorBoard's HPARAMS tab compares the members. purge_step: a resumed
+  program's env steps at its checkpoint; events written after it are dropped."""
 
-  def __init__(self, run_dir: str, program: int, n: int):
+  def __init__(self, run_dir: str, program: int, n: int, purge_step: int | None = None):
     from tensorboardX import SummaryWriter
 
     self.writers = [SummaryWriter(os.path.join(run_dir, TB_DIR, f"p{program}-m{i:04d}"),
-                                  flush_secs=30) for i in range(n)]
+                                  flush_secs=30, purge_step=purge_step) for i in range(n)]
 
   def chunk(self, m: dict, test) -> None:
     """m: {metric: [N]} of one chunk; test: [N] test returns or None."""

@@ -287,11 +287,51 @@ class History(NamedTuple):
   test_returns: np.ndarray  # [K, N] mean test return per member
   wall_s: float  # training wall time, compile excluded
   compile_s: float
+  diverged: dict | None = None  # member -> chunk after which its state was non-finite
+
+
+@dataclasses.dataclass
+class Progress:
+  """Where one sweep program stands between chunks: what `run` needs to continue exactly
+  (chunks done, the test schedule, the history so far, training time) and what a
+  checkpoint's meta holds (`to_json` / `from_json`; NaN survives the round trip)."""
+
+  chunk: int = 0
+  next_eval: int = 0
+  metrics: dict = dataclasses.field(default_factory=dict)  # name -> per chunk [N] float32
+  eval_episodes: list = dataclasses.field(default_factory=list)  # per test [N] float64
+  eval_env_steps: list = dataclasses.field(default_factory=list)  # per test, a float
+  test_returns: list = dataclasses.field(default_factory=list)  # per test [N] float32
+  wall_s: float = 0.0
+  diverged: dict = dataclasses.field(default_factory=dict)  # member -> chunk
+
+  def history(self, compile_s: float = 0.0) -> History:
+    return History({k: np.stack(v) for k, v in self.metrics.items()},
+                   np.stack(self.eval_episodes), np.asarray(self.eval_env_steps),
+                   np.stack(self.test_returns), self.wall_s, compile_s, dict(self.diverged))
+
+  def to_json(self) -> dict:
+    rows = lambda a: [np.asarray(v).tolist() for v in a]  # noqa: E731
+    return {"chunk": self.chunk, "next_eval": self.next_eval,
+            "metrics": {k: rows(v) for k, v in self.metrics.items()},
+            "eval_episodes": rows(self.eval_episodes), "eval_env_steps": self.eval_env_steps,
+            "test_returns": rows(self.test_returns), "wall_s": self.wall_s,
+            "diverged": {str(k): v for k, v in self.diverged.items()}}
+
+  @classmethod
+  def from_json(cls, d: dict) -> Progress:
+    f32 = lambda a: [np.asarray(v, np.float32) for v in a]  # noqa: E731
+    return cls(d["chunk"], d["next_eval"], {k: f32(v) for k, v in d["metrics"].items()},
+               [np.asarray(v, float) for v in d["eval_episodes"]],
+               [float(v) for v in d["eval_env_steps"]], f32(d["test_returns"]),
+               float(d["wall_s"]), {int(k): int(v) for k, v in d["diverged"].items()})
 
 
 def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
         on_chunk: Callable | None = None, state: TrainState | None = None,
-        check_finite: bool = False, time_limit_s: float | None = None):
+        check_finite: bool | str = False, time_limit_s: float | None = None,
+        progress: Progress | None = None, stop: Callable | None = None,
+        after_chunk: Callable | None = None):
   """Trains every member for n_chunks chunks, testing as jaxnaf-train does (every
   eval_every episodes and after the last chunk). Returns (state, History).
 
@@ -301,12 +341,16 @@ def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
 
   on_chunk(chunk, metrics [N] numpy dict, test_returns [N] or None) is called per chunk.
   The History holds the N real members only (padding dropped); the state keeps them all.
-  check_finite: after each chunk, raise checkpoint.NonFiniteError naming the first state
-  leaf holding NaN or inf and the members it holds them for.
+  check_finite: after each chunk, True raises checkpoint.NonFiniteError naming the first
+  state leaf holding NaN or inf and the members it holds them for; "flag" records each
+  member whose state went non-finite (History.diverged) and trains the others on (a
+  member's numbers never mix with another's).
+  progress, state: continue from a checkpointed `Progress` and its state (exactly as if
+  never stopped). stop() -> bool, asked after each chunk: True ends the loop there (no
+  extra test). after_chunk(state, progress, last) runs after each chunk (checkpoints);
+  last: the loop ends after this one.
   """
   import time
-
-  from jaxnaf import checkpoint
 
   cfg = sw.trainer.cfg
   eval_every = cfg.eval_every if eval_every is None else eval_every
@@ -314,38 +358,54 @@ def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
   state = sw.init() if state is None else state
   step = sw.compile(state)  # the step and the test episodes; a no-op if done already
   compile_s = time.perf_counter() - t0
-  hist: dict[str, list] = {}
-  evals_ep, evals_steps, evals_ret = [], [], []
-  next_eval = 0
-  t_start = time.perf_counter()
+  pr = Progress() if progress is None else progress
+  t_start = time.perf_counter() - pr.wall_s
   valid = np.asarray(sw.members.valid)
-  for chunk in range(n_chunks):
+  while pr.chunk < n_chunks:
+    chunk = pr.chunk
     state, m = step(state)
     if check_finite:
-      try:
-        checkpoint.check_finite(state, batched=True, n_valid=int(valid.sum()))
-      except checkpoint.NonFiniteError as e:
-        raise checkpoint.NonFiniteError(f"{e} after chunk {chunk + 1}") from None
+      _check_members(state, valid, chunk, pr, check_finite == "flag")
     m = {k: np.asarray(v)[valid] for k, v in jax.device_get(m).items()}
     done_eps = (chunk + 1) * cfg.episodes_per_chunk
     test = None
     out_of_time = (time_limit_s is not None
                    and time.perf_counter() - t_start >= time_limit_s)
-    if done_eps >= next_eval or chunk == n_chunks - 1 or out_of_time:
+    if done_eps >= pr.next_eval or chunk == n_chunks - 1 or out_of_time:
       test = np.asarray(sw.evaluate(state, chunk)).mean(axis=-1)[valid]
-      evals_ep.append(np.asarray(m["episodes"], float))
-      evals_steps.append(float(m["env_steps"][0]))
-      evals_ret.append(test)
-      next_eval = done_eps + eval_every
+      test[list(pr.diverged)] = np.nan  # a non-finite policy's test means nothing
+      pr.eval_episodes.append(np.asarray(m["episodes"], float))
+      pr.eval_env_steps.append(float(m["env_steps"][0]))
+      pr.test_returns.append(test)
+      pr.next_eval = done_eps + eval_every
     for k, v in m.items():
-      hist.setdefault(k, []).append(v)
+      pr.metrics.setdefault(k, []).append(v)
+    pr.chunk, pr.wall_s = chunk + 1, time.perf_counter() - t_start
     if on_chunk is not None:
       on_chunk(chunk, m, test)
-    if out_of_time:
+    last = out_of_time or pr.chunk == n_chunks or (stop is not None and stop())
+    if after_chunk is not None:
+      after_chunk(state, pr, last)
+    if last:
       break
-  wall = time.perf_counter() - t_start
-  return state, History({k: np.stack(v) for k, v in hist.items()}, np.stack(evals_ep),
-                        np.asarray(evals_steps), np.stack(evals_ret), wall, compile_s)
+  return state, pr.history(compile_s)
+
+
+def _check_members(state, valid, chunk: int, pr: Progress, flag: bool) -> None:
+  """The non-finite guard over members: raise, or (flag) record the newly diverged."""
+  from jaxnaf import checkpoint
+
+  n = int(valid.sum())
+  if not flag:
+    try:
+      checkpoint.check_finite(state, batched=True, n_valid=n)
+    except checkpoint.NonFiniteError as e:
+      raise checkpoint.NonFiniteError(f"{e} after chunk {chunk + 1}") from None
+    return
+  for _, members in checkpoint.nonfinite(state, batched=True):
+    for i in members:
+      if i < n and i not in pr.diverged:
+        pr.diverged[i] = chunk + 1
 
 
 def member_summary(hist: History) -> tuple[np.ndarray, np.ndarray]:

@@ -21,10 +21,14 @@ import dataclasses
 import json
 import math
 import os
+import shlex
+import signal
 import sys
 import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
-from jaxnaf import cli, compile_cache, options
+from jaxnaf import cli, compile_cache, options, rundir, runlog, runtime
 from jaxnaf.config import HParams, TrainConfig, seed_error
 
 PROG = "jaxnaf-sweep"
@@ -53,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
   s.add_argument("--seeds", default="3",
                  help="a count S (seeds seed..seed+S-1) or a comma list of seeds")
   s.add_argument("--seed", type=int, default=0, help="first seed when --seeds is a count")
-  s.add_argument("--random", type=int, default=0, metavar="N",
+  s.add_argument("--random", type=int, default=None, metavar="N",
                  help="N random settings instead of a grid: options given as lo:hi are drawn "
                       "(log-uniform for lr, actor_lr, tau, weight_decay), single values are "
                       "fixed; with no range given, lr 1e-4:1e-2 and noise 0.1:1.0")
@@ -63,6 +67,15 @@ def build_parser() -> argparse.ArgumentParser:
                       "(default: pad by repeating the last member, dropped from results)")
   r = p.add_argument_group("run")
   r.add_argument("--run-dir", default="", help="output directory (default runs/sweep-ENV-TIME)")
+  r.add_argument("--resume", default="", metavar="RUN_DIR",
+                 help="continue the sweep in RUN_DIR from its checkpoints, with the command "
+                      "in RUN_DIR/sweep.json (only " + ", ".join(map(options.flag, RESUME_OPTIONS))
+                      + " may be given beside it)")
+  r.add_argument("--checkpoint-every", type=int, default=10, metavar="K",
+                 help="checkpoint each program every K chunks (0 = only at its end and on "
+                      "SIGINT/SIGTERM)")
+  r.add_argument("--keep-checkpoints", type=int, default=3, metavar="N",
+                 help="checkpoints kept per program, the latest N (0 = all)")
   r.add_argument("--devices", default=DEFAULT_CPU_DEVICES,
                  help="CPU only: host devices to shard the sweep over: 'cores' (one per "
                       "core), '1', or N (sets --xla_force_host_platform_device_count)")
@@ -114,7 +127,7 @@ def plan(args) -> Plan:
   configs = [c.validate() for c in _static(dataclasses.replace(base, **fixed), varied)]
 
   hp_text = {n: getattr(args, n) for n in HParams._fields if getattr(args, n) is not None}
-  if args.random:
+  if args.random is not None:
     if args.random < 1:
       raise UsageError(f"random: needs N >= 1, got {args.random}")
     ranges, fixed_hp = {}, {}
@@ -205,143 +218,283 @@ def _fmt(v) -> str:
   return str(v)
 
 
-def run(args, pl: Plan) -> list[dict]:
-  import jax
-  import numpy as np
+class Context(NamedTuple):
+  """What every program of one sweep shares."""
 
-  from jaxnaf import checkpoint, rundir, runlog, sweep
-  from jaxnaf.runlog import versions
+  args: argparse.Namespace
+  pl: Plan
+  run_dir: str
+  members: Any  # sweep.Members (unpadded)
+  n_chunks: int
+  say: Callable
+  bar: Any  # (rich Progress, its task) or None
+  stop: cli.StopSignals
 
+
+def run(args, pl: Plan, argv: list[str]) -> int:
+  """Runs (or with args.resume continues) the sweep; returns the exit code."""
   cfg0 = pl.configs[0]
   run_dir = args.run_dir or os.path.join(
       "runs", f"sweep-{cfg0.env}-{cfg0.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
-  rundir.claim(run_dir)  # one writer per run directory, until this process ends
+  with cli.StopSignals(PROG) as stop, rundir.claim(run_dir) as claim:
+    stop.hint = "; no checkpoint was written"
+    try:
+      return _sweep(args, pl, argv, run_dir, stop)
+    except (ValueError, cli.UsageError):
+      claim.release_if_empty()  # bad input leaves no empty run directory behind
+      raise
+
+
+def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:
+  import jax
+
+  from jaxnaf import sweep
+  from jaxnaf.runlog import versions
+
+  _member_batch(args.member_batch)  # checked before anything is written
+  if not args.resume and (os.path.exists(os.path.join(run_dir, "sweep.json"))
+                          or os.path.isdir(_program_dir(run_dir, 0))):
+    raise UsageError(f"run-dir: {run_dir} already holds a sweep; continue it with --resume "
+                     f"{run_dir} or choose another --run-dir")
+  if not args.resume:
+    rundir.write_json(os.path.join(run_dir, "sweep.json"), _record(argv, pl, [], "running"))
+  cfg0 = pl.configs[0]
   n_chunks = math.ceil(pl.episodes / cfg0.episodes_per_chunk)
   members = sweep.members(pl.settings, pl.seeds)
-  K = len(pl.configs)
   devs = jax.devices()
-  say = print
-  say(f"{PROG}: {len(pl.settings)} settings x {len(pl.seeds)} seeds = {members.n} members "
-      f"per program, {n_chunks * cfg0.episodes_per_chunk} episodes each, on {len(devs)} "
-      f"{devs[0].platform} device(s)", flush=True)
-  if K > 1:
-    say(f"{PROG}: {K} compiled programs, run one after another (static choices that "
-        f"change shapes: {', '.join(pl.static_swept)})", flush=True)
-
-  progress = None
+  print(f"{PROG}: {len(pl.settings)} settings x {len(pl.seeds)} seeds = {members.n} members "
+        f"per program, {n_chunks * cfg0.episodes_per_chunk} episodes each, on {len(devs)} "
+        f"{devs[0].platform} device(s)", flush=True)
+  if len(pl.configs) > 1:
+    print(f"{PROG}: {len(pl.configs)} compiled programs, run one after another (static "
+          f"choices that change shapes: {', '.join(pl.static_swept)})", flush=True)
+  ctx = Context(args, pl, run_dir, members, n_chunks, print, None, stop)
   if not args.quiet:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
-
-    progress = Progress(TextColumn("[bold]{task.fields[prog]}"), BarColumn(),
-                        MofNCompleteColumn(),
-                        TextColumn("{task.fields[rate]:>7.0f} env-steps/s  best test "
-                                   "{task.fields[best]}"))
-    bar = progress.add_task("sweep", total=K * n_chunks, prog="compile", rate=0.0, best="-")
-    progress.start()
-    say = progress.console.print
-
-  member_rows, eval_rows, summary_rows, programs = [], [], [], []
-  for p_i, cfg in enumerate(pl.configs):
-    from jaxnaf import trainer
-
-    static_label = {k: getattr(cfg, k) for k in pl.static_swept}
-    tag = f"program {p_i + 1}/{K}" + (
-        " (" + " ".join(f"{k}={_fmt(v)}" for k, v in static_label.items()) + ")"
-        if static_label else "")
-    tr = trainer.make(cfg)
-    sw = sweep.make(tr, members, pad_members=args.pad,
-                    member_batch=_member_batch(args.member_batch))
-    if sw.members.n != members.n:
-      say(f"{PROG}: {members.n} members padded to {sw.members.n} to split over "
-          f"{sw.devices} devices (padding dropped from results)")
-    t_prog = time.perf_counter()
-    best_seen = [-math.inf]
-
-    board = runlog.SweepBoard(run_dir, p_i, members.n)
-
-    def on_chunk(chunk, m, test, _tag=tag):
-      board.chunk(m, test)
-      if test is not None:
-        best_seen[0] = max(best_seen[0], float(np.nanmax(test)))
-      if progress is not None:
-        steps = float(m["env_steps"][0]) * members.n
-        progress.update(bar, advance=1, prog=_tag, best=f"{best_seen[0]:.1f}",
-                        rate=steps / max(time.perf_counter() - t_run[0], 1e-9))
-
-    t_run = [time.perf_counter()]
-    if progress is not None:
-      progress.update(bar, prog=f"{tag}: compiling")
-    say(f"{tag}: {cfg.env} {cfg.algo}, T={tr.task.horizon}, "
-        f"{members.n} members on {sw.devices} device(s), "
-        + ("all vmapped" if sw.member_batch == sw.members.n // sw.devices
-           else f"looped {sw.member_batch} at a time"))
-    state = sw.init()
-    exe_t0 = time.perf_counter()
-    with compile_cache.Watch() as cached:
-      sw.compile(state)
-    compile_s = time.perf_counter() - exe_t0
-    t_run[0] = time.perf_counter()
-    try:
-      state, hist = sweep.run(sw, n_chunks, on_chunk=on_chunk, state=state, check_finite=True,
-                              time_limit_s=args.time_limit)
-    except checkpoint.NonFiniteError as e:
-      if progress is not None:
-        progress.stop()
-      raise checkpoint.NonFiniteError(f"{tag}: {e}") from None
-    best, at = sweep.member_summary(hist)
-    if args.save_params:  # mu(x)'s parameters and batch-norm moments: jaxnaf-eval --member
-      params, stats = jax.device_get((jax.tree.leaves(state.learner.params),
-                                      jax.tree.leaves(state.learner.stats)))
-      np.savez(os.path.join(run_dir, f"params-{p_i}.npz"),
-               **{f"leaf{j}": np.asarray(v)[:members.n] for j, v in enumerate(params)},
-               **{f"stats{j}": np.asarray(v)[:members.n] for j, v in enumerate(stats)})
-    env_steps = float(hist.metrics["env_steps"][-1][0])
-    chunks_done = len(hist.metrics["env_steps"])
-    programs.append({"episodes_done": float(hist.metrics["episodes"][-1][0]),
-                     "stopped_at_time_limit": chunks_done < n_chunks, "program": p_i, "config": dataclasses.asdict(cfg), "compile_s": compile_s,
-                     "compile_from_cache": cached.all_cached,
-                     "wall_s": hist.wall_s, "members": members.n,
-                     "padded_members": sw.members.n, "devices": sw.devices,
-                     "aggregate_env_steps_per_s": env_steps * members.n / hist.wall_s,
-                     "per_member_env_steps_per_s": env_steps / hist.wall_s,
-                     "total_s": time.perf_counter() - t_prog})
-    if chunks_done < n_chunks:
-      say(f"{tag}: time limit: stopped after {chunks_done}/{n_chunks} chunks "
-          f"({programs[-1]['episodes_done']:.0f} episodes)")
-    say(f"{tag}: compiled in {compile_s:.1f} s{cached.suffix()}, trained in {hist.wall_s:.1f} s "
-        f"({programs[-1]['aggregate_env_steps_per_s']:.0f} env-steps/s aggregate)")
-    hp_names = HParams._fields
-    idents = []
-    for i in range(members.n):
-      ident = {"program": p_i, "member": i, "setting": int(members.setting[i]),
-               "seed": int(members.seeds[i]), **{k: _fmt(v) for k, v in static_label.items()},
-               **{n: float(pl.settings[members.setting[i]][j]) for j, n in enumerate(hp_names)}}
-      idents.append(ident)
-      k_eval = 0
-      for c in range(chunks_done):
-        row = dict(ident, chunk=c, **{k: float(v[c][i]) for k, v in hist.metrics.items()})
-        if (k_eval < len(hist.eval_env_steps)
-            and hist.eval_env_steps[k_eval] == row["env_steps"]):
-          row["test_return"] = float(hist.test_returns[k_eval, i])
-          k_eval += 1
-        member_rows.append(row)
-      for k in range(len(hist.eval_episodes)):
-        eval_rows.append(dict(ident, episodes=float(hist.eval_episodes[k, i]),
-                              env_steps=float(hist.eval_env_steps[k]),
-                              test_return=float(hist.test_returns[k, i])))
-      summary_rows.append(dict(ident, best_test_return=float(best[i]),
-                               episodes_to_within_5pct_of_best=float(at[i]),
-                               final_test_return=float(hist.test_returns[-1, i])))
-    board.finish(idents, summary_rows[-members.n:])
-  if progress is not None:
-    progress.stop()
-
-  results = tabulate(pl, summary_rows)
-  write(run_dir, args, pl, programs, member_rows, eval_rows, summary_rows, results, versions())
+    ctx = _with_bar(ctx)
+  rows = {"members": [], "evals": [], "summary": [], "programs": []}
+  stopped = False
+  try:
+    for p_i, cfg in enumerate(pl.configs):
+      stopped = stop.signum is not None or not _program(ctx, p_i, cfg, rows)
+      if stopped:  # the programs not begun start on --resume
+        break
+  finally:
+    if ctx.bar is not None:
+      ctx.bar[0].stop()
+  results = tabulate(pl, rows["summary"])
+  write(run_dir, argv, pl, rows, results, versions(), "stopped" if stopped else "complete")
+  if stopped:
+    print(f"{PROG}: stopped by {signal.Signals(stop.signum).name}; wrote the results so far "
+          f"to {run_dir}{stop.hint}", file=sys.stderr, flush=True)
+    return 128 + stop.signum
   print(f"{PROG}: results (best first; mean ± 95% CI over {len(pl.seeds)} seeds):")
   print(markdown(pl, results))
   print(f"{PROG}: wrote {run_dir}", flush=True)
-  return results
+  healthy = [r for r in rows["summary"] if r["diverged_at_chunk"] == ""]
+  return 0 if healthy else 1  # every member diverged: nothing was trained
+
+
+def _with_bar(ctx: Context) -> Context:
+  from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+  progress = Progress(TextColumn("[bold]{task.fields[prog]}"), BarColumn(),
+                      MofNCompleteColumn(),
+                      TextColumn("{task.fields[rate]:>7.0f} env-steps/s  best test "
+                                 "{task.fields[best]}"))
+  task = progress.add_task("sweep", total=len(ctx.pl.configs) * ctx.n_chunks, prog="compile",
+                           rate=0.0, best="-")
+  progress.start()
+  return ctx._replace(say=progress.console.print, bar=(progress, task))
+
+
+def _program_dir(run_dir: str, p_i: int) -> str:
+  """Program p_i's checkpoints live in RUN_DIR/program-P/checkpoints."""
+  return os.path.join(run_dir, f"program-{p_i}")
+
+
+def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict) -> bool:
+  """Trains (or continues, or with a finished checkpoint reads back) program p_i and adds
+  its rows; False when a signal stopped it (its checkpoint and rows so far are kept)."""
+  from jaxnaf import checkpoint, sweep, trainer
+
+  args, pl, members = ctx.args, ctx.pl, ctx.members
+  static_label = {k: getattr(cfg, k) for k in pl.static_swept}
+  tag = f"program {p_i + 1}/{len(pl.configs)}" + (
+      " (" + " ".join(f"{k}={_fmt(v)}" for k, v in static_label.items()) + ")"
+      if static_label else "")
+  mngr = checkpoint.LazyManager(_program_dir(ctx.run_dir, p_i), keep=args.keep_checkpoints)
+  static, hparams = dataclasses.asdict(cfg), _members_record(pl)
+  saved = checkpoint.steps(_program_dir(ctx.run_dir, p_i))
+  meta = None
+  if saved:
+    meta = checkpoint.read_meta(mngr, saved[-1])
+    checkpoint.check_config(meta, static, hparams, checkpoint.path(mngr, saved[-1]))
+  if meta is not None and meta["progress"]["ended"]:  # done in an earlier session
+    pr = sweep.Progress.from_json(meta["progress"]["sweep"])
+    _add_rows(ctx, p_i, static_label, pr.history(), meta["progress"]["record"], rows)
+    if ctx.bar is not None:
+      ctx.bar[0].update(ctx.bar[1], advance=ctx.n_chunks)
+    return True
+  tr = trainer.make(cfg)
+  sw = sweep.make(tr, members, pad_members=args.pad,
+                  member_batch=_member_batch(args.member_batch))
+  if sw.members.n != members.n:
+    ctx.say(f"{PROG}: {members.n} members padded to {sw.members.n} to split over "
+            f"{sw.devices} devices (padding dropped from results)")
+  ctx.say(f"{tag}: {cfg.env} {cfg.algo}, T={tr.task.horizon}, {members.n} members on "
+          f"{sw.devices} device(s), " + ("all vmapped" if sw.member_batch ==
+                                          sw.members.n // sw.devices
+                                          else f"looped {sw.member_batch} at a time"))
+  pr, state = sweep.Progress(), None
+  if meta is not None:  # a stopped program: its state and progress, exactly
+    state, meta = checkpoint.restore(mngr, saved[-1], _template(sw), static, hparams)
+    state = _place(sw, state)
+    pr = sweep.Progress.from_json(meta["progress"]["sweep"])
+    ctx.say(f"{tag}: resumed at chunk {pr.chunk} of {ctx.n_chunks}")
+  t_prog = time.perf_counter()
+  state = sw.init() if state is None else state
+  with compile_cache.Watch() as cached:
+    sw.compile(state)
+  compile_s = time.perf_counter() - t_prog
+  board = runlog.SweepBoard(ctx.run_dir, p_i, members.n,
+                            purge_step=pr.chunk * tr.steps_per_chunk if pr.chunk else None)
+  on_chunk = _progress_bar(ctx, tag, board)
+
+  def save(st, progress, ended):
+    record = {"compile_s": compile_s, "compile_from_cache": cached.all_cached}
+    with runtime.quiet_stderr(stay_on=(OSError,)):
+      checkpoint.save(mngr, progress.chunk, st, static, hparams,
+                      {"sweep": progress.to_json(), "ended": ended, "record": record})
+    ctx.stop.hint = (f"; checkpoint {checkpoint.path(mngr, progress.chunk)}; continue with: "
+                     f"{PROG} --resume {shlex.quote(ctx.run_dir)}")
+
+  def after_chunk(st, progress, last):
+    """Every K chunks, and the last: ended unless a signal stopped the program early."""
+    signalled = ctx.stop.signum is not None and progress.chunk < ctx.n_chunks
+    if last:
+      save(st, progress, not signalled)
+    elif args.checkpoint_every and progress.chunk % args.checkpoint_every == 0:
+      save(st, progress, False)
+
+  state, hist = sweep.run(sw, ctx.n_chunks, on_chunk=on_chunk, state=state,
+                          check_finite="flag", time_limit_s=args.time_limit, progress=pr,
+                          stop=lambda: ctx.stop.signum is not None, after_chunk=after_chunk)
+  chunks_done = len(hist.metrics["env_steps"])
+  stopped = ctx.stop.signum is not None and chunks_done < ctx.n_chunks
+  if args.save_params and not stopped:  # mu(x)'s parameters and batch-norm moments
+    _save_params(ctx.run_dir, p_i, state, members.n)
+  record = {"compile_s": compile_s, "compile_from_cache": cached.all_cached}
+  _add_rows(ctx, p_i, static_label, hist, record, rows, sw=sw)
+  prog = rows["programs"][-1]
+  if chunks_done < ctx.n_chunks and not stopped:
+    ctx.say(f"{tag}: time limit: stopped after {chunks_done}/{ctx.n_chunks} chunks "
+            f"({prog['episodes_done']:.0f} episodes)")
+  ctx.say(f"{tag}: compiled in {compile_s:.1f} s{cached.suffix()}, trained in "
+          f"{hist.wall_s:.1f} s ({prog['aggregate_env_steps_per_s']:.0f} env-steps/s "
+          f"aggregate)")
+  board.finish(rows["idents"][-members.n:], rows["summary"][-members.n:])
+  return not stopped
+
+
+def _members_record(pl: Plan) -> dict:
+  """The 'hparams' a sweep program's checkpoint is written under: every member's."""
+  return {"settings": [h._asdict() for h in pl.settings], "seeds": pl.seeds}
+
+
+def _template(sw):
+  import jax
+
+  return jax.eval_shape(sw.init)
+
+
+def _place(sw, state):
+  """A restored state laid out as `sw.init()` lays it (sharded over the sweep's mesh)."""
+  import jax
+  from jax.sharding import NamedSharding, PartitionSpec
+
+  from jaxnaf import sweep
+
+  if sw.mesh is None:
+    return state
+  return jax.device_put(state, NamedSharding(sw.mesh, PartitionSpec(sweep.SWEEP_AXIS)))
+
+
+def _progress_bar(ctx: Context, tag: str, board):
+  import numpy as np
+
+  best_seen, t_run = [-math.inf], [time.perf_counter()]
+  if ctx.bar is not None:
+    ctx.bar[0].update(ctx.bar[1], prog=f"{tag}: compiling")
+
+  def on_chunk(chunk, m, test):
+    board.chunk(m, test)
+    if test is not None and np.isfinite(test).any():
+      best_seen[0] = max(best_seen[0], float(np.nanmax(test)))
+    if ctx.bar is not None:
+      steps = float(m["env_steps"][0]) * ctx.members.n
+      ctx.bar[0].update(ctx.bar[1], advance=1, prog=tag, best=f"{best_seen[0]:.1f}",
+                        rate=steps / max(time.perf_counter() - t_run[0], 1e-9))
+  return on_chunk
+
+
+def _save_params(run_dir: str, p_i: int, state, n: int) -> None:
+  """params-P.npz: mu(x)'s parameters and batch-norm moments, leaves [members, ...]
+  (leaf order: jax.tree.leaves), for jaxnaf-eval --member."""
+  import jax
+  import numpy as np
+
+  params, stats = jax.device_get((jax.tree.leaves(state.learner.params),
+                                  jax.tree.leaves(state.learner.stats)))
+  np.savez(os.path.join(run_dir, f"params-{p_i}.npz"),
+           **{f"leaf{j}": np.asarray(v)[:n] for j, v in enumerate(params)},
+           **{f"stats{j}": np.asarray(v)[:n] for j, v in enumerate(stats)})
+
+
+def _add_rows(ctx: Context, p_i: int, static_label: dict, hist, record: dict, rows: dict,
+              sw=None) -> None:
+  """Program p_i's rows: per member and chunk (members), per test (evals), per member
+  (summary), and its record in sweep.json (programs)."""
+  from jaxnaf import sweep
+
+  pl, members, n = ctx.pl, ctx.members, ctx.members.n
+  best, at = sweep.member_summary(hist)
+  env_steps = float(hist.metrics["env_steps"][-1][0])
+  chunks_done = len(hist.metrics["env_steps"])
+  wall = max(hist.wall_s, 1e-9)
+  rows["programs"].append(dict(
+      record, program=p_i, config=dataclasses.asdict(pl.configs[p_i]),
+      episodes_done=float(hist.metrics["episodes"][-1][0]),
+      stopped_at_time_limit=chunks_done < ctx.n_chunks, wall_s=hist.wall_s, members=n,
+      padded_members=sw.members.n if sw else n, devices=sw.devices if sw else None,
+      aggregate_env_steps_per_s=env_steps * n / wall, per_member_env_steps_per_s=env_steps / wall,
+      diverged=len(hist.diverged or {})))
+  diverged = hist.diverged or {}
+  for i in range(n):
+    ident = {"program": p_i, "member": i, "setting": int(members.setting[i]),
+             "seed": int(members.seeds[i]), **{k: _fmt(v) for k, v in static_label.items()},
+             **{name: float(pl.settings[members.setting[i]][j])
+                for j, name in enumerate(HParams._fields)}}
+    rows.setdefault("idents", []).append(ident)
+    k_eval = 0
+    for c in range(chunks_done):
+      row = dict(ident, chunk=c, **{k: float(v[c][i]) for k, v in hist.metrics.items()})
+      if k_eval < len(hist.eval_env_steps) and hist.eval_env_steps[k_eval] == row["env_steps"]:
+        row["test_return"] = float(hist.test_returns[k_eval, i])
+        k_eval += 1
+      rows["members"].append(row)
+    for k in range(len(hist.eval_episodes)):
+      rows["evals"].append(dict(ident, episodes=float(hist.eval_episodes[k, i]),
+                                env_steps=float(hist.eval_env_steps[k]),
+                                test_return=float(hist.test_returns[k, i])))
+    rows["summary"].append(dict(ident, best_test_return=float(best[i]),
+                                episodes_to_within_5pct_of_best=float(at[i]),
+                                final_test_return=float(hist.test_returns[-1, i]),
+                                diverged_at_chunk=diverged.get(i, "")))
+    if i in diverged:
+      setting = " ".join(f"{k}={_fmt(ident[k])}" for k in _label_keys(pl))
+      ctx.say(f"{PROG}: warning: the member with {setting} seed {ident['seed']} diverged "
+              f"after chunk {diverged[i]} (its state went non-finite; its results end "
+              f"there, the other members trained on)")
 
 
 def _label_keys(pl: Plan) -> list[str]:
@@ -360,7 +513,9 @@ def tabulate(pl: Plan, summary_rows: list[dict]) -> list[dict]:
     b, bh = sweep.mean_ci([r["best_test_return"] for r in rows])
     e, eh = sweep.mean_ci([r["episodes_to_within_5pct_of_best"] for r in rows])
     res = {k: rows[0][k] for k in _label_keys(pl)}
-    res.update(program=p_i, setting=s_i, seeds=len(rows), best_test_return_mean=b,
+    res.update(program=p_i, setting=s_i, seeds=len(rows),
+               diverged=sum(r.get("diverged_at_chunk", "") != "" for r in rows),
+               best_test_return_mean=b,
                best_test_return_ci95=bh, episodes_to_5pct_mean=e, episodes_to_5pct_ci95=eh)
     out.append(res)
   out.sort(key=lambda r: (-r["best_test_return_mean"] if r["best_test_return_mean"] ==
@@ -378,38 +533,56 @@ def markdown(pl: Plan, results: list[dict]) -> str:
   lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
   for i, r in enumerate(results):
     cells = [str(i + 1)] + [_fmt(r[k]) for k in keys] + [
-        str(r["seeds"]), _pm(r["best_test_return_mean"], r["best_test_return_ci95"]),
+        str(r["seeds"]) + (f" ({r['diverged']} diverged)" if r.get("diverged") else ""), _pm(r["best_test_return_mean"], r["best_test_return_ci95"]),
         _pm(r["episodes_to_5pct_mean"], r["episodes_to_5pct_ci95"])]
     lines.append("| " + " | ".join(cells) + " |")
   return "\n".join(lines)
 
 
 def _csv(path, rows):
+  """rows as CSV at `path`, atomically (a temporary file, then a rename)."""
   fields = []
   for r in rows:
     fields += [k for k in r if k not in fields]
-  with open(path, "w", newline="") as f:
+  tmp = f"{path}.tmp-{os.getpid()}"
+  with open(tmp, "w", newline="") as f:
     w = csv.DictWriter(f, fieldnames=fields)
     w.writeheader()
     for r in rows:
       w.writerow({k: r.get(k, "") for k in fields})
+  os.replace(tmp, path)
 
 
-def write(run_dir, args, pl, programs, member_rows, eval_rows, summary_rows, results, vers):
-  with open(os.path.join(run_dir, "sweep.json"), "w") as f:
-    json.dump({"command": f"{PROG} " + " ".join(sys.argv[1:]),
-               "settings": [h._asdict() for h in pl.settings], "seeds": pl.seeds,
-               "static_swept": pl.static_swept, "hparams_swept": pl.hp_swept,
-               "episodes": pl.episodes, "programs": programs, "versions": vers}, f, indent=2,
-              default=float)
-  _csv(os.path.join(run_dir, "members.csv"), member_rows)
-  _csv(os.path.join(run_dir, "evals.csv"), eval_rows)
-  _csv(os.path.join(run_dir, "summary.csv"), summary_rows)
+def _record(argv, pl: Plan, programs: list, status: str, vers=None) -> dict:
+  """sweep.json: the command (its argv re-plans the sweep on --resume), the plan, each
+  program's record, and whether the sweep is running, stopped or complete."""
+  return {"command": f"{PROG} " + " ".join(map(shlex.quote, argv)), "argv": list(argv),
+          "status": status, "settings": [h._asdict() for h in pl.settings], "seeds": pl.seeds,
+          "static_swept": pl.static_swept, "hparams_swept": pl.hp_swept,
+          "episodes": pl.episodes, "programs": programs, "versions": vers}
+
+
+def write(run_dir, argv, pl, rows, results, vers, status: str = "complete"):
+  """Every results file (each written atomically): sweep.json, members.csv, evals.csv,
+  summary.csv, results.csv / results.md and curves.png."""
+  rundir.write_json(os.path.join(run_dir, "sweep.json"),
+                    json.loads(json.dumps(_record(argv, pl, rows["programs"], status, vers),
+                                          default=float)))
+  for name in ("members", "evals", "summary"):
+    _csv(os.path.join(run_dir, f"{name}.csv"), rows[name])
   _csv(os.path.join(run_dir, "results.csv"), results)
-  with open(os.path.join(run_dir, "results.md"), "w") as f:
-    f.write(f"Mean ± 95% CI over {len(pl.seeds)} seeds, best first.\n\n")
-    f.write(markdown(pl, results) + "\n")
-  plot(os.path.join(run_dir, "curves.png"), pl, eval_rows, results)
+  _atomic_text(os.path.join(run_dir, "results.md"),
+               f"Mean ± 95% CI over {len(pl.seeds)} seeds, best first.\n\n"
+               + markdown(pl, results) + "\n")
+  if rows["evals"]:
+    plot(os.path.join(run_dir, "curves.png"), pl, rows["evals"], results)
+
+
+def _atomic_text(path: str, text: str) -> None:
+  tmp = f"{path}.tmp-{os.getpid()}"
+  with open(tmp, "w") as f:
+    f.write(text)
+  os.replace(tmp, path)
 
 
 def plot(path, pl, eval_rows, results, top: int = 10):
@@ -437,35 +610,74 @@ def plot(path, pl, eval_rows, results, top: int = 10):
   ax.grid(alpha=0.3)
   ax.legend(fontsize=7)
   fig.tight_layout()
-  fig.savefig(path, dpi=110)
+  tmp = f"{path}.tmp-{os.getpid()}"
+  fig.savefig(tmp, dpi=110, format="png")
   plt.close(fig)
+  os.replace(tmp, path)
+
+
+# What a --resume may give beside it: how to run, never what to train.
+RESUME_OPTIONS = ("quiet", "checkpoint_every", "keep_checkpoints", "compile_cache")
+
+
+def resumed(args, argv) -> tuple[argparse.Namespace, list[str]] | None:
+  """The sweep in args.resume: its saved command's (args, argv), with RESUME_OPTIONS as
+  given now; None when it is complete already (said on stdout)."""
+  run_dir = args.resume
+  p = build_parser()
+  unset = object()
+  names = [a.dest for a in p._actions if a.dest not in ("help", "resume")]
+  now = p.parse_args(argv, argparse.Namespace(**dict.fromkeys(names, unset)))
+  extra = [options.flag(n) for n in names if getattr(now, n) is not unset
+           and n not in RESUME_OPTIONS]
+  if extra:
+    raise UsageError(f"resume: {', '.join(extra)}: a resumed sweep keeps the command in "
+                     f"{run_dir}/sweep.json; only {', '.join(map(options.flag, RESUME_OPTIONS))} "
+                     f"may be given")
+  rundir.check_free(run_dir)  # before reading what its owner may still be writing
+  path = os.path.join(run_dir, "sweep.json")
+  try:
+    with open(path) as f:
+      saved = json.load(f)
+    saved_argv = [str(a) for a in saved["argv"]]
+  except FileNotFoundError:
+    raise UsageError(f"resume: {run_dir} has no sweep.json (not a {PROG} run directory)")
+  except (OSError, ValueError, KeyError, TypeError) as e:
+    raise UsageError(f"resume: {path} is unreadable ({type(e).__name__}: {e})")
+  if saved.get("status") == "complete":
+    print(f"{PROG}: {run_dir} is complete; its results are in {run_dir}/results.md")
+    return None
+  out = p.parse_args(saved_argv)
+  for n in RESUME_OPTIONS:
+    if getattr(now, n) is not unset:
+      setattr(out, n, getattr(now, n))
+  out.resume, out.run_dir = run_dir, run_dir
+  return out, saved_argv
 
 
 def main(argv=None) -> int:
   argv = sys.argv[1:] if argv is None else argv
   try:
     args = build_parser().parse_args(argv)
+    for name in ("checkpoint_every", "keep_checkpoints"):
+      if getattr(args, name) < 0:
+        raise UsageError(f"{name}: must be >= 0, got {getattr(args, name)}")
+    if args.resume:
+      if (got := resumed(args, argv)) is None:
+        return 0
+      args, argv = got
     configure_cpu(args.devices, args.threads)  # before JAX starts its CPU client
     compile_cache.enable(disable=not args.compile_cache)
-    pl = plan(args)
-    run(args, pl)
+    return run(args, plan(args), argv)
   except (ValueError, UsageError, cli.UsageError) as e:
-    print(f"{PROG}: error: {e}", file=sys.stderr)
+    print(f"{PROG}: error: {e}", file=runtime.stderr())
     return 2
   except OSError as e:
-    print(f"{PROG}: error: {cli._os_error(e)}", file=sys.stderr)
+    print(f"{PROG}: error: {cli._os_error(e)}", file=runtime.stderr())
     return cli.EXIT_OS
-  except RuntimeError as e:
-    from jaxnaf.checkpoint import NonFiniteError
-
-    if not isinstance(e, NonFiniteError):
-      raise
-    print(f"{PROG}: error: {e}", file=sys.stderr)  # a diverged member: exit 1, as jaxnaf-train
-    return 1
-  except KeyboardInterrupt:
-    print(f"{PROG}: interrupted", file=sys.stderr)
+  except KeyboardInterrupt:  # a second SIGINT: the last checkpoint stays
+    print(f"{PROG}: interrupted", file=runtime.stderr())
     return 130
-  return 0
 
 
 def entry() -> None:

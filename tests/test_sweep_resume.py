@@ -1,0 +1,133 @@
+"""jaxnaf-sweep loses nothing (real processes): SIGTERM mid-sweep stops at a chunk
+boundary and writes the results so far and a checkpoint; `--resume` in a new process then
+ends with the uninterrupted sweep's members.csv, evals.csv and summary.csv byte for byte;
+a diverging member is flagged by its setting and seed while the others' results stay; a
+run directory holding a sweep is refused; bad input leaves no empty run directory.
+
+Every sweep here is one program (3 members on one device), so after the first compile
+the others load it from the suite's compile cache.
+"""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from jaxnaf import sweep_cli
+
+SRC = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "src")
+CHUNKS = 24
+ARGS = ["--env", "inverted_pendulum", "--horizon", "20", "--buffer-capacity", "300",
+        "--batch-size", "16", "--hidden", "16,16", "--updates-per-step", "1",
+        "--eval-episodes", "2", "--eval-every", "3", "--episodes", str(CHUNKS),
+        "--seed", "5", "--seeds", "1", "--quiet", "--devices", "1"]
+LRS = ["--lr", "1e-3,1e-2,3e-3"]
+RESULTS = ("members.csv", "evals.csv", "summary.csv", "results.csv")
+
+
+def _start(*args):
+  env = dict(os.environ, PYTHONPATH=SRC + os.pathsep + os.environ.get("PYTHONPATH", ""))
+  return subprocess.Popen([sys.executable, "-m", "jaxnaf.sweep_cli", *args],
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def _finish(p, rc=0, timeout=600):
+  out, err = p.communicate(timeout=timeout)
+  assert p.returncode == rc, (out + err)[-4000:]
+  return out, err
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+  """The uninterrupted sweep, and one SIGTERMed after its first checkpoint, in parallel."""
+  d = tmp_path_factory.mktemp("sweeps")
+  full = _start(*ARGS, *LRS, "--run-dir", str(d / "full"))
+  stopped = _start(*ARGS, *LRS, "--run-dir", str(d / "stopped"), "--checkpoint-every", "1")
+  first = d / "stopped" / "program-0" / "checkpoints" / "1"
+  deadline = time.time() + 600
+  while not first.exists() and stopped.poll() is None and time.time() < deadline:
+    time.sleep(0.05)
+  stopped.send_signal(signal.SIGTERM)
+  _, err = _finish(stopped, rc=128 + signal.SIGTERM)
+  yield d, err
+  _finish(full)
+
+
+def _rows(run_dir, name):
+  with open(os.path.join(run_dir, name), newline="") as f:
+    return list(csv.DictReader(f))
+
+
+def test_sigterm_writes_the_results_so_far_and_a_checkpoint(runs):
+  d, err = runs
+  line = err.strip().splitlines()[-1]
+  assert line.startswith("jaxnaf-sweep: stopped by SIGTERM; wrote the results so far"), err
+  assert line.endswith(f"continue with: jaxnaf-sweep --resume {d / 'stopped'}"), line
+  info = json.load(open(d / "stopped" / "sweep.json"))
+  assert info["status"] == "stopped"
+  chunks = len(_rows(d / "stopped", "members.csv")) // 3
+  assert 1 <= chunks < CHUNKS
+  steps = sorted(int(s) for s in os.listdir(d / "stopped" / "program-0" / "checkpoints"))
+  assert steps[-1] == chunks  # the chunk the signal let finish is checkpointed
+  assert len(_rows(d / "stopped", "summary.csv")) == 3
+
+
+def test_resume_in_a_new_process_equals_the_uninterrupted_sweep(runs):
+  d, _ = runs
+  out, _ = _finish(_start("--resume", str(d / "stopped")))
+  assert "resumed at chunk" in out, out
+  full_out = d / "full" / "sweep.json"
+  deadline = time.time() + 600
+  while not (full_out.exists() and json.load(open(full_out))["status"] == "complete"):
+    assert time.time() < deadline
+    time.sleep(0.5)
+  for name in RESULTS:
+    a = open(d / "full" / name).read()
+    b = open(d / "stopped" / name).read()
+    assert a == b, name
+  assert json.load(open(d / "stopped" / "sweep.json"))["status"] == "complete"
+  # A complete sweep resumed again only says so.
+  out, _ = _finish(_start("--resume", str(d / "stopped")))
+  assert "is complete" in out
+
+
+def test_a_run_directory_holding_a_sweep_is_refused(runs):
+  d, _ = runs
+  _, err = _finish(_start(*ARGS, *LRS, "--run-dir", str(d / "stopped")), rc=2)
+  assert f"run-dir: {d / 'stopped'} already holds a sweep; continue it with --resume" in err
+  _, err = _finish(_start("--resume", str(d / "stopped"), "--lr", "1e-4"), rc=2)
+  assert "resume: --lr: a resumed sweep keeps the command in" in err, err
+
+
+def test_a_diverging_member_is_flagged_and_the_others_kept(tmp_path):
+  """lr 3e38 makes one member's state non-finite: it is named by setting and seed, its
+  results end there, and the healthy members' results are all written (exit 0)."""
+  run_dir = tmp_path / "div"
+  out, _ = _finish(_start(*ARGS, "--lr", "1e-3,3e38,3e-3", "--run-dir", str(run_dir)))
+  assert "warning: the member with lr=3e+38 seed 5 diverged after chunk" in out, out
+  rows = {r["lr"]: r for r in _rows(run_dir, "summary.csv")}
+  assert rows["3e+38"]["diverged_at_chunk"] != ""
+  for lr in ("0.001", "0.003"):
+    assert rows[lr]["diverged_at_chunk"] == "" and float(rows[lr]["best_test_return"]) > 0
+  assert len(_rows(run_dir, "members.csv")) == 3 * CHUNKS
+  results = {r["lr"]: r for r in _rows(run_dir, "results.csv")}
+  assert results["3e+38"]["diverged"] == "1" and results["0.001"]["diverged"] == "0"
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--random", "0"], "random: needs N >= 1, got 0"),
+    (["--member-batch", "x"], "member-batch: expected auto, all or a positive integer"),
+    (["--checkpoint-every", "-1"], "checkpoint_every: must be >= 0"),
+])
+def test_bad_input_leaves_no_run_directory(tmp_path, capsys, args, needle):
+  run_dir = tmp_path / "new"
+  rc = sweep_cli.main(["--env", "inverted_pendulum", "--devices", "1", "--threads", "auto",
+                       "--run-dir", str(run_dir), *args])
+  err = capsys.readouterr().err.strip().splitlines()
+  assert rc == 2 and len(err) == 1 and needle in err[0], err
+  assert not run_dir.exists()
