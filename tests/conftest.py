@@ -71,7 +71,7 @@ def pytest_configure(config):
 # waiting on the other's. A file missing here runs after these, in collection order.
 FILE_SECONDS = {
     "test_suite.py": 192, "test_model_based.py": 129, "test_sweep.py": 103,
-    "test_envs.py": 100, "test_reliability.py": 79, "test_eval.py": 68,
+    "test_sweep_resume.py": 100, "test_envs.py": 100, "test_reliability.py": 79, "test_eval.py": 68,
     "test_compile_cache.py": 65, "test_trainer.py": 62, "test_checkpoint.py": 53,
     "test_naf.py": 43, "test_cli.py": 32, "test_ddpg.py": 18, "test_dynamics.py": 13,
     "test_models.py": 8, "test_ilqg.py": 7, "test_exploration.py": 5,

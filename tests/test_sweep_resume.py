@@ -5,7 +5,8 @@ a diverging member is flagged by its setting and seed while the others' results 
 run directory holding a sweep is refused; bad input leaves no empty run directory.
 
 Every sweep here is one program (3 members on one device), so after the first compile
-the others load it from the suite's compile cache.
+the others load it from the suite's compile cache; the diverging member (lr 3e38) is in
+each, so the resumed sweep's equality covers a flagged member too.
 """
 
 import csv
@@ -26,7 +27,9 @@ ARGS = ["--env", "inverted_pendulum", "--horizon", "20", "--buffer-capacity", "3
         "--batch-size", "16", "--hidden", "16,16", "--updates-per-step", "1",
         "--eval-episodes", "2", "--eval-every", "3", "--episodes", str(CHUNKS),
         "--seed", "5", "--seeds", "1", "--quiet", "--devices", "1"]
-LRS = ["--lr", "1e-3,1e-2,3e-3"]
+# lr 3e38 makes its member's state non-finite within a few chunks: the diverging member
+# is part of every sweep here, resumed and compared too.
+LRS = ["--lr", "1e-3,3e38,3e-3"]
 RESULTS = ("members.csv", "evals.csv", "summary.csv", "results.csv")
 
 
@@ -44,7 +47,8 @@ def _finish(p, rc=0, timeout=600):
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-  """The uninterrupted sweep, and one SIGTERMed after its first checkpoint, in parallel."""
+  """The uninterrupted sweep, and one SIGTERMed after its first checkpoint, in parallel:
+  (directory, the stopped one's stderr, the uninterrupted one's stdout)."""
   d = tmp_path_factory.mktemp("sweeps")
   full = _start(*ARGS, *LRS, "--run-dir", str(d / "full"))
   stopped = _start(*ARGS, *LRS, "--run-dir", str(d / "stopped"), "--checkpoint-every", "1")
@@ -54,8 +58,8 @@ def runs(tmp_path_factory):
     time.sleep(0.05)
   stopped.send_signal(signal.SIGTERM)
   _, err = _finish(stopped, rc=128 + signal.SIGTERM)
-  yield d, err
-  _finish(full)
+  out, _ = _finish(full)
+  return d, err, out
 
 
 def _rows(run_dir, name):
@@ -64,7 +68,7 @@ def _rows(run_dir, name):
 
 
 def test_sigterm_writes_the_results_so_far_and_a_checkpoint(runs):
-  d, err = runs
+  d, err, _ = runs
   line = err.strip().splitlines()[-1]
   assert line.startswith("jaxnaf-sweep: stopped by SIGTERM; wrote the results so far"), err
   assert line.endswith(f"continue with: jaxnaf-sweep --resume {d / 'stopped'}"), line
@@ -78,14 +82,9 @@ def test_sigterm_writes_the_results_so_far_and_a_checkpoint(runs):
 
 
 def test_resume_in_a_new_process_equals_the_uninterrupted_sweep(runs):
-  d, _ = runs
+  d, _, _ = runs
   out, _ = _finish(_start("--resume", str(d / "stopped")))
   assert "resumed at chunk" in out, out
-  full_out = d / "full" / "sweep.json"
-  deadline = time.time() + 600
-  while not (full_out.exists() and json.load(open(full_out))["status"] == "complete"):
-    assert time.time() < deadline
-    time.sleep(0.5)
   for name in RESULTS:
     a = open(d / "full" / name).read()
     b = open(d / "stopped" / name).read()
@@ -97,25 +96,24 @@ def test_resume_in_a_new_process_equals_the_uninterrupted_sweep(runs):
 
 
 def test_a_run_directory_holding_a_sweep_is_refused(runs):
-  d, _ = runs
+  d, _, _ = runs
   _, err = _finish(_start(*ARGS, *LRS, "--run-dir", str(d / "stopped")), rc=2)
   assert f"run-dir: {d / 'stopped'} already holds a sweep; continue it with --resume" in err
   _, err = _finish(_start("--resume", str(d / "stopped"), "--lr", "1e-4"), rc=2)
   assert "resume: --lr: a resumed sweep keeps the command in" in err, err
 
 
-def test_a_diverging_member_is_flagged_and_the_others_kept(tmp_path):
+def test_a_diverging_member_is_flagged_and_the_others_kept(runs):
   """lr 3e38 makes one member's state non-finite: it is named by setting and seed, its
   results end there, and the healthy members' results are all written (exit 0)."""
-  run_dir = tmp_path / "div"
-  out, _ = _finish(_start(*ARGS, "--lr", "1e-3,3e38,3e-3", "--run-dir", str(run_dir)))
+  d, _, out = runs
   assert "warning: the member with lr=3e+38 seed 5 diverged after chunk" in out, out
-  rows = {r["lr"]: r for r in _rows(run_dir, "summary.csv")}
+  rows = {r["lr"]: r for r in _rows(d / "full", "summary.csv")}
   assert rows["3e+38"]["diverged_at_chunk"] != ""
   for lr in ("0.001", "0.003"):
     assert rows[lr]["diverged_at_chunk"] == "" and float(rows[lr]["best_test_return"]) > 0
-  assert len(_rows(run_dir, "members.csv")) == 3 * CHUNKS
-  results = {r["lr"]: r for r in _rows(run_dir, "results.csv")}
+  assert len(_rows(d / "full", "members.csv")) == 3 * CHUNKS
+  results = {r["lr"]: r for r in _rows(d / "full", "results.csv")}
   assert results["3e+38"]["diverged"] == "1" and results["0.001"]["diverged"] == "0"
 
 
