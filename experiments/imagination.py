@@ -86,7 +86,7 @@ def run_variant(env, label, seeds, episodes, eval_every, extra,
     state, m = step(state)
     test = [np.nan] * len(seeds)
     if ep % eval_every == 0 or ep == episodes:
-      ek = jax.vmap(lambda k: jax.random.fold_in(k, ep))(keys)
+      ek = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, ep)
       test = np.asarray(evaluate(state, ek)).mean(-1)
     m = jax.device_get(m)
     for i, s in enumerate(seeds):

@@ -82,7 +82,7 @@ def main(argv=None) -> int:
     return jax.lax.fori_loop(0, L, lambda k, xc: f(xc, k)[0], x0)
 
   starts = range(0, T - L, 5)
-  ol = [jax.vmap(lambda a, b: open_loop(a, b, t0))(xt[:, t0], ut[:, t0:t0 + L])
+  ol = [jax.vmap(open_loop, in_axes=(0, 0, None))(xt[:, t0], ut[:, t0:t0 + L], t0)
         for t0 in starts]
   truth = [xnt[:, t0 + L - 1] for t0 in starts]
   out[f"open_loop_{L}_step_rmse"] = rmse(jnp.stack(ol), jnp.stack(truth))

@@ -1,17 +1,12 @@
 """Shared helpers: a physics-free fake task, learner construction, the one-step probe.
 
-Rank promotion is set to "raise" at import, so the tests themselves never broadcast
-implicitly. src/jaxnaf/networks.py, however, relies on NumPy trailing-axis broadcasting
-([B, n] + [n] in `dense` and `batch_norm`, [du] * [B, du] in `squash`, [B, n_l] * [n_l]
-in `lower_triangular`), so every call *into* the package goes through `lenient`,
-which allows rank promotion for the duration of that call only (trace time, which is
-when the check happens). Once networks.py broadcasts explicitly, set
-`SRC_NEEDS_RANK_PROMOTION = False` and the whole suite runs under "raise".
+Rank promotion is set to "raise" at import: neither the tests nor the package broadcast
+implicitly (networks.py shapes its per-feature vectors explicitly). Brax does, so the
+files that step its environments allow it for their module (`_allow_brax_broadcasting`).
 """
 
 from __future__ import annotations
 
-import functools
 import os
 import types
 
@@ -37,8 +32,6 @@ from jaxnaf import config as jcfg  # noqa: E402
 from jaxnaf import ddpg, naf  # noqa: E402
 from jaxnaf.learner import Learner  # noqa: E402
 from jaxnaf.replay import Transition  # noqa: E402
-
-SRC_NEEDS_RANK_PROMOTION = True
 
 
 @pytest.hookimpl(trylast=True)  # after pytest's tmp_path plugin has configured
@@ -98,19 +91,6 @@ def assert_pinned(got: list[float], pinned: list[float], what: str):
                              err_msg=f"{what}: results moved; got {got}")
 
 
-def lenient(fn):
-  """`fn` with implicit rank promotion allowed while it runs (see the module docstring)."""
-  if not SRC_NEEDS_RANK_PROMOTION:
-    return fn
-
-  @functools.wraps(fn)
-  def wrapped(*args, **kwargs):
-    with jax.numpy_rank_promotion("allow"):
-      return fn(*args, **kwargs)
-
-  return wrapped
-
-
 def make_task(obs_size: int = 3, action_size: int = 2, low=None, high=None):
   """A fake task with just what the learners' `make(cfg, task)` read."""
   low = np.full(action_size, -1.0, np.float32) if low is None else np.asarray(low, np.float32)
@@ -132,10 +112,8 @@ def make_config(**kw) -> jcfg.TrainConfig:
 
 
 def make_learner(task, **cfg_kw) -> tuple[jcfg.TrainConfig, Learner]:
-  """(cfg, learner) with every learner function wrapped by `lenient`."""
   cfg = make_config(**cfg_kw)
-  learner = {"naf": naf.make, "ddpg": ddpg.make}[cfg.algo](cfg, task)
-  return cfg, Learner(*(None if f is None else lenient(f) for f in learner))
+  return cfg, {"naf": naf.make, "ddpg": ddpg.make}[cfg.algo](cfg, task)
 
 
 def hparams(**kw) -> jcfg.HParams:

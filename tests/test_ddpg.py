@@ -12,7 +12,6 @@ from conftest import (
   assert_skipped,
   bn_skip_case,
   hparams,
-  lenient,
   make_config,
   make_learner,
   make_probe,
@@ -25,8 +24,8 @@ from conftest import (
 from jaxnaf import networks
 
 DX, DU = 3, 2
-ddpg_actor = lenient(networks.ddpg_actor)
-ddpg_critic = lenient(networks.ddpg_critic)
+ddpg_actor = networks.ddpg_actor
+ddpg_critic = networks.ddpg_critic
 
 
 @pytest.fixture(scope="module")

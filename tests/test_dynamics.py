@@ -38,7 +38,8 @@ def rollouts(key, system, n):
 
   def step(x, inp):
     t, u_t, e_t = inp
-    x_next = jnp.einsum("ij,nj->ni", F[t], jnp.concatenate([x, u_t], -1)) + f[t][None] + e_t @ chol[t].T
+    x_next = (jnp.einsum("ij,nj->ni", F[t], jnp.concatenate([x, u_t], -1)) + f[t][None]
+              + e_t @ chol[t].T)
     return x_next, (x, x_next)
 
   _, (xs, x_next) = jax.lax.scan(step, x0, (jnp.arange(T), jnp.swapaxes(u, 0, 1),

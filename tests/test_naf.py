@@ -12,7 +12,6 @@ from conftest import (
   assert_skipped,
   bn_skip_case,
   hparams,
-  lenient,
   make_learner,
   make_probe,
   make_task,
@@ -24,8 +23,8 @@ from conftest import (
 from jaxnaf import naf, networks
 
 DX, DU = 3, 2
-naf_apply = lenient(networks.naf_apply)
-naf_value = lenient(networks.naf_value)
+naf_apply = networks.naf_apply
+naf_value = networks.naf_value
 naf_value_jit = jax.jit(naf_value)  # V(x) in eval mode (bn_train=False)
 
 

@@ -123,7 +123,8 @@ def test_seeds_out_of_range_are_refused(capsys, seed):
       in lines[0], lines
   args = sweep_cli.build_parser().parse_args(["--env", "inverted_pendulum",
                                               f"--seeds={seed},0"])
-  with pytest.raises(sweep_cli.UsageError, match=rf"^seeds: must be an integer in \[0, {SEED_MAX}\]"):
+  with pytest.raises(sweep_cli.UsageError,
+                     match=rf"^seeds: must be an integer in \[0, {SEED_MAX}\]"):
     sweep_cli.plan(args)
 
 

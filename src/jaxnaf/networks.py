@@ -35,8 +35,15 @@ def dense_init(key, n_in: int, n_out: int, final: bool = False) -> dict:
   return {"w": _uniform(kw, (n_in, n_out), bound), "b": _uniform(kb, (n_out,), bound)}
 
 
+def _rows(v: jax.Array, x: jax.Array) -> jax.Array:
+  """A per-feature vector v [n] shaped to broadcast over x [..., n] explicitly (the
+  package runs under jax_numpy_rank_promotion="raise")."""
+  return jnp.reshape(v, (1,) * (jnp.ndim(x) - jnp.ndim(v)) + jnp.shape(v))
+
+
 def dense(p: dict, x: jax.Array) -> jax.Array:
-  return x @ p["w"] + p["b"]
+  """x: [..., n_in] -> [..., n_out]."""
+  return x @ p["w"] + _rows(p["b"], x)
 
 
 def bn_init(n: int) -> tuple[dict, dict]:
@@ -53,7 +60,9 @@ def batch_norm(p: dict, s: dict, x: jax.Array, train: bool) -> tuple[jax.Array, 
          "var": BN_MOMENTUM * s["var"] + (1 - BN_MOMENTUM) * jax.lax.stop_gradient(var)}
   else:
     mean, var = s["mean"], s["var"]
-  return (x - mean) * jax.lax.rsqrt(var + BN_EPS) * p["scale"] + p["bias"], s
+  rsd = jax.lax.rsqrt(var + BN_EPS)
+  return ((x - _rows(mean, x)) * _rows(rsd, x) * _rows(p["scale"], x) + _rows(p["bias"], x),
+          s)
 
 
 # --- trunk: an MLP of ReLU layers, batch norm on its input and hidden layers ---------
@@ -144,7 +153,7 @@ def naf_value(params, stats, x: jax.Array, bn_train: bool = False) -> jax.Array:
 
 
 def squash(pre: jax.Array, bounds) -> jax.Array:
-  low, high = bounds
+  low, high = (_rows(jnp.asarray(b), pre) for b in bounds)
   return low + (high - low) * (jnp.tanh(pre) + 1.0) / 2.0
 
 
@@ -156,6 +165,7 @@ def lower_triangular(flat: jax.Array, du: int, l_diag_bound: float) -> jax.Array
   place[np.arange(len(rows)), rows * du + cols] = 1.0
   is_diag = (rows == cols).astype(np.float32)
   bounded = l_diag_bound * jnp.tanh(flat / l_diag_bound)
+  is_diag = _rows(jnp.asarray(is_diag), flat)
   entries = flat * (1.0 - is_diag) + jnp.exp(bounded) * is_diag
   # HIGHEST: exact placement on accelerators too (TF32 would round L's entries).
   out = jnp.matmul(entries, place.astype(flat.dtype), precision=jax.lax.Precision.HIGHEST)

@@ -217,7 +217,8 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
   if (not isinstance(member_batch, int) or not 1 <= member_batch <= per_device
       or per_device % member_batch):
     raise ValueError(f"member_batch: expected 'auto' or an int in [1, {per_device}] that "
-                     f"divides the {per_device} members per device (or 'all'), got {member_batch!r}")
+                     f"divides the {per_device} members per device (or 'all'), got "
+                     f"{member_batch!r}")
 
   def over_members(f):
     """f over the leading member axis of every argument: vmap, or lax.map in groups, per

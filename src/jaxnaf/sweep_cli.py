@@ -533,7 +533,8 @@ def markdown(pl: Plan, results: list[dict]) -> str:
   lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
   for i, r in enumerate(results):
     cells = [str(i + 1)] + [_fmt(r[k]) for k in keys] + [
-        str(r["seeds"]) + (f" ({r['diverged']} diverged)" if r.get("diverged") else ""), _pm(r["best_test_return_mean"], r["best_test_return_ci95"]),
+        str(r["seeds"]) + (f" ({r['diverged']} diverged)" if r.get("diverged") else ""),
+        _pm(r["best_test_return_mean"], r["best_test_return_ci95"]),
         _pm(r["episodes_to_5pct_mean"], r["episodes_to_5pct_ci95"])]
     lines.append("| " + " | ".join(cells) + " |")
   return "\n".join(lines)
