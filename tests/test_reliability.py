@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 from tiny import TINY
 
-from jaxnaf import bench, checkpoint, cli, rundir, sweep_cli
+from jaxnaf import bench, checkpoint, cli, rundir, runtime, sweep_cli
 from jaxnaf.config import SEED_MAX
 
 
@@ -207,7 +207,7 @@ def test_run_dir_naming_a_file_is_an_os_error(tmp_path, capsys):
   f.write_text("")
   for run_dir in (f, f / "sub"):
     rc, _, lines = _main(capsys, *TINY, "--run-dir", str(run_dir))
-    assert rc == cli.EXIT_OS == 3 and len(lines) == 1, lines
+    assert rc == runtime.EXIT_OS == 3 and len(lines) == 1, lines
     assert f"run-dir: cannot write to {run_dir} (Not a directory)" in lines[0]
 
 

@@ -32,6 +32,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxnaf import runtime
+
 FORMAT = 1
 SUBDIR = "checkpoints"
 # Static fields a resumed run may change without changing the program (see cli --resume).
@@ -212,8 +214,10 @@ def read(run_dir: str, step: int | None = None) -> tuple[dict, dict]:
 # --- the non-finite guard ----------------------------------------------------------------
 
 
-class NonFiniteError(RuntimeError):
+class NonFiniteError(runtime.CommandError):
   """A state leaf holds NaN or inf (the training diverged past the learner's guard)."""
+
+  exit_code = 1
 
 
 def _floating(leaves):

@@ -35,10 +35,7 @@ import time
 from jaxnaf import compile_cache, options, runtime, videos
 from jaxnaf.config import EVAL_KEY_OFFSET, HParams, TrainConfig
 
-EXIT_OS = 3  # an operating-system error: a path not writable, a full disk, ...
-
-class UsageError(Exception):
-  pass
+UsageError = runtime.UsageError
 
 
 class Parser(argparse.ArgumentParser):
@@ -262,7 +259,7 @@ def run(args, cfg: TrainConfig, hp: HParams) -> int:
     stop.hint = "; no checkpoint was written"
     try:
       return _train(args, cfg, hp, stop, run_dir)
-    except (ValueError, UsageError):
+    except ValueError:
       claim.release_if_empty()  # bad input leaves no empty run directory behind
       raise
 
@@ -501,51 +498,29 @@ def _complete(cfg: TrainConfig, run_dir: str, progress: dict) -> int:
   return _verdict(summary)
 
 
-def _os_error(e: OSError) -> str:
-  """An OSError as one line: what failed, on which path."""
-  where = " -> ".join(str(f) for f in (e.filename, e.filename2) if f)
-  return f"{e.strerror or e}" + (f": {where}" if where else "")
-
-
 def main(argv=None) -> int:
   argv = sys.argv[1:] if argv is None else argv
-  try:
-    args, cfg, hp = parse(argv)
-    if args.list_envs:
-      list_envs()
-      return 0
-    for name in RUN_OPTIONS:
-      if getattr(args, name) < 0:
-        raise UsageError(f"{name}: must be >= 0, got {getattr(args, name)}")
-    if args.resume:
-      from jaxnaf import rundir
+  return runtime.command("jaxnaf-train", lambda: _main(argv))
 
-      rundir.check_free(args.resume)  # before reading what its owner may still be writing
-      cfg, hp = resumed_config(args, argv, cfg, hp)
-    runtime.configure_threads(args.threads)
-    compile_cache.enable(disable=not args.compile_cache)
-    cfg.validate()
-    hp.validate()
-    return run(args, cfg, hp)
-  except (ValueError, UsageError) as e:  # checkpoint.CheckpointError is a ValueError
-    print(f"jaxnaf-train: error: {e}", file=runtime.stderr())
-    return 2
-  except BrokenPipeError:  # `jaxnaf-train --list-envs | head`: the reader has had enough
-    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+def _main(argv) -> int:
+  args, cfg, hp = parse(argv)
+  if args.list_envs:
+    list_envs()
     return 0
-  except OSError as e:  # the file system: not writable, full, not a directory, ...
-    print(f"jaxnaf-train: error: {_os_error(e)}", file=runtime.stderr())
-    return EXIT_OS
-  except RuntimeError as e:
-    from jaxnaf.checkpoint import NonFiniteError
+  for name in RUN_OPTIONS:
+    if getattr(args, name) < 0:
+      raise UsageError(f"{name}: must be >= 0, got {getattr(args, name)}")
+  if args.resume:
+    from jaxnaf import rundir
 
-    if not isinstance(e, NonFiniteError):
-      raise
-    print(f"jaxnaf-train: error: {e}", file=runtime.stderr())
-    return 1
-  except KeyboardInterrupt:  # a second SIGINT: the last checkpoint stays
-    print("jaxnaf-train: interrupted", file=runtime.stderr())
-    return 130
+    rundir.check_free(args.resume)  # before reading what its owner may still be writing
+    cfg, hp = resumed_config(args, argv, cfg, hp)
+  runtime.configure_threads(args.threads)
+  compile_cache.enable(disable=not args.compile_cache)
+  cfg.validate()
+  hp.validate()
+  return run(args, cfg, hp)
 
 
 def entry() -> None:

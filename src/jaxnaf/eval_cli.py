@@ -203,25 +203,15 @@ def run(args) -> dict:
 
 def main(argv=None) -> int:
   argv = sys.argv[1:] if argv is None else argv
-  try:
-    args = build_parser().parse_args(argv)
-    runtime.configure_threads(args.threads)
-    compile_cache.enable(disable=not args.compile_cache)
-    run(args)
-    return 0
-  except (ValueError, cli.UsageError) as e:  # checkpoint.CheckpointError is a ValueError
-    print(f"{PROG}: error: {e}", file=runtime.stderr())
-    return 2
-  except OSError as e:
-    print(f"{PROG}: error: {cli._os_error(e)}", file=runtime.stderr())
-    return cli.EXIT_OS
-  except RuntimeError as e:
-    from jaxnaf.render import RenderError
+  return runtime.command(PROG, lambda: _main(argv))
 
-    if not isinstance(e, RenderError):
-      raise
-    print(f"{PROG}: error: {e}", file=runtime.stderr())
-    return 2
+
+def _main(argv) -> int:
+  args = build_parser().parse_args(argv)
+  runtime.configure_threads(args.threads)
+  compile_cache.enable(disable=not args.compile_cache)
+  run(args)
+  return 0
 
 
 def entry() -> None:

@@ -17,12 +17,16 @@ import os
 
 import numpy as np
 
+from jaxnaf import runtime
+
 FPS_MAX = 60
 TRACK_DISTANCE = 4.0  # metres from the tracked root body
 
 
-class RenderError(RuntimeError):
+class RenderError(runtime.CommandError):
   """No usable OpenGL context (the CLI's one-line error)."""
+
+  exit_code = 2
 
 
 def _camera(task, mujoco):

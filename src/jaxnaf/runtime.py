@@ -150,6 +150,53 @@ def stderr():
   return _real_stderr or sys.stderr
 
 
+EXIT_USAGE, EXIT_OS = 2, 3  # bad input; an operating-system error (a path, a full disk)
+
+
+class UsageError(ValueError):
+  """Bad input to a command: one line, exit 2 (`command`)."""
+
+
+class CommandError(RuntimeError):
+  """A failure a command reports as one line with its own exit code (a diverged run: 1;
+  no OpenGL context: 2)."""
+
+  exit_code = 1
+
+
+def os_error(e: OSError) -> str:
+  """An OSError as one line: what failed, on which path."""
+  where = " -> ".join(str(f) for f in (e.filename, e.filename2) if f)
+  return f"{e.strerror or e}" + (f": {where}" if where else "")
+
+
+def command(prog: str, body) -> int:
+  """body() -> exit code, with every command's error contract: bad input (ValueError,
+  UsageError, a mismatched checkpoint) is one line 'PROG: error: ...' and exit 2; an
+  OSError one line naming the path and exit 3; a CommandError its line and exit code;
+  Ctrl-C 130; a closed stdout (`... | head`) ends quietly."""
+  import sys
+
+  def fail(message, code):
+    print(f"{prog}: error: {message}", file=stderr())
+    return code
+
+  try:
+    return body()
+  except ValueError as e:
+    return fail(e, EXIT_USAGE)
+  except BrokenPipeError:  # the reader has had enough
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    return 0
+  except OSError as e:
+    return fail(os_error(e), EXIT_OS)
+  except CommandError as e:
+    return fail(e, e.exit_code)
+  except KeyboardInterrupt:  # a second SIGINT: the last checkpoint stays
+    print(f"{prog}: interrupted", file=stderr())
+    return 130
+
+
 def exit_process(code: int) -> None:
   """Ends a command-line process with `code`.
 

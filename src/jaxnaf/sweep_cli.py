@@ -37,8 +37,7 @@ DEFAULT_CPU_DEVICES = "cores"
 DEFAULT_THREADS = "flags1"
 
 
-class UsageError(ValueError):
-  pass
+UsageError = runtime.UsageError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -240,7 +239,7 @@ def run(args, pl: Plan, argv: list[str]) -> int:
     stop.hint = "; no checkpoint was written"
     try:
       return _sweep(args, pl, argv, run_dir, stop)
-    except (ValueError, cli.UsageError):
+    except ValueError:
       claim.release_if_empty()  # bad input leaves no empty run directory behind
       raise
 
@@ -658,27 +657,21 @@ def resumed(args, argv) -> tuple[argparse.Namespace, list[str]] | None:
 
 def main(argv=None) -> int:
   argv = sys.argv[1:] if argv is None else argv
-  try:
-    args = build_parser().parse_args(argv)
-    for name in ("checkpoint_every", "keep_checkpoints"):
-      if getattr(args, name) < 0:
-        raise UsageError(f"{name}: must be >= 0, got {getattr(args, name)}")
-    if args.resume:
-      if (got := resumed(args, argv)) is None:
-        return 0
-      args, argv = got
-    configure_cpu(args.devices, args.threads)  # before JAX starts its CPU client
-    compile_cache.enable(disable=not args.compile_cache)
-    return run(args, plan(args), argv)
-  except (ValueError, UsageError, cli.UsageError) as e:
-    print(f"{PROG}: error: {e}", file=runtime.stderr())
-    return 2
-  except OSError as e:
-    print(f"{PROG}: error: {cli._os_error(e)}", file=runtime.stderr())
-    return cli.EXIT_OS
-  except KeyboardInterrupt:  # a second SIGINT: the last checkpoint stays
-    print(f"{PROG}: interrupted", file=runtime.stderr())
-    return 130
+  return runtime.command(PROG, lambda: _main(argv))
+
+
+def _main(argv) -> int:
+  args = build_parser().parse_args(argv)
+  for name in ("checkpoint_every", "keep_checkpoints"):
+    if getattr(args, name) < 0:
+      raise UsageError(f"{name}: must be >= 0, got {getattr(args, name)}")
+  if args.resume:
+    if (got := resumed(args, argv)) is None:
+      return 0
+    args, argv = got
+  configure_cpu(args.devices, args.threads)  # before JAX starts its CPU client
+  compile_cache.enable(disable=not args.compile_cache)
+  return run(args, plan(args), argv)
 
 
 def entry() -> None:
