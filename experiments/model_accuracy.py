@@ -34,7 +34,6 @@ def main(argv=None) -> int:
 
   from jaxnaf import dynamics, envs, exploration
   from jaxnaf.config import HParams
-  from jaxnaf.trainer import to_env
 
   task = envs.make(args.env)
   spec = task.model
@@ -47,7 +46,7 @@ def main(argv=None) -> int:
       k_n, _ = jax.random.split(k)
       n, _ = exploration.step("ou", exploration.NoiseState(n), k_n, hp)
       u = jnp.clip(args.noise_scale * n, -1.0, 1.0)
-      nxt = task.step(s, to_env(task, u))
+      nxt = task.step(s, task.to_env(u))
       return (nxt, n), (spec.state(s), u, spec.state(nxt))
     k0, k1 = jax.random.split(key)
     return jax.lax.scan(f, (task.reset(k0), jnp.zeros(du)), jax.random.split(k1, T))[1]

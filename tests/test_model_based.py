@@ -102,7 +102,7 @@ def test_fictional_transitions_are_consistent(run):
   assert np.all(np.isfinite(d.x)) and np.all(np.isfinite(d.x_next)) and np.all(d.r == 1.0)
   np.testing.assert_array_equal(d.terminal, (np.abs(d.x_next[:, 1]) > 0.2).astype(np.float32))
   if model == "true":
-    sim = jax.jit(jax.vmap(lambda x, u: task.model.simulate(x, trainer.to_env(task, u))))
+    sim = jax.jit(jax.vmap(lambda x, u: task.model.simulate(x, task.to_env(u))))
     np.testing.assert_allclose(sim(d.x[:64], d.u[:64]), d.x_next[:64], atol=1e-5)
   if model == "fitted":
     dyn = jax.device_get(state.mb.dynamics)

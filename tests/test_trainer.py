@@ -132,8 +132,8 @@ def test_transitions_are_consistent(compiled):
   assert term.sum() >= 1
   # Stored actions are normalised to [-1, 1]; to_env maps them onto the actuator range.
   assert np.all(np.abs(d.u[:n]) <= 1.0)
-  np.testing.assert_allclose(trainer.to_env(c.tr.task, -np.ones(1)), c.tr.task.action_low)
-  np.testing.assert_allclose(trainer.to_env(c.tr.task, np.ones(1)), c.tr.task.action_high)
+  np.testing.assert_allclose(c.tr.task.to_env(-np.ones(1)), c.tr.task.action_low)
+  np.testing.assert_allclose(c.tr.task.to_env(np.ones(1)), c.tr.task.action_high)
 
 
 def test_evaluate_deterministic_policy(compiled):

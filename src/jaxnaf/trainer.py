@@ -97,20 +97,10 @@ class Trainer(NamedTuple):
 
 
 def make_learner(cfg: TrainConfig, task: envs.Task) -> Learner:
-  """The learner works in normalised actions u in [-1, 1]^du (see `to_env`)."""
+  """The learner works in normalised actions u in [-1, 1]^du (see `Task.to_env`)."""
   unit = dataclasses.replace(task, action_low=-np.ones(task.action_size, np.float32),
                              action_high=np.ones(task.action_size, np.float32))
   return {"naf": naf.make, "ddpg": ddpg.make}[cfg.algo](cfg, unit)
-
-
-def to_env(task: envs.Task, u: jax.Array) -> jax.Array:
-  """Normalised u in [-1, 1] -> the task's actuator range [low, high].
-
-  Policy, noise, replay and P(x) all live in normalised units, so the noise scale and the
-  curvature of A mean the same on every task (inverted_pendulum's range is [-3, 3]).
-  """
-  low, high = jnp.asarray(task.action_low), jnp.asarray(task.action_high)
-  return low + (u + 1.0) * (high - low) / 2.0
 
 
 def make(cfg: TrainConfig, episode_scan: bool | None = None) -> Trainer:
@@ -207,7 +197,7 @@ def make(cfg: TrainConfig, episode_scan: bool | None = None) -> Trainer:
     if cfg.model == "fitted":
       return dynamics.sample(mb.dynamics, key, x, u, t)
     if cfg.model == "true":
-      return spec.simulate(x, to_env(task, u))
+      return spec.simulate(x, task.to_env(u))
     return nn_dynamics.predict(mb.dynamics, x, u)
 
   def noise_std(hp):
@@ -223,7 +213,7 @@ def make(cfg: TrainConfig, episode_scan: bool | None = None) -> Trainer:
     box = None if cfg.model == "true" else imagination.data_box(mb.B_old)
     out, valid = imagination.rollout(
         lambda k, x, u, t: model_step(mb, k, x, u, t),
-        lambda obs: learner.policy(learner_state, obs), spec, lambda u: to_env(task, u),
+        lambda obs: learner.policy(learner_state, obs), spec, task.to_env,
         x0, t0, k_roll, cfg.rollout_length, T, noise_std(hp), low, high, box)
     return mb._replace(fictional=replay.add_batch(mb.fictional, out, valid),
                        imagined=mb.imagined + jnp.sum(valid).astype(jnp.int32))
@@ -242,7 +232,7 @@ def make(cfg: TrainConfig, episode_scan: bool | None = None) -> Trainer:
     """One iLQG step on the new model: cost = -reward through the mean dynamics."""
     def cost_t(xu, t):
       x_next = dyn.F[t] @ xu + dyn.f[t]
-      return -spec.reward(xu[:dx], to_env(task, xu[dx:]), x_next)
+      return -spec.reward(xu[:dx], task.to_env(xu[dx:]), x_next)
 
     C, c = ilqg.quadratic_cost(cost_t, jnp.concatenate([b.x, b.u], -1), jnp.arange(T), b.w)
     first = linearised_policy(learner_state, b, jnp.maximum(noise_std(hp) ** 2, 1e-4))
@@ -302,7 +292,7 @@ def make(cfg: TrainConfig, episode_scan: bool | None = None) -> Trainer:
     key, k_noise, k_update, k_reset = jax.random.split(state.key, 4)
     x = state.env_state.obs
     u, noise = behaviour(state, k_noise)
-    nxt = task.step(state.env_state, to_env(task, u))
+    nxt = task.step(state.env_state, task.to_env(u))
     terminal = nxt.done if task.terminates else jnp.zeros(())
     t_next = state.t + 1
     end = (terminal > 0) | (t_next >= T)
@@ -395,7 +385,7 @@ def make(cfg: TrainConfig, episode_scan: bool | None = None) -> Trainer:
     def step(carry, _):
       env_state, alive, total = carry
       u = learner.policy(state.learner, env_state.obs[None])[0]
-      nxt = task.step(env_state, to_env(task, u))
+      nxt = task.step(env_state, task.to_env(u))
       total = total + alive * nxt.reward
       done = nxt.done if task.terminates else jnp.zeros(())
       if not record:

@@ -2,9 +2,10 @@
 
 A `Task` gives pure `reset(key) -> State` and `step(State, u) -> State` (brax's `State`:
 `obs`, `reward`, `done`, physics in `pipeline_state`), the observation and action sizes,
-the action bounds, and the horizon T of one episode. Tasks that support model-based
-training also carry a `ModelSpec` (`envs/models.py`): the state vector x, the observation
-and the reward as functions of it, and the simulator restarted from x.
+the action bounds with `to_env` (normalised actions -> the actuator range), and the
+horizon T of one episode. Tasks that support model-based training also carry a
+`ModelSpec` (`envs/models.py`): the state vector x, the observation and the reward as
+functions of it, and the simulator restarted from x.
 
 Two families: Brax's environments (`brax_envs.py`) and the paper's task suite written for
 MJX (`suite/`: cart-pole swing-up, 3-link reachers, peg insertion, swimmer, puck hitting,
@@ -20,6 +21,7 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -93,6 +95,15 @@ class Task:
   tracked: bool = False  # locomotion: a camera follows the root body
   target: Callable | None = None  # State -> [3]: the goal rendering draws (suite tasks)
   success: Callable | None = None  # final State -> bool: the task's success test, if any
+
+  def to_env(self, u: jax.Array) -> jax.Array:
+    """Normalised u in [-1, 1] -> the actuator range [low, high]: [..., du].
+
+    Policy, noise, replay and P(x) all live in normalised units, so the noise scale and the
+    curvature of A mean the same on every task (inverted_pendulum's range is [-3, 3]).
+    """
+    low, high = jnp.asarray(self.action_low), jnp.asarray(self.action_high)
+    return low + (u + 1.0) * (high - low) / 2.0
 
 
 def model_names() -> list[str]:
