@@ -167,12 +167,12 @@ def test_true_model_rollout_reproduces_real_steps():
     x0 = spec.state(s)
     real = []
     for _ in range(3):
-      s = task.step(s, u)
+      s = task.step(s, task.to_env(u))
       real.append((s.obs, s.reward))
     out, valid = imagination.rollout(
-        lambda k, x, a, t: spec.simulate(x, a), lambda obs: jnp.broadcast_to(u, (1, 2)), spec,
-        lambda a: a, x0[None], jnp.zeros(1, jnp.int32), key, 3, task.horizon, 0.0,
-        -jnp.ones(2), jnp.ones(2))
+        lambda k, x, a, t: spec.simulate(x, task.to_env(a)),
+        lambda obs: jnp.broadcast_to(u, (1, 2)), task, x0[None], jnp.zeros(1, jnp.int32), key,
+        length=3, noise_std=0.0)
     return real, out, valid
 
   real, out, valid = jax.jit(real_and_imagined)(jax.random.PRNGKey(3))

@@ -77,25 +77,28 @@ def data_box(b: EpisodeBuffer, margin: float = 0.5):
   return lo - pad, hi + pad
 
 
-def rollout(step: Callable, policy: Callable, spec, to_env: Callable, x0: jax.Array,
-            t0: jax.Array, key: jax.Array, length: int, T: int, noise_std, low, high,
-            box=None):
-  """Simulates `length` steps from each start. x0: [m, dx], t0: [m].
+def rollout(step: Callable, policy: Callable, task, x0: jax.Array, t0: jax.Array,
+            key: jax.Array, *, length: int, noise_std, box=None):
+  """l = `length` imagined steps from each of m starts (Algorithm 2). x0: [m, dx], t0: [m].
 
-  policy: obs [m, do] -> mu [m, du]. Actions are clip(mu + noise_std * eps, low, high).
+  step: the model M, (key, x [dx], u [du] normalised, t [] int32) -> x_{t+1} [dx].
+  policy: obs [m, do] -> mu [m, du]; actions u = clip(mu + noise_std * eps, -1, 1).
+  task: its ModelSpec gives obs(x), the known reward r(x, task.to_env(u), x') and the
+  terminations; branches stop at its horizon T.
   box: optional (lo, hi) [dx] (`data_box`); a branch whose state leaves it stops.
   Returns (Transition with leaves [length * m, ...] in observation space, valid [length * m]).
   """
+  spec, T = task.model, task.horizon
   m = x0.shape[0]
 
   def one(carry, k):
     x, t, alive = carry
     k_u, k_model = jax.random.split(k)
     obs = jax.vmap(spec.obs)(x)
-    u = jnp.clip(policy(obs) + noise_std * jax.random.normal(k_u, (m, low.shape[0])),
-                 low[None], high[None])
+    u = jnp.clip(policy(obs) + noise_std * jax.random.normal(k_u, (m, task.action_size)),
+                 -1.0, 1.0)
     x_next = jax.vmap(step)(jax.random.split(k_model, m), x, u, jnp.minimum(t, T - 1))
-    r = jax.vmap(spec.reward)(x, jax.vmap(to_env)(u), x_next)
+    r = jax.vmap(spec.reward)(x, jax.vmap(task.to_env)(u), x_next)
     terminal = jax.vmap(spec.terminal)(x_next)
     finite = jnp.all(jnp.isfinite(x_next), -1) & jnp.isfinite(r)
     if box is not None:

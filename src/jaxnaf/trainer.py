@@ -213,8 +213,8 @@ def make(cfg: TrainConfig, episode_scan: bool | None = None) -> Trainer:
     box = None if cfg.model == "true" else imagination.data_box(mb.B_old)
     out, valid = imagination.rollout(
         lambda k, x, u, t: model_step(mb, k, x, u, t),
-        lambda obs: learner.policy(learner_state, obs), spec, task.to_env,
-        x0, t0, k_roll, cfg.rollout_length, T, noise_std(hp), low, high, box)
+        lambda obs: learner.policy(learner_state, obs), task, x0, t0, k_roll,
+        length=cfg.rollout_length, noise_std=noise_std(hp), box=box)
     return mb._replace(fictional=replay.add_batch(mb.fictional, out, valid),
                        imagined=mb.imagined + jnp.sum(valid).astype(jnp.int32))
 
