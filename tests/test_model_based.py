@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from conftest import assert_pinned, fingerprint
 
-from jaxnaf import envs, imagination, trainer
-from jaxnaf.config import HParams, TrainConfig
+from jaxnaf import envs, imagination, model_based, trainer
+from jaxnaf.config import MODELS, HParams, TrainConfig
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -180,6 +180,14 @@ def test_true_model_rollout_reproduces_real_steps():
   np.testing.assert_allclose(out.x_next, jnp.stack([o for o, _ in real]), atol=1e-5)
   np.testing.assert_allclose(out.r, jnp.stack([r for _, r in real]), atol=1e-5)
   np.testing.assert_array_equal(out.t, [0, 1, 2])
+
+
+def test_every_model_kind_has_one_implementation():
+  """The config's model kinds and model_based's table agree; "none" is Algorithm 2 off,
+  with no state in TrainState."""
+  assert set(model_based.MODELS) == set(MODELS) - {"none"}
+  tr = trainer.make(config("none"))
+  assert jax.eval_shape(tr.init, jax.random.PRNGKey(0), HParams()).mb is None
 
 
 def test_model_on_a_task_without_a_spec_is_refused():

@@ -13,7 +13,7 @@ that branch are marked invalid and never stored.
 
 The model is any `step(key, x, u, t) -> x_next` (x: [dx], u: [du] normalised, t: [] int):
 the fitted time-varying linear-Gaussian model, the simulator restarted from x (the 'true'
-model) or a global NN (see `trainer.py`).
+model) or a global NN (see `model_based.py`).
 """
 
 from __future__ import annotations

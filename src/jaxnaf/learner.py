@@ -1,4 +1,5 @@
-"""What NAF and DDPG share: the learner state, its interface, a fused guarded Adam.
+"""What NAF and DDPG share: the learner state, its interface, minibatch updates from a
+buffer, a fused guarded Adam.
 
 A learner is a `Learner` of pure functions (optax style); the trainer only calls these, so
 `--algo naf|ddpg` swaps one for the other without touching the training loop.
@@ -11,6 +12,8 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+
+from jaxnaf import replay
 
 
 class LearnerState(NamedTuple):
@@ -29,6 +32,16 @@ class Learner(NamedTuple):
   policy: Callable  # (LearnerState, x [B, dx]) -> mu [B, du]
   policy_and_l: Callable | None  # NAF: (LearnerState, x) -> (mu, L [B, du, du])
   q: Callable  # (LearnerState, x [B, dx], u [B, du]) -> Q [B]
+
+
+def minibatch_updates(learner: Learner, state: LearnerState, buffer: replay.ReplayState,
+                      key: jax.Array, hp, n: int, batch_size: int):
+  """n updates on minibatches drawn uniformly from `buffer` (R, or R_f for Algorithm 2's
+  fictional updates): a scan, so the n steps compile once. -> (state, metrics averaged)."""
+  def one(ls, k):
+    return learner.update(ls, replay.sample(buffer, k, batch_size), hp)
+  state, m = jax.lax.scan(one, state, jax.random.split(key, n))
+  return state, jax.tree.map(jnp.mean, m)
 
 
 class AdamState(NamedTuple):

@@ -23,6 +23,13 @@ class Transition(NamedTuple):
   t: jax.Array  # [] int32 time index within the episode
 
 
+def zero_transition(obs_size: int, du: int) -> Transition:
+  """The shapes and dtypes R and R_f store: x, x_next [obs_size], u [du], r, terminal, t []."""
+  return Transition(x=jnp.zeros(obs_size), u=jnp.zeros(du), r=jnp.zeros(()),
+                    x_next=jnp.zeros(obs_size), terminal=jnp.zeros(()),
+                    t=jnp.zeros((), jnp.int32))
+
+
 class ReplayState(NamedTuple):
   data: Any  # pytree of [capacity, ...]
   position: jax.Array  # shape=(), int32: next slot to write

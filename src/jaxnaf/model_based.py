@@ -1,0 +1,343 @@
+"""Algorithm 2 (paper, section 5): model-based acceleration as one component of the step.
+
+`make(cfg, task, learner)` returns a `ModelBased` of pure functions over a
+`ModelBasedState` (optax style), which the trainer calls where Algorithm 2 puts its lines:
+
+    init(key) -> mb                                B, B_old, R_f, the model M, pi_iLQG
+    act(mb, key, env_state, t, u) -> u             this episode's behaviour: u = mu + noise,
+                                                   or in an iLQG episode u ~ pi_iLQG(x_t)
+    observe(mb, key, env_state, u, env_next, learner_state, hp, *, t, episodes, env_steps)
+        -> mb        after each env step: (x_t, u_t, x_{t+1}) into B (nn: into M's data and
+                     one step on M); every m steps, once B_old is full, m rollouts of l
+                     steps from B_old under mu + noise -> R_f
+    fictional_updates(mb, key, learner_state, hp, episodes) -> (learner_state, mb)
+                     I * l updates from R_f, after the I from R
+    end_episode(mb, key, end, episodes, learner_state, hp) -> mb
+                     every n-th episode: M <- fit(B), pi_iLQG <- iLQG_OneStep(B, M),
+                     B_old <- B, B <- empty; then the next episode's behaviour is drawn
+    metrics(mb) -> {name: []}
+
+States are x = spec.state(env_state) (`envs/models.py`), actions normalised to [-1, 1]
+(`Task.to_env` maps them to the actuators). What differs by model kind (the fitted
+time-varying linear-Gaussian model, the true simulator, a global NN) is a `Model`, one per
+kind in `MODELS`; iLQG-guided exploration (cfg.ilqg_mix > 0) is a `Guide`, beside the one
+that always acts with mu + noise. With cfg.model "none", `make` gives the identity (as
+`optax.identity`), whose state is None.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxnaf import dynamics, ilqg, imagination, nn_dynamics, replay
+from jaxnaf.learner import minibatch_updates
+
+
+class ModelBasedState(NamedTuple):
+  """Algorithm 2's state (None in TrainState when cfg.model == "none")."""
+
+  B: imagination.EpisodeBuffer  # the current n episodes (states)
+  B_old: imagination.EpisodeBuffer  # the previous n: where rollouts start
+  fictional: replay.ReplayState  # R_f
+  dynamics: Any  # LinearGaussian (fitted), NNDynamicsState (nn), () (true)
+  ready: jax.Array  # [] bool: B_old holds a full batch, so rollouts can start
+  refits: jax.Array  # [] int32
+  imagined: jax.Array  # [] int32: fictional transitions stored
+  fictional_updates: jax.Array  # [] int32
+  controller: Any  # ilqg.Controller (with ilqg_mix > 0), else ()
+  eta: jax.Array  # [] iLQG's dual variable, carried from refit to refit
+  use_ilqg: jax.Array  # [] bool: the current episode acts with the iLQG controller
+  ilqg_episodes: jax.Array  # [] int32: episodes that did
+  ilqg_kl: jax.Array  # [] sum_t KL of the last iLQG step
+  ilqg_iterations: jax.Array  # [] int32: dual-search iterations of the last step
+  ilqg_failures: jax.Array  # [] int32: steps that came out non-finite (controller kept)
+
+
+class ModelBased(NamedTuple):
+  """Algorithm 2's pure functions (mb: ModelBasedState; u: [du] normalised; more in the
+  module docstring)."""
+
+  init: Callable  # key -> mb
+  act: Callable  # (mb, key, env_state, t, u) -> u, pi_iLQG's action in an iLQG episode
+  # (mb, key, env_state, u, env_next, learner_state, hp, *, t, episodes, env_steps) -> mb
+  observe: Callable
+  fictional_updates: Callable  # (mb, key, learner_state, hp, episodes) -> (learner_state, mb)
+  end_episode: Callable  # (mb, key, end, episodes, learner_state, hp) -> mb
+  metrics: Callable  # mb -> {name: []}
+
+
+def make(cfg, task, learner) -> ModelBased:
+  """Algorithm 2 with the model cfg.model names (the identity for "none")."""
+  if cfg.model == "none":
+    return identity()
+  if task.model is None:
+    raise ValueError(f"model: env {cfg.env!r} has no model spec for model-based training")
+  model = MODELS[cfg.model](cfg, task)
+  guide = (ilqg_guide if cfg.ilqg_mix > 0 else policy_guide)(cfg, task, learner)
+  observe, fictional_updates = _make_imagination(cfg, task, learner, model)
+  return ModelBased(init=functools.partial(_init, cfg, task, model, guide), act=guide.act,
+                    observe=observe, fictional_updates=fictional_updates,
+                    end_episode=_make_end_episode(cfg, model, guide),
+                    metrics=functools.partial(_metrics, model, guide))
+
+
+def identity() -> ModelBased:
+  """Algorithm 2 off: no state (TrainState.mb is None), every hook leaves things as they are."""
+  return ModelBased(init=lambda key: None, act=lambda mb, key, env_state, t, u: u,
+                    observe=lambda mb, *_, **__: mb,
+                    fictional_updates=lambda mb, key, learner_state, *_: (learner_state, mb),
+                    end_episode=lambda mb, *_: mb, metrics=lambda mb: {})
+
+
+def _init(cfg, task, model: Model, guide: Guide, key: jax.Array) -> ModelBasedState:
+  """Empty B = B_old ([n, T] steps) and R_f, the model before any data, pi_iLQG's start."""
+  dx, du = task.model.state_size, task.action_size
+  b = imagination.buffer_init(cfg.refit_episodes, task.horizon, dx, du)
+  zero = jnp.zeros((), jnp.int32)
+  return ModelBasedState(
+      B=b, B_old=b,
+      fictional=replay.init(cfg.fictional_capacity, replay.zero_transition(task.obs_size, du)),
+      dynamics=model.init(key), ready=jnp.zeros((), bool), refits=zero, imagined=zero,
+      fictional_updates=zero, controller=guide.init(), eta=jnp.ones(()),
+      use_ilqg=jnp.zeros((), bool), ilqg_episodes=zero, ilqg_kl=jnp.zeros(()),
+      ilqg_iterations=zero, ilqg_failures=zero)
+
+
+def noise_std(cfg, hp) -> jax.Array:
+  """Imagined actions draw noise from the behaviour noise's stationary marginal: []."""
+  if cfg.exploration == "gaussian":
+    return hp.noise_scale
+  return hp.noise_scale * hp.ou_sigma / jnp.sqrt(2.0 * hp.ou_theta)
+
+
+def _make_imagination(cfg, task, learner, model: Model):
+  """(observe, fictional_updates): Algorithm 2's work in every env step."""
+  spec = task.model
+  n_fictional = cfg.updates_per_step * cfg.rollout_length  # I * l
+
+  def imagining(episodes):
+    """Imagination is on (the paper switches it off after some episodes): [] bool."""
+    on = ((episodes < cfg.imagination_episodes) if cfg.imagination_episodes
+          else jnp.ones((), bool))
+    return on & cfg.imagine
+
+  def imagine(mb: ModelBasedState, learner_state, key, hp) -> ModelBasedState:
+    """m rollouts of l steps from B_old under the current policy -> R_f."""
+    k_start, k_roll = jax.random.split(key)
+    x0, t0 = imagination.sample_starts(mb.B_old, k_start, cfg.rollouts)
+    out, valid = imagination.rollout(
+        lambda k, x, u, t: model.step(mb.dynamics, k, x, u, t),
+        lambda obs: learner.policy(learner_state, obs), task, x0, t0, k_roll,
+        length=cfg.rollout_length, noise_std=noise_std(cfg, hp),
+        box=imagination.data_box(mb.B_old) if model.bounded else None)
+    return mb._replace(fictional=replay.add_batch(mb.fictional, out, valid),
+                       imagined=mb.imagined + jnp.sum(valid).astype(jnp.int32))
+
+  def observe(mb: ModelBasedState, key, env_state, u, env_next, learner_state, hp, *, t,
+              episodes, env_steps) -> ModelBasedState:
+    """After env step t of this episode (u: [du]): (x_t, u_t, x_{t+1}) into B and M; every
+    m env steps, once a model exists, imagination. Runs before this step's updates."""
+    k_model, k_imagine = jax.random.split(key)
+    x, x_next = spec.state(env_state), spec.state(env_next)
+    B = imagination.buffer_add(mb.B, episodes % cfg.refit_episodes, t, x, u, x_next)
+    mb = mb._replace(B=B, dynamics=model.observe(mb.dynamics, k_model, x, u, x_next, hp))
+    go = mb.ready & imagining(episodes) & (env_steps % cfg.rollouts == 0)
+    return jax.lax.cond(go, imagine, lambda mb, *_: mb, mb, learner_state, k_imagine, hp)
+
+  def fictional_updates(mb: ModelBasedState, key, learner_state, hp, episodes):
+    """I * l updates from R_f while imagination is on and R_f holds a minibatch."""
+    def run(ls, mb, key, hp):
+      ls, _ = minibatch_updates(learner, ls, mb.fictional, key, hp, n_fictional,
+                                cfg.batch_size)
+      return ls, mb._replace(fictional_updates=mb.fictional_updates + n_fictional)
+
+    go = imagining(episodes) & (mb.fictional.size >= cfg.batch_size)
+    return jax.lax.cond(go, run, lambda ls, mb, *_: (ls, mb), learner_state, mb, key, hp)
+
+  return observe, fictional_updates
+
+
+def _make_end_episode(cfg, model: Model, guide: Guide) -> Callable:
+  """end_episode: Algorithm 2's work where an episode ends."""
+
+  def refit(mb: ModelBasedState, learner_state, hp) -> ModelBasedState:
+    """B holds n episodes: M <- fit(B); pi_iLQG <- iLQG_OneStep(B, M); B_old <- B;
+    B <- empty."""
+    b = mb.B
+    dyn = model.refit(mb.dynamics, b, mb.B_old)
+    mb = guide.plan(mb, dyn, b, learner_state, hp)
+    return mb._replace(B=imagination.buffer_clear(b), B_old=b, dynamics=dyn,
+                       ready=jnp.ones((), bool), refits=mb.refits + 1)
+
+  def end_episode(mb: ModelBasedState, key, end, episodes, learner_state, hp):
+    """Where an episode ends (`end`, [] bool; `episodes` counts it): every n-th refits;
+    then the next episode's behaviour is drawn from `key`."""
+    mb = jax.lax.cond(end & (episodes % cfg.refit_episodes == 0), refit, lambda mb, *_: mb,
+                      mb, learner_state, hp)
+    return guide.draw(mb, key, end)
+
+  return end_episode
+
+
+def _metrics(model: Model, guide: Guide, mb: ModelBasedState) -> dict:
+  """Counters of Algorithm 2 and those of its model and guide: [] each."""
+  return {"imagined": mb.imagined.astype(jnp.float32),
+          "fictional_updates": mb.fictional_updates.astype(jnp.float32),
+          "refits": mb.refits.astype(jnp.float32),
+          **model.metrics(mb.dynamics), **guide.metrics(mb)}
+
+
+# --- model kinds: what M is, and how it learns -----------------------------------------
+
+
+class Model(NamedTuple):
+  """One model kind. x: [dx] state, u: [du] normalised, t: [] int32."""
+
+  init: Callable  # key -> M before any data (LinearGaussian, NNDynamicsState or ())
+  step: Callable  # (M, key, x, u, t) -> x_{t+1} [dx]
+  observe: Callable  # (M, key, x, u, x_next, hp) -> M, after each real transition
+  refit: Callable  # (M, B, B_old) -> M, when B holds n episodes
+  bounded: bool  # imagined branches stop where they leave B_old's data (`data_box`)
+  metrics: Callable  # M -> {name: []}
+
+
+def _keep(dyn, *_):
+  """The model does not learn from this event."""
+  return dyn
+
+
+def _no_metrics(dyn) -> dict:
+  return {}
+
+
+def fitted_model(cfg, task) -> Model:
+  """The paper's method: time-varying linear-Gaussian p_t(x_{t+1} | x_t, u_t) =
+  N(F_t [x_t; u_t] + f_t, N_t), refitted on B every n episodes (section 5.3)."""
+  dx, du = task.model.state_size, task.action_size
+
+  def refit(dyn, b, b_old):
+    # The prior pools B and B_old over t: a global linear model the per-t fits shrink to.
+    y = jnp.concatenate([jnp.concatenate([e.x, e.u, e.x_next], -1).reshape(-1, 2 * dx + du)
+                         for e in (b, b_old)])
+    w = jnp.concatenate([b.w.reshape(-1), b_old.w.reshape(-1)])
+    prior = dynamics.pooled_prior(y, w, cfg.prior_strength)
+    return dynamics.fit(b.x, b.u, b.x_next, b.w, prior)
+
+  return Model(init=lambda key: dynamics.empty(task.horizon, dx, du), step=dynamics.sample,
+               observe=_keep, refit=refit, bounded=True, metrics=_no_metrics)
+
+
+def true_model(cfg, task) -> Model:
+  """The best case (Table 2): the simulator restarted from x. Exact, so unbounded."""
+  spec = task.model
+  return Model(init=lambda key: (),
+               step=lambda dyn, key, x, u, t: spec.simulate(x, task.to_env(u)),
+               observe=_keep, refit=_keep, bounded=False, metrics=_no_metrics)
+
+
+def nn_model(cfg, task) -> Model:
+  """A global NN x_{t+1} = x_t + g(x_t, u_t), trained on every real transition: the
+  paper's negative result (section 5.3)."""
+  dx, du = task.model.state_size, task.action_size
+
+  def observe(dyn, key, x, u, x_next, hp):
+    dyn = nn_dynamics.observe(dyn, x, u, x_next)
+    # One Adam step per env step, once its data hold a minibatch.
+    return jax.lax.cond(dyn.data.size >= cfg.batch_size,
+                        lambda d: nn_dynamics.train_step(d, key, cfg.batch_size, hp.model_lr),
+                        lambda d: d, dyn)
+
+  return Model(init=lambda key: nn_dynamics.init(key, dx, du, cfg.model_hidden,
+                                                 cfg.model_buffer),
+               step=lambda dyn, key, x, u, t: nn_dynamics.predict(dyn, x, u),
+               observe=observe, refit=_keep, bounded=True,
+               metrics=lambda dyn: {"model_loss": dyn.loss})
+
+
+MODELS = {"fitted": fitted_model, "true": true_model, "nn": nn_model}  # cfg.model -> its Model
+
+
+# --- guides: which controller an episode acts with ----------------------------------------
+
+
+class Guide(NamedTuple):
+  """The behaviour of Algorithm 2's episodes: mu + noise with probability p, else pi_iLQG."""
+
+  init: Callable  # () -> pi_iLQG before any plan (ilqg.Controller, or ())
+  act: Callable  # (mb, key, env_state, t, u [du]) -> u [du]
+  plan: Callable  # (mb, M, B, learner_state, hp) -> mb, after M <- fit(B)
+  draw: Callable  # (mb, key, end) -> mb: where an episode ends, the next one's behaviour
+  metrics: Callable  # mb -> {name: []}
+
+
+def policy_guide(cfg, task, learner) -> Guide:
+  """Every episode acts with mu + noise (p = 1)."""
+  return Guide(init=lambda: (), act=lambda mb, key, env_state, t, u: u,
+               plan=lambda mb, *_: mb, draw=lambda mb, *_: mb, metrics=lambda mb: {})
+
+
+def ilqg_guide(cfg, task, learner) -> Guide:
+  """iLQG-guided exploration (paper 5.2): after each refit one KL-constrained iLQG step on
+  the new model (`ilqg.py`); an episode acts with it with probability ilqg_mix (= 1 - p)."""
+  spec, T, du = task.model, task.horizon, task.action_size
+  dx = spec.state_size
+  low, high = -jnp.ones(du), jnp.ones(du)
+
+  def act(mb: ModelBasedState, key, env_state, t, u):
+    u_ilqg = ilqg.act(mb.controller, jax.random.fold_in(key, 3), spec.state(env_state), t)
+    return jnp.where(mb.use_ilqg, jnp.clip(u_ilqg, low, high), u)
+
+  def plan(mb: ModelBasedState, dyn, b, learner_state, hp) -> ModelBasedState:
+    """One iLQG step on M: cost = -reward through the mean dynamics, in a trust region
+    around the last controller (the first time: mu linearised on B)."""
+    def cost_t(xu, t):
+      x_next = dyn.F[t] @ xu + dyn.f[t]
+      return -spec.reward(xu[:dx], task.to_env(xu[dx:]), x_next)
+
+    C, c = ilqg.quadratic_cost(cost_t, jnp.concatenate([b.x, b.u], -1), jnp.arange(T), b.w)
+    first = linearised_policy(learner, spec, learner_state, b,
+                              jnp.maximum(noise_std(cfg, hp) ** 2, 1e-4))
+    prev = jax.tree.map(lambda a, f: jnp.where(mb.refits == 0, f, a), mb.controller, first)
+    ctrl, info = ilqg.step(dyn, C, c, prev, mb.eta, cfg.kl_step)
+    ok = jax.tree.reduce(lambda a, v: a & jnp.all(jnp.isfinite(v)), ctrl,
+                         jnp.isfinite(info.kl) & jnp.isfinite(info.eta))
+    # A failed step (non-finite) keeps the previous controller rather than act on NaN.
+    ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), ctrl, prev)
+    return mb._replace(controller=ctrl, eta=jnp.where(ok, info.eta, mb.eta),
+                       ilqg_kl=jnp.where(ok, info.kl, mb.ilqg_kl),
+                       ilqg_iterations=info.iterations,
+                       ilqg_failures=mb.ilqg_failures + (~ok).astype(jnp.int32))
+
+  def draw(mb: ModelBasedState, key, end) -> ModelBasedState:
+    """Where an episode ends, the next one uses pi_iLQG with probability ilqg_mix (once
+    a controller exists)."""
+    use = jax.random.uniform(jax.random.fold_in(key, 5)) < cfg.ilqg_mix
+    return mb._replace(
+        ilqg_episodes=mb.ilqg_episodes + (end & mb.use_ilqg).astype(jnp.int32),
+        use_ilqg=jnp.where(end, use & (mb.refits > 0), mb.use_ilqg))
+
+  def metrics(mb: ModelBasedState) -> dict:
+    return dict(ilqg_episodes=mb.ilqg_episodes.astype(jnp.float32), ilqg_kl=mb.ilqg_kl,
+                ilqg_eta=mb.eta, ilqg_iterations=mb.ilqg_iterations.astype(jnp.float32),
+                ilqg_failures=mb.ilqg_failures.astype(jnp.float32))
+
+  return Guide(init=lambda: ilqg.initial_controller(T, dx, du, 1.0), act=act, plan=plan,
+               draw=draw, metrics=metrics)
+
+
+def linearised_policy(learner, spec, learner_state, b: imagination.EpisodeBuffer,
+                      variance) -> ilqg.Controller:
+  """The first iLQG step's 'previous' controller: mu(obs(x)) linearised at each step's mean
+  state of B, u = K_t x + k_t + N(0, variance I); K: [T, du, dx]. The trust region then
+  starts the controller near the policy, not at an arbitrary zero-gain one."""
+  T, du = b.w.shape[1], b.u.shape[-1]
+  xbar = jnp.sum(b.x * b.w[..., None], 0) / jnp.maximum(jnp.sum(b.w, 0), 1.0)[:, None]
+  mu = lambda x: learner.policy(learner_state, spec.obs(x)[None])[0]  # noqa: E731
+  K = jax.vmap(jax.jacfwd(mu))(xbar)  # [T, du, dx]
+  k = jax.vmap(mu)(xbar) - jnp.einsum("tij,tj->ti", K, xbar)
+  return ilqg.controller_from(K, k, variance * jnp.broadcast_to(jnp.eye(du), (T, du, du)))
