@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from conftest import assert_pinned, fingerprint
 
-from jaxnaf import envs, imagination, trainer
-from jaxnaf.config import HParams, TrainConfig
+from jaxnaf import envs, imagination, model_based, trainer
+from jaxnaf.config import MODELS, HParams, TrainConfig
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -102,7 +102,7 @@ def test_fictional_transitions_are_consistent(run):
   assert np.all(np.isfinite(d.x)) and np.all(np.isfinite(d.x_next)) and np.all(d.r == 1.0)
   np.testing.assert_array_equal(d.terminal, (np.abs(d.x_next[:, 1]) > 0.2).astype(np.float32))
   if model == "true":
-    sim = jax.jit(jax.vmap(lambda x, u: task.model.simulate(x, trainer.to_env(task, u))))
+    sim = jax.jit(jax.vmap(lambda x, u: task.model.simulate(x, task.to_env(u))))
     np.testing.assert_allclose(sim(d.x[:64], d.u[:64]), d.x_next[:64], atol=1e-5)
   if model == "fitted":
     dyn = jax.device_get(state.mb.dynamics)
@@ -167,12 +167,12 @@ def test_true_model_rollout_reproduces_real_steps():
     x0 = spec.state(s)
     real = []
     for _ in range(3):
-      s = task.step(s, u)
+      s = task.step(s, task.to_env(u))
       real.append((s.obs, s.reward))
     out, valid = imagination.rollout(
-        lambda k, x, a, t: spec.simulate(x, a), lambda obs: jnp.broadcast_to(u, (1, 2)), spec,
-        lambda a: a, x0[None], jnp.zeros(1, jnp.int32), key, 3, task.horizon, 0.0,
-        -jnp.ones(2), jnp.ones(2))
+        lambda k, x, a, t: spec.simulate(x, task.to_env(a)),
+        lambda obs: jnp.broadcast_to(u, (1, 2)), task, x0[None], jnp.zeros(1, jnp.int32), key,
+        length=3, noise_std=0.0)
     return real, out, valid
 
   real, out, valid = jax.jit(real_and_imagined)(jax.random.PRNGKey(3))
@@ -180,6 +180,14 @@ def test_true_model_rollout_reproduces_real_steps():
   np.testing.assert_allclose(out.x_next, jnp.stack([o for o, _ in real]), atol=1e-5)
   np.testing.assert_allclose(out.r, jnp.stack([r for _, r in real]), atol=1e-5)
   np.testing.assert_array_equal(out.t, [0, 1, 2])
+
+
+def test_every_model_kind_has_one_implementation():
+  """The config's model kinds and model_based's table agree; "none" is Algorithm 2 off,
+  with no state in TrainState."""
+  assert set(model_based.MODELS) == set(MODELS) - {"none"}
+  tr = trainer.make(config("none"))
+  assert jax.eval_shape(tr.init, jax.random.PRNGKey(0), HParams()).mb is None
 
 
 def test_model_on_a_task_without_a_spec_is_refused():
