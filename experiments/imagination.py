@@ -120,7 +120,7 @@ def load_runs(out, variants) -> dict:
 def summarise(rows_by_variant, out, args) -> None:
   import numpy as np
 
-  from jaxnaf.trainer import paper_metric
+  from jaxnaf.report import paper_metric
 
   os.makedirs(os.path.join(out, "runs"), exist_ok=True)
   table = []

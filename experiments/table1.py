@@ -74,8 +74,7 @@ def load(dirs, budget: float | None = None):
   """
   import numpy as np
 
-  from jaxnaf.sweep import aligned_curve, mean_ci
-  from jaxnaf.trainer import paper_metric
+  from jaxnaf.report import aligned_curve, mean_ci, paper_metric
 
   sweeps = []
   for d in dirs:

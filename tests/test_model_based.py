@@ -3,6 +3,7 @@ NN models on a real (small) task compile once, keep their bookkeeping straight, 
 off on schedule, and the true model reproduces real transitions; iLQG-guided episodes
 (with the fitted model) mix in at the configured rate."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -33,12 +34,13 @@ def config(model):
 class Compiled:
   def __init__(self, cfg):
     self.tr = trainer.make(cfg)
-    self.traces = 0
-
-    def counted(state):
-      self.traces += 1
+    def step(state):
       return self.tr.train_step(state)
-    self.step = jax.jit(counted)
+
+    # chex fails the call that traces the step a second time (a recompile). It counts per
+    # definition site and name, so each instance's step gets a name of its own.
+    step.__name__ = f"train_step_{id(self)}"
+    self.step = jax.jit(chex.assert_max_traces(step, n=1))
     self.init = jax.jit(self.tr.init)
 
 
@@ -57,8 +59,8 @@ def run(request):
 
 def test_compiles_once_even_for_new_hparams(run):
   _, c, _, state, _ = run
+  # A retrace for the new values would fail this call (chex.assert_max_traces).
   c.step(state._replace(hp=HParams(lr=3e-4, noise_scale=0.1, model_lr=1e-4).as_arrays()))
-  assert c.traces == 1
 
 
 def test_bookkeeping(run):

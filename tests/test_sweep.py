@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from tbevents import scalars
 
-from jaxnaf import sweep, trainer
+from jaxnaf import report, sweep, trainer
 from jaxnaf.config import HParams, TrainConfig
 
 
@@ -327,10 +327,10 @@ def test_bad_sweeps_raise(call, needle):
 
 
 def test_mean_ci():
-  m, h = sweep.mean_ci([1.0, 2.0, 3.0])
+  m, h = report.mean_ci([1.0, 2.0, 3.0])
   assert m == 2.0 and h == pytest.approx(4.302653 / np.sqrt(3), rel=1e-5)  # t_{.975, 2}
-  assert sweep.mean_ci([4.0])[0] == 4.0 and np.isnan(sweep.mean_ci([4.0])[1])
-  assert sweep.mean_ci([np.nan, 1.0, 3.0])[0] == 2.0
+  assert report.mean_ci([4.0])[0] == 4.0 and np.isnan(report.mean_ci([4.0])[1])
+  assert report.mean_ci([np.nan, 1.0, 3.0])[0] == 2.0
 
 
 def test_vmapped_and_grouped_members_match_the_loop(swept):

@@ -1,13 +1,14 @@
 """The compiled training step on a real (small) task: compiles once, counts right, is
 deterministic, stores consistent transitions, and evaluates."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import assert_pinned, fingerprint
 
-from jaxnaf import trainer
+from jaxnaf import report, trainer
 from jaxnaf.config import HParams, TrainConfig
 
 
@@ -32,16 +33,17 @@ CONFIGS = {
 
 
 class Compiled:
-  """One trainer per config with a trace counter: the step must trace exactly once."""
+  """One trainer per config whose step may trace only once (chex.assert_max_traces)."""
 
   def __init__(self, cfg):
     self.tr = trainer.make(cfg)
-    self.traces = 0
-
-    def counted(state):
-      self.traces += 1
+    def step(state):
       return self.tr.train_step(state)
-    self.step = jax.jit(counted)
+
+    # chex fails the call that traces the step a second time (a recompile). It counts per
+    # definition site and name, so each instance's step gets a name of its own.
+    step.__name__ = f"train_step_{id(self)}"
+    self.step = jax.jit(chex.assert_max_traces(step, n=1))
     self.init = jax.jit(self.tr.init)
     self.evaluate = jax.jit(self.tr.evaluate)
 
@@ -64,10 +66,8 @@ def test_compiles_once_and_counts(compiled):
   name, c = compiled
   cfg = CONFIGS[name]
   state, ms = _run(c, 0, 3)
-  assert c.traces == 1, "train_step retraced after the first chunk"
   # Other hyperparameter values are traced leaves: still no retrace.
   _run(c, 1, 1, HParams(lr=3e-4, noise_scale=1.0, tau=0.01))
-  assert c.traces == 1, "a new HParams value retraced the step"
   steps = 3 * c.tr.steps_per_chunk
   assert int(state.env_steps) == steps
   assert int(state.replay.size) == steps
@@ -168,6 +168,6 @@ def test_vmapped_step_matches_single():
     ([3, 3, 3], [5, 6, 7], 3, 5),
 ])
 def test_paper_metric(returns, episodes, best, at):
-  b, a = trainer.paper_metric(episodes, returns)
+  b, a = report.paper_metric(episodes, returns)
   assert b == pytest.approx(best)
   assert a == at

@@ -32,7 +32,7 @@ import sys
 import threading
 import time
 
-from jaxnaf import compile_cache, options, runtime, videos
+from jaxnaf import compile_cache, options, report, runtime, videos
 from jaxnaf.config import EVAL_KEY_OFFSET, HParams, TrainConfig
 
 UsageError = runtime.UsageError
@@ -439,10 +439,9 @@ def _check_memory(shapes) -> None:
 
 def summarize(cfg: TrainConfig, m: dict, evals, run_dir: str) -> dict:
   """summary.json's record from the last chunk's metrics `m` and the test history."""
-  from jaxnaf import trainer
 
   eps, steps, rets = zip(*evals)
-  best, at = trainer.paper_metric(eps, rets)
+  best, at = report.paper_metric(eps, rets)
   total = m["updates"] + m["nonfinite"]
   summary = {
       "env": cfg.env, "algo": cfg.algo, "episodes": m["episodes"], "env_steps": m["env_steps"],

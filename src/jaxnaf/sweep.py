@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import math
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
@@ -411,32 +410,9 @@ def _check_members(state, valid, chunk: int, pr: Progress, flag: bool) -> None:
 
 def member_summary(hist: History) -> tuple[np.ndarray, np.ndarray]:
   """Per member: (best test return [N], first episode within 5% of it [N]), the paper's
-  Table 1 metric (`trainer.paper_metric`)."""
-  from jaxnaf.trainer import paper_metric
+  Table 1 metric (`report.paper_metric`)."""
+  from jaxnaf.report import paper_metric
 
   out = [paper_metric(hist.eval_episodes[:, i], hist.test_returns[:, i])
          for i in range(hist.test_returns.shape[1])]
   return np.asarray([o[0] for o in out]), np.asarray([o[1] for o in out])
-
-
-def aligned_curve(runs) -> tuple[np.ndarray, np.ndarray]:
-  """runs: per seed, its [(episodes, test return)] in evaluation order -> (episodes [K], the
-  seeds' mean; test returns [K, seeds]) over the K evaluations every seed has. Seeds are
-  tested at the same env steps, but where episodes end early their episode counts differ."""
-  k = min(len(v) for v in runs)
-  a = np.array([[v[j] for v in runs] for j in range(k)], float)  # [K, seeds, 2]
-  return a[..., 0].mean(1), a[..., 1]
-
-
-def mean_ci(x, confidence: float = 0.95) -> tuple[float, float]:
-  """Mean and the half-width of its Student-t confidence interval (nan for one value)."""
-  x = np.asarray(x, float)
-  x = x[np.isfinite(x)]
-  if x.size == 0:
-    return float("nan"), float("nan")
-  if x.size == 1:
-    return float(x[0]), float("nan")
-  from scipy import stats
-
-  half = stats.t.ppf(0.5 + confidence / 2, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size)
-  return float(x.mean()), float(half)

@@ -28,7 +28,7 @@ import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
-from jaxnaf import cli, compile_cache, options, rundir, runlog, runtime
+from jaxnaf import cli, compile_cache, options, report, rundir, runlog, runtime
 from jaxnaf.config import HParams, TrainConfig, seed_error
 
 PROG = "jaxnaf-sweep"
@@ -502,15 +502,14 @@ def _label_keys(pl: Plan) -> list[str]:
 
 def tabulate(pl: Plan, summary_rows: list[dict]) -> list[dict]:
   """Per (program, setting): mean and 95% CI over seeds, best mean test return first."""
-  from jaxnaf import sweep
 
   groups: dict = {}
   for r in summary_rows:
     groups.setdefault((r["program"], r["setting"]), []).append(r)
   out = []
   for (p_i, s_i), rows in groups.items():
-    b, bh = sweep.mean_ci([r["best_test_return"] for r in rows])
-    e, eh = sweep.mean_ci([r["episodes_to_within_5pct_of_best"] for r in rows])
+    b, bh = report.mean_ci([r["best_test_return"] for r in rows])
+    e, eh = report.mean_ci([r["episodes_to_within_5pct_of_best"] for r in rows])
     res = {k: rows[0][k] for k in _label_keys(pl)}
     res.update(program=p_i, setting=s_i, seeds=len(rows),
                diverged=sum(r.get("diverged_at_chunk", "") != "" for r in rows),
@@ -592,7 +591,7 @@ def plot(path, pl, eval_rows, results, top: int = 10):
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
-  from jaxnaf.sweep import aligned_curve
+  from jaxnaf.report import aligned_curve
 
   keys = _label_keys(pl)
   fig, ax = plt.subplots(figsize=(7, 4.5))

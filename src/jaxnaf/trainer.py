@@ -295,21 +295,3 @@ def make_evaluate(cfg: TrainConfig, task: envs.Task, learner: Learner):
     return dict(returns=total, q=q, running=running, goal=goal, success=success)
 
   return evaluate, record
-
-
-def paper_metric(episodes, test_returns, tolerance: float = 0.05):
-  """(best test return, first episode within `tolerance` of it) - the paper's Table 1.
-
-  "Within 5%" means a return >= best - 0.05 |best| (sign-safe for negative rewards).
-  episodes, test_returns: [K] sequences in evaluation order.
-  """
-  import numpy as np
-
-  ep = np.asarray(episodes, float)
-  ret = np.asarray(test_returns, float)
-  ok = np.isfinite(ret)
-  if not ok.any():
-    return float("nan"), float("nan")
-  best = float(np.max(ret[ok]))
-  within = ok & (ret >= best - tolerance * abs(best))
-  return best, float(ep[np.argmax(within)])

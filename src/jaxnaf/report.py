@@ -1,0 +1,53 @@
+"""How results are summarised, in one place: the paper's metric, the confidence interval
+over seeds, and seeds' test curves on common evaluations, for jaxnaf-train's summary.json,
+jaxnaf-sweep's results and experiments/table1.py's tables.
+
+The interval is the 95% Student-t interval of the mean over seeds (n - 1 degrees of
+freedom): with 3 to 5 seeds the normal 1.96 would be 54% to 29% narrower.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def paper_metric(episodes, test_returns, tolerance: float = 0.05):
+  """(best test return, first episode within `tolerance` of it) - the paper's Table 1.
+
+  "Within 5%" means a return >= best - 0.05 |best| (sign-safe for negative rewards).
+  episodes, test_returns: [K] sequences in evaluation order.
+  """
+  ep = np.asarray(episodes, float)
+  ret = np.asarray(test_returns, float)
+  ok = np.isfinite(ret)
+  if not ok.any():
+    return float("nan"), float("nan")
+  best = float(np.max(ret[ok]))
+  within = ok & (ret >= best - tolerance * abs(best))
+  return best, float(ep[np.argmax(within)])
+
+
+def mean_ci(x, confidence: float = 0.95) -> tuple[float, float]:
+  """(mean, half-width of its Student-t confidence interval over the finite values of x):
+  the interval every table reports (nan half-width for one value)."""
+  x = np.asarray(x, float)
+  x = x[np.isfinite(x)]
+  if x.size == 0:
+    return float("nan"), float("nan")
+  if x.size == 1:
+    return float(x[0]), float("nan")
+  from scipy import stats
+
+  half = stats.t.ppf(0.5 + confidence / 2, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size)
+  return float(x.mean()), float(half)
+
+
+def aligned_curve(runs) -> tuple[np.ndarray, np.ndarray]:
+  """runs: per seed, its [(episodes, test return)] in evaluation order -> (episodes [K], the
+  seeds' mean; test returns [K, seeds]) over the K evaluations every seed has. Seeds are
+  tested at the same env steps, but where episodes end early their episode counts differ."""
+  k = min(len(v) for v in runs)
+  a = np.array([[v[j] for v in runs] for j in range(k)], float)  # [K, seeds, 2]
+  return a[..., 0].mean(1), a[..., 1]
