@@ -250,17 +250,24 @@ def list_envs() -> None:
 
 def run(args, cfg: TrainConfig, hp: HParams) -> int:
   """Trains (with args.resume: continues) one run; returns the exit code."""
-  from jaxnaf import rundir
-
   run_dir = args.resume or args.run_dir or os.path.join(
       "runs", f"{cfg.env}-{cfg.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
-  # From here on a signal ends the run at a chunk boundary; one writer per run directory.
-  with StopSignals() as stop, rundir.claim(run_dir) as claim:
+  return in_run_dir("jaxnaf-train", run_dir,
+                    lambda stop: _train(args, cfg, hp, stop, run_dir))
+
+
+def in_run_dir(prog: str, run_dir: str, body) -> int:
+  """body(stop) -> exit code, owning `run_dir` (`rundir.claim`) with SIGINT / SIGTERM
+  deferred to the next chunk boundary (`StopSignals`); bad input (a ValueError) leaves no
+  empty run directory behind."""
+  from jaxnaf import rundir
+
+  with StopSignals(prog) as stop, rundir.claim(run_dir) as claim:
     stop.hint = "; no checkpoint was written"
     try:
-      return _train(args, cfg, hp, stop, run_dir)
+      return body(stop)
     except ValueError:
-      claim.release_if_empty()  # bad input leaves no empty run directory behind
+      claim.release_if_empty()
       raise
 
 

@@ -235,13 +235,7 @@ def run(args, pl: Plan, argv: list[str]) -> int:
   cfg0 = pl.configs[0]
   run_dir = args.run_dir or os.path.join(
       "runs", f"sweep-{cfg0.env}-{cfg0.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
-  with cli.StopSignals(PROG) as stop, rundir.claim(run_dir) as claim:
-    stop.hint = "; no checkpoint was written"
-    try:
-      return _sweep(args, pl, argv, run_dir, stop)
-    except ValueError:
-      claim.release_if_empty()  # bad input leaves no empty run directory behind
-      raise
+  return cli.in_run_dir(PROG, run_dir, lambda stop: _sweep(args, pl, argv, run_dir, stop))
 
 
 def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:
