@@ -114,11 +114,8 @@ def save(mngr, step: int, state, config: dict, hparams: dict, progress: dict) ->
     mngr.wait_until_finished()
   except Exception as e:  # tensorstore reports I/O errors as ValueError with the OS code
     import re
-    import shutil
 
-    for d in os.listdir(str(mngr.directory)):  # the half-written step frees its space
-      if d.startswith(f"{step}.orbax-checkpoint-tmp"):
-        shutil.rmtree(os.path.join(str(mngr.directory), d), ignore_errors=True)
+    _remove_partial(mngr, step)  # the half-written step frees its space
     code = re.search(r"os_error_code='?(\d+)", str(e))
     err = int(code.group(1)) if code else getattr(e, "errno", None)
     why = os.strerror(err) if err else f"{type(e).__name__}: {_one_line(e)}"
@@ -126,6 +123,23 @@ def save(mngr, step: int, state, config: dict, hparams: dict, progress: dict) ->
     raise WriteError(err or 0, f"checkpoint {path(mngr, step)} could not be written ({why}); "
                      + (f"the latest checkpoint is {path(mngr, max(prev))}, intact" if prev
                         else "no checkpoint was written before it")) from None
+
+
+def _remove_partial(mngr, step: int, patience_s: float = 2.0) -> None:
+  """Removes the temporary directory of a failed save of `step`. Tensorstore's writer
+  threads may still add files to it for a moment after the error surfaced, recreating
+  it: remove it until it stays gone (at most `patience_s`)."""
+  import shutil
+  import time
+
+  where = str(mngr.directory)
+  for _ in range(int(patience_s / 0.1)):
+    left = [d for d in os.listdir(where) if d.startswith(f"{step}.orbax-checkpoint-tmp")]
+    if not left:  # gone, also a pause after the last removal
+      return
+    for d in left:
+      shutil.rmtree(os.path.join(where, d), ignore_errors=True)
+    time.sleep(0.1)
 
 
 def read_meta(mngr, step: int) -> dict:

@@ -277,12 +277,10 @@ DIVERGED_FRACTION = 0.1
 
 
 def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals, run_dir: str) -> int:
-  import jax
-  import numpy as np
-
-  from jaxnaf import checkpoint, rundir, trainer
+  """Checks the run directory (and with --resume the checkpoint, before building
+  anything: a mismatch or a finished run is quick), then trains the run's chunks."""
+  from jaxnaf import checkpoint, rundir
   from jaxnaf.envs import catalog
-  from jaxnaf.runlog import RunLogger
 
   resume = bool(args.resume)
   rundir.remove_stale_tmp(checkpoint.directory(run_dir))  # saves a killed process left
@@ -294,13 +292,10 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals, run_dir: str)
     raise UsageError(f"resume: no checkpoint in {checkpoint.directory(run_dir)}")
   episodes = cfg.episodes or catalog.default_episodes(cfg.env)
   n_chunks = math.ceil(episodes / cfg.episodes_per_chunk)
-  key = jax.random.PRNGKey(cfg.seed)
-  static, hparams = dataclasses.asdict(cfg), {k: float(v) for k, v in hp._asdict().items()}
-  # The driver's progress, checkpointed with the state: metrics.csv holds `chunk` rows.
-  progress = {"chunk": 0, "next_eval": 0, "evals": [], "wall_s": 0.0}
-  mngr = checkpoint.LazyManager(run_dir, keep=args.keep_checkpoints)
-  if resume:  # checked before building anything: a mismatch or a finished run is quick
-    meta = _resume_meta(mngr, saved_steps[-1], static, hparams, progress)
+  session = _Session(args, cfg, hp, stop, run_dir, n_chunks)
+  if resume:
+    meta = _resume_meta(session.mngr, saved_steps[-1], session.static, session.hparams,
+                        session.progress)
     done = meta["progress"]["chunk"]
     if done > n_chunks:
       raise UsageError(f"episodes: {run_dir} has trained {done * cfg.episodes_per_chunk} "
@@ -308,101 +303,159 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals, run_dir: str)
                        f"be extended)")
     if done == n_chunks:
       return _complete(cfg, run_dir, meta["progress"])
-  tr = trainer.make(cfg)
-  T = tr.task.horizon
-  if resume:
-    template = jax.eval_shape(tr.init, key, hp)
-    _check_memory(template)
-    # A corrupt checkpoint's late library callbacks print tracebacks: see quiet_stderr.
-    with runtime.quiet_stderr(stay_on=(checkpoint.CheckpointError,)):
-      state, meta = checkpoint.restore(mngr, saved_steps[-1], template, static, hparams)
-    progress = meta["progress"]
-  chunk = progress["chunk"]
-  if resume:
-    stop.hint = _resume_hint(mngr, chunk, run_dir)
-  log = RunLogger(run_dir, cfg, hp, quiet=args.quiet, total_steps=n_chunks * tr.steps_per_chunk,
-                  resume_rows=chunk if resume else None,
-                  completed_steps=chunk * tr.steps_per_chunk,
-                  run_options={k: getattr(args, k) for k in RUN_OPTIONS})
-  log.info(f"{cfg.env} ({tr.task.backend}, T={T}, obs {tr.task.obs_size}, act "
-           f"{tr.task.action_size}) {cfg.algo}: {n_chunks * cfg.episodes_per_chunk} episodes "
-           f"of {T} steps -> {run_dir}" + (f" (resumed at chunk {chunk})" if resume else ""))
+  return session.run(saved_steps[-1] if resume else None)
 
-  t0 = time.perf_counter()
-  with compile_cache.Watch() as cached:
-    if not resume:
-      lowered = jax.jit(tr.init).lower(key, hp)
-      _check_memory(lowered.out_info)
-      state = lowered.compile()(key, hp)
-    step, pending_evaluate = compile_fns(tr, state)
-    recorder = videos.Recorder(tr, _shapes(state), run_dir, args.video_every, log.info) \
-        if args.video_every else None
-  # init and the step; the test episodes compile in the background
-  log.info(f"compiled in {time.perf_counter() - t0:.1f} s{cached.suffix()}")
-  evaluate = None
-  eval_key = jax.random.PRNGKey(cfg.seed + EVAL_KEY_OFFSET)
 
-  evals = [tuple(e) for e in progress["evals"]]  # (episodes, env_steps, test return)
-  next_eval = progress["next_eval"]
-  t_start = time.perf_counter() - progress["wall_s"]  # wall_s counts every session's training
+class _Session:
+  """One process's share of a run: build, restore or init, compile, then chunk by chunk
+  train, guard, test, log and checkpoint until the run ends or a signal stops it.
 
-  def save(chunks_done):
-    # A failed write (a full disk) prints asyncio tracebacks from tensorstore's threads
-    # before and after it raises: the one error line is all that reaches the terminal.
-    with runtime.quiet_stderr(stay_on=(OSError,)):
-      checkpoint.save(mngr, chunks_done, state, static, hparams, {
-          "chunk": chunks_done, "next_eval": next_eval, "evals": evals,
-          "wall_s": time.perf_counter() - t_start})
-    stop.hint = _resume_hint(mngr, chunks_done, run_dir)
+  `progress` is the driver's record checkpointed with the state (metrics.csv holds
+  `chunk` rows; `evals` the test history; `wall_s` every session's training time)."""
 
-  m = None
-  while chunk < n_chunks and stop.signum is None:
-    state, m = step(state)
+  def __init__(self, args, cfg: TrainConfig, hp: HParams, stop: StopSignals, run_dir: str,
+               n_chunks: int):
+    from jaxnaf import checkpoint
+
+    self.args, self.cfg, self.hp, self.stop, self.run_dir = args, cfg, hp, stop, run_dir
+    self.n_chunks = n_chunks
+    self.static = dataclasses.asdict(cfg)
+    self.hparams = {k: float(v) for k, v in hp._asdict().items()}
+    self.progress = {"chunk": 0, "next_eval": 0, "evals": [], "wall_s": 0.0}
+    self.mngr = checkpoint.LazyManager(run_dir, keep=args.keep_checkpoints)
+
+  def run(self, restore_step: int | None) -> int:
+    import jax
+
+    from jaxnaf import checkpoint, trainer
+    from jaxnaf.runlog import RunLogger
+
+    cfg, args = self.cfg, self.args
+    key = jax.random.PRNGKey(cfg.seed)
+    self.tr = tr = trainer.make(cfg)
+    state = None
+    if restore_step is not None:
+      template = jax.eval_shape(tr.init, key, self.hp)
+      _check_memory(template)
+      # A corrupt checkpoint's late library callbacks print tracebacks: see quiet_stderr.
+      with runtime.quiet_stderr(stay_on=(checkpoint.CheckpointError,)):
+        state, meta = checkpoint.restore(self.mngr, restore_step, template, self.static,
+                                         self.hparams)
+      self.progress = meta["progress"]
+      self.stop.hint = _resume_hint(self.mngr, self.progress["chunk"], self.run_dir)
+    chunk, T = self.progress["chunk"], tr.task.horizon
+    self.log = RunLogger(self.run_dir, cfg, self.hp, quiet=args.quiet,
+                         total_steps=self.n_chunks * tr.steps_per_chunk,
+                         resume_rows=chunk if state is not None else None,
+                         completed_steps=chunk * tr.steps_per_chunk,
+                         run_options={k: getattr(args, k) for k in RUN_OPTIONS})
+    self.log.info(f"{cfg.env} ({tr.task.backend}, T={T}, obs {tr.task.obs_size}, act "
+                  f"{tr.task.action_size}) {cfg.algo}: {self.n_chunks * cfg.episodes_per_chunk}"
+                  f" episodes of {T} steps -> {self.run_dir}"
+                  + (f" (resumed at chunk {chunk})" if state is not None else ""))
+    state = self._compile(key, state)
+    return self._chunks(state)
+
+  def _compile(self, key, state):
+    """init (a fresh run) and the step; the test episodes compile in the background."""
+    import jax
+
+    t0 = time.perf_counter()
+    with compile_cache.Watch() as cached:
+      if state is None:
+        lowered = jax.jit(self.tr.init).lower(key, self.hp)
+        _check_memory(lowered.out_info)
+        state = lowered.compile()(key, self.hp)
+      self.step, self.pending_evaluate = compile_fns(self.tr, state)
+      self.recorder = videos.Recorder(self.tr, _shapes(state), self.run_dir,
+                                      self.args.video_every, self.log.info) \
+          if self.args.video_every else None
+    self.log.info(f"compiled in {time.perf_counter() - t0:.1f} s{cached.suffix()}")
+    return state
+
+  def _chunks(self, state) -> int:
+    """The chunk loop, the final checkpoint, and the run's end (or its stop)."""
+    self.evaluate = None
+    self.evals = [tuple(e) for e in self.progress["evals"]]  # (episodes, env_steps, return)
+    self.next_eval = self.progress["next_eval"]
+    # wall_s counts every session's training
+    self.t_start = time.perf_counter() - self.progress["wall_s"]
+    chunk, m, every = self.progress["chunk"], None, self.args.checkpoint_every
+    while chunk < self.n_chunks and self.stop.signum is None:
+      state, m = self._chunk(state, chunk)
+      chunk += 1
+      if every and chunk % every == 0 and chunk < self.n_chunks:
+        self._save(state, chunk)
+    if chunk not in self.mngr.all_steps():
+      self._save(state, chunk)  # the final checkpoint: the end, or the chunk a signal let finish
+    if self.recorder is not None:
+      self.recorder.finish()
+    if chunk < self.n_chunks:
+      self.log.close()
+      name = signal.Signals(self.stop.signum).name
+      print(f"jaxnaf-train: stopped by {name} after chunk {chunk} of {self.n_chunks}"
+            f"{self.stop.hint}", file=sys.stderr, flush=True)
+      return 128 + self.stop.signum
+    summary = summarize(self.cfg, m, self.evals, self.run_dir)
+    self.log.finish(summary, self.evals)
+    return _verdict(summary)
+
+  def _chunk(self, state, chunk: int):
+    """One compiled chunk, the non-finite guard, the tests due, the log row."""
+    import jax
+
+    from jaxnaf import checkpoint
+
+    state, m = self.step(state)
     try:
       checkpoint.check_finite(state)
     except checkpoint.NonFiniteError as e:
-      log.close()
-      last = mngr.latest_step()
+      self.log.close()
+      last = self.mngr.latest_step()
       raise checkpoint.NonFiniteError(
           f"{e} after chunk {chunk + 1}; not saved; last good checkpoint: "
-          + (checkpoint.path(mngr, last) if last is not None else "none")) from None
+          + (checkpoint.path(self.mngr, last) if last is not None else "none")) from None
     m = {k: float(v) for k, v in jax.device_get(m).items()}
-    done_eps = (chunk + 1) * cfg.episodes_per_chunk
-    if done_eps >= next_eval or chunk == n_chunks - 1:
-      if evaluate is None:  # waiting on its compile is not training time
-        wait = time.perf_counter()
-        evaluate = pending_evaluate.result()
-        t_start += time.perf_counter() - wait
-      test_key = jax.random.fold_in(eval_key, chunk)
-      test = np.asarray(evaluate(state, test_key))
-      m["test_return"] = float(test.mean())
-      evals.append((m["episodes"], m["env_steps"], m["test_return"]))
-      if recorder is not None:
-        recorder.after_test(len(evals), state, test_key, m["episodes"])
-      if done_eps >= next_eval:  # the extra test at the end leaves the schedule as it is
-        next_eval = done_eps + cfg.eval_every
+    done_eps = (chunk + 1) * self.cfg.episodes_per_chunk
+    if done_eps >= self.next_eval or chunk == self.n_chunks - 1:
+      self._test(state, chunk, m)
+      if done_eps >= self.next_eval:  # the extra test at the end leaves the schedule as is
+        self.next_eval = done_eps + self.cfg.eval_every
     if m["nonfinite"] > 0 and not all(map(math.isfinite, (m["loss"], m["q"]))):
-      log.info(f"warning: non-finite loss at chunk {chunk}")
-    elapsed = time.perf_counter() - t_start
+      self.log.info(f"warning: non-finite loss at chunk {chunk}")
+    elapsed = time.perf_counter() - self.t_start
     m["wall_s"] = elapsed
     m["env_steps_per_s"] = m["env_steps"] / elapsed
-    log.chunk(m)
-    chunk += 1
-    if args.checkpoint_every and chunk % args.checkpoint_every == 0 and chunk < n_chunks:
-      save(chunk)
-  if chunk not in mngr.all_steps():
-    save(chunk)  # the final checkpoint: the end, or the chunk a signal let finish
-  if recorder is not None:
-    recorder.finish()
-  if chunk < n_chunks:
-    log.close()
-    name = signal.Signals(stop.signum).name
-    print(f"jaxnaf-train: stopped by {name} after chunk {chunk} of {n_chunks}{stop.hint}",
-          file=sys.stderr, flush=True)
-    return 128 + stop.signum
-  summary = summarize(cfg, m, evals, run_dir)
-  log.finish(summary, evals)
-  return _verdict(summary)
+    self.log.chunk(m)
+    return state, m
+
+  def _test(self, state, chunk: int, m: dict) -> None:
+    """The test episodes after `chunk`, from PRNGKey(seed + EVAL_KEY_OFFSET) folded with
+    the chunk; m gets test_return."""
+    import jax
+    import numpy as np
+
+    if self.evaluate is None:  # waiting on its compile is not training time
+      wait = time.perf_counter()
+      self.evaluate = self.pending_evaluate.result()
+      self.t_start += time.perf_counter() - wait
+    test_key = jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed + EVAL_KEY_OFFSET), chunk)
+    test = np.asarray(self.evaluate(state, test_key))
+    m["test_return"] = float(test.mean())
+    self.evals.append((m["episodes"], m["env_steps"], m["test_return"]))
+    if self.recorder is not None:
+      self.recorder.after_test(len(self.evals), state, test_key, m["episodes"])
+
+  def _save(self, state, chunks_done: int) -> None:
+    from jaxnaf import checkpoint
+
+    # A failed write (a full disk) prints asyncio tracebacks from tensorstore's threads
+    # before and after it raises: the one error line is all that reaches the terminal.
+    with runtime.quiet_stderr(stay_on=(OSError,)):
+      checkpoint.save(self.mngr, chunks_done, state, self.static, self.hparams, {
+          "chunk": chunks_done, "next_eval": self.next_eval, "evals": self.evals,
+          "wall_s": time.perf_counter() - self.t_start})
+    self.stop.hint = _resume_hint(self.mngr, chunks_done, self.run_dir)
 
 
 def _resume_hint(mngr, step: int, run_dir: str) -> str:
