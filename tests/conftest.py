@@ -59,15 +59,16 @@ def pytest_configure(config):
 # in collection order (pyproject turns off its reordering by test count), so the long
 # files start first and the short ones fill in at the end: longest-first scheduling, which
 # keeps one worker from starting a long file while the other runs out of work.
-# test_envs.py goes after test_suite.py: it checks the suite tasks' rollouts too
-# (tests/rollouts.py), which test_suite.py has computed by then, instead of one worker
-# waiting on the other's. A file missing here runs after these, in collection order.
+# test_envs.py (255 s in that run) is ranked after test_sweep.py so that it starts once
+# test_suite.py is done: it checks the suite tasks' rollouts too (tests/rollouts.py),
+# which test_suite.py has computed by then, instead of one worker waiting on the other's.
+# A file missing here runs after these, in collection order.
 FILE_SECONDS = {
-    "test_suite.py": 192, "test_model_based.py": 129, "test_sweep.py": 103,
-    "test_sweep_resume.py": 100, "test_envs.py": 100, "test_reliability.py": 79, "test_eval.py": 68,
-    "test_compile_cache.py": 65, "test_trainer.py": 62, "test_checkpoint.py": 53,
-    "test_naf.py": 43, "test_cli.py": 32, "test_ddpg.py": 18, "test_dynamics.py": 13,
-    "test_models.py": 8, "test_ilqg.py": 7, "test_exploration.py": 5,
+    "test_suite.py": 294, "test_model_based.py": 169, "test_sweep.py": 159,
+    "test_envs.py": 150, "test_sweep_resume.py": 100, "test_reliability.py": 103,
+    "test_eval.py": 95, "test_compile_cache.py": 91, "test_trainer.py": 85,
+    "test_checkpoint.py": 57, "test_naf.py": 44, "test_cli.py": 38, "test_dynamics.py": 20,
+    "test_ddpg.py": 16, "test_ilqg.py": 9, "test_exploration.py": 6, "test_replay.py": 4,
 }
 
 

@@ -90,17 +90,18 @@ def test_resume_in_a_new_process_equals_the_uninterrupted_sweep(runs):
     b = open(d / "stopped" / name).read()
     assert a == b, name
   assert json.load(open(d / "stopped" / "sweep.json"))["status"] == "complete"
-  # A complete sweep resumed again only says so.
-  out, _ = _finish(_start("--resume", str(d / "stopped")))
-  assert "is complete" in out
 
 
-def test_a_run_directory_holding_a_sweep_is_refused(runs):
+def test_a_complete_or_present_sweep_is_not_run_again(runs, capsys):
+  """In-process: each of these ends before anything is built."""
   d, _, _ = runs
-  _, err = _finish(_start(*ARGS, *LRS, "--run-dir", str(d / "stopped")), rc=2)
-  assert f"run-dir: {d / 'stopped'} already holds a sweep; continue it with --resume" in err
-  _, err = _finish(_start("--resume", str(d / "stopped"), "--lr", "1e-4"), rc=2)
-  assert "resume: --lr: a resumed sweep keeps the command in" in err, err
+  assert sweep_cli.main(["--resume", str(d / "full")]) == 0
+  assert "is complete" in capsys.readouterr().out
+  assert sweep_cli.main([*ARGS, *LRS, "--threads", "auto", "--run-dir", str(d / "full")]) == 2
+  err = capsys.readouterr().err
+  assert f"run-dir: {d / 'full'} already holds a sweep; continue it with --resume" in err
+  assert sweep_cli.main(["--resume", str(d / "full"), "--lr", "1e-4"]) == 2
+  assert "resume: --lr: a resumed sweep keeps the command in" in capsys.readouterr().err
 
 
 def test_a_diverging_member_is_flagged_and_the_others_kept(runs):
