@@ -121,19 +121,35 @@ def claim(run_dir: str) -> Claim:
   return Claim(run_dir, created)
 
 
-def write_json(path: str, obj) -> None:
-  """`obj` as indented JSON at `path`, atomically (temporary file, fsync, rename)."""
+def write_atomically(path: str, write) -> None:
+  """write(tmp) fills a temporary file beside `path`, which is then fsynced and renamed
+  over `path`: a crash leaves the old file or the new one, never half of either."""
   tmp = f"{path}.tmp-{os.getpid()}"
   try:
-    with open(tmp, "w") as f:
-      json.dump(obj, f, indent=2)
-      f.flush()
+    write(tmp)
+    with open(tmp, "rb+") as f:
       os.fsync(f.fileno())
     os.replace(tmp, path)
   except BaseException:
     if os.path.exists(tmp):
       os.remove(tmp)
     raise
+
+
+def write_json(path: str, obj) -> None:
+  """`obj` as indented JSON at `path`, atomically."""
+  def write(tmp):
+    with open(tmp, "w") as f:
+      json.dump(obj, f, indent=2)
+  write_atomically(path, write)
+
+
+def write_text(path: str, text: str) -> None:
+  """`text` at `path`, atomically."""
+  def write(tmp):
+    with open(tmp, "w", newline="") as f:
+      f.write(text)
+  write_atomically(path, write)
 
 
 def remove_stale_tmp(checkpoint_dir: str) -> list[str]:

@@ -234,7 +234,6 @@ def plot(run_dir: str, evals) -> None:
   ax.legend()
   ax.grid(alpha=0.3)
   fig.tight_layout()
-  tmp = os.path.join(run_dir, f".curve-{os.getpid()}.png")
-  fig.savefig(tmp, dpi=110)
+  rundir.write_atomically(os.path.join(run_dir, "curve.png"),
+                          lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
   plt.close(fig)
-  os.replace(tmp, os.path.join(run_dir, "curve.png"))

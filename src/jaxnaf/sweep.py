@@ -177,6 +177,12 @@ class Sweep(NamedTuple):
   def devices(self) -> int:
     return 1 if self.mesh is None else self.mesh.devices.size
 
+  def place(self, state: TrainState) -> TrainState:
+    """A state (e.g. restored from a checkpoint) laid out as `init()` lays it out."""
+    if self.mesh is None:
+      return state
+    return jax.device_put(state, NamedSharding(self.mesh, PartitionSpec(SWEEP_AXIS)))
+
 
 def default_member_batch(n_per_device: int, platform: str | None = None) -> int:
   """"auto" member batch: 1 (a loop) on CPU, all of a device's members on accelerators."""

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import io
 import json
 import math
 import os
@@ -308,6 +309,8 @@ def _program_dir(run_dir: str, p_i: int) -> str:
 def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict) -> bool:
   """Trains (or continues, or with a finished checkpoint reads back) program p_i and adds
   its rows; False when a signal stopped it (its checkpoint and rows so far are kept)."""
+  import jax
+
   from jaxnaf import checkpoint, sweep, trainer
 
   args, pl, members = ctx.args, ctx.pl, ctx.members
@@ -340,8 +343,9 @@ def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict) -> bool:
                                           else f"looped {sw.member_batch} at a time"))
   pr, state = sweep.Progress(), None
   if meta is not None:  # a stopped program: its state and progress, exactly
-    state, meta = checkpoint.restore(mngr, saved[-1], _template(sw), static, hparams)
-    state = _place(sw, state)
+    state, meta = checkpoint.restore(mngr, saved[-1], jax.eval_shape(sw.init), static,
+                                     hparams)
+    state = sw.place(state)
     pr = sweep.Progress.from_json(meta["progress"]["sweep"])
     ctx.say(f"{tag}: resumed at chunk {pr.chunk} of {ctx.n_chunks}")
   t_prog = time.perf_counter()
@@ -349,12 +353,12 @@ def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict) -> bool:
   with compile_cache.Watch() as cached:
     sw.compile(state)
   compile_s = time.perf_counter() - t_prog
+  record = {"compile_s": compile_s, "compile_from_cache": cached.all_cached}
   board = runlog.SweepBoard(ctx.run_dir, p_i, members.n,
                             purge_step=pr.chunk * tr.steps_per_chunk if pr.chunk else None)
   on_chunk = _progress_bar(ctx, tag, board)
 
   def save(st, progress, ended):
-    record = {"compile_s": compile_s, "compile_from_cache": cached.all_cached}
     with runtime.quiet_stderr(stay_on=(OSError,)):
       checkpoint.save(mngr, progress.chunk, st, static, hparams,
                       {"sweep": progress.to_json(), "ended": ended, "record": record})
@@ -376,7 +380,6 @@ def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict) -> bool:
   stopped = ctx.stop.signum is not None and chunks_done < ctx.n_chunks
   if args.save_params and not stopped:  # mu(x)'s parameters and batch-norm moments
     _save_params(ctx.run_dir, p_i, state, members.n)
-  record = {"compile_s": compile_s, "compile_from_cache": cached.all_cached}
   _add_rows(ctx, p_i, static_label, hist, record, rows, sw=sw)
   prog = rows["programs"][-1]
   if chunks_done < ctx.n_chunks and not stopped:
@@ -392,24 +395,6 @@ def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict) -> bool:
 def _members_record(pl: Plan) -> dict:
   """The 'hparams' a sweep program's checkpoint is written under: every member's."""
   return {"settings": [h._asdict() for h in pl.settings], "seeds": pl.seeds}
-
-
-def _template(sw):
-  import jax
-
-  return jax.eval_shape(sw.init)
-
-
-def _place(sw, state):
-  """A restored state laid out as `sw.init()` lays it (sharded over the sweep's mesh)."""
-  import jax
-  from jax.sharding import NamedSharding, PartitionSpec
-
-  from jaxnaf import sweep
-
-  if sw.mesh is None:
-    return state
-  return jax.device_put(state, NamedSharding(sw.mesh, PartitionSpec(sweep.SWEEP_AXIS)))
 
 
 def _progress_bar(ctx: Context, tag: str, board):
@@ -533,17 +518,16 @@ def markdown(pl: Plan, results: list[dict]) -> str:
 
 
 def _csv(path, rows):
-  """rows as CSV at `path`, atomically (a temporary file, then a rename)."""
+  """rows as CSV at `path`, atomically."""
   fields = []
   for r in rows:
     fields += [k for k in r if k not in fields]
-  tmp = f"{path}.tmp-{os.getpid()}"
-  with open(tmp, "w", newline="") as f:
-    w = csv.DictWriter(f, fieldnames=fields)
-    w.writeheader()
-    for r in rows:
-      w.writerow({k: r.get(k, "") for k in fields})
-  os.replace(tmp, path)
+  out = io.StringIO(newline="")
+  w = csv.DictWriter(out, fieldnames=fields)
+  w.writeheader()
+  for r in rows:
+    w.writerow({k: r.get(k, "") for k in fields})
+  rundir.write_text(path, out.getvalue())
 
 
 def _record(argv, pl: Plan, programs: list, status: str, vers=None) -> dict:
@@ -564,18 +548,11 @@ def write(run_dir, argv, pl, rows, results, vers, status: str = "complete"):
   for name in ("members", "evals", "summary"):
     _csv(os.path.join(run_dir, f"{name}.csv"), rows[name])
   _csv(os.path.join(run_dir, "results.csv"), results)
-  _atomic_text(os.path.join(run_dir, "results.md"),
-               f"Mean ± 95% CI over {len(pl.seeds)} seeds, best first.\n\n"
-               + markdown(pl, results) + "\n")
+  rundir.write_text(os.path.join(run_dir, "results.md"),
+                    f"Mean ± 95% CI over {len(pl.seeds)} seeds, best first.\n\n"
+                    + markdown(pl, results) + "\n")
   if rows["evals"]:
     plot(os.path.join(run_dir, "curves.png"), pl, rows["evals"], results)
-
-
-def _atomic_text(path: str, text: str) -> None:
-  tmp = f"{path}.tmp-{os.getpid()}"
-  with open(tmp, "w") as f:
-    f.write(text)
-  os.replace(tmp, path)
 
 
 def plot(path, pl, eval_rows, results, top: int = 10):
@@ -603,10 +580,8 @@ def plot(path, pl, eval_rows, results, top: int = 10):
   ax.grid(alpha=0.3)
   ax.legend(fontsize=7)
   fig.tight_layout()
-  tmp = f"{path}.tmp-{os.getpid()}"
-  fig.savefig(tmp, dpi=110, format="png")
+  rundir.write_atomically(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
   plt.close(fig)
-  os.replace(tmp, path)
 
 
 # What a --resume may give beside it: how to run, never what to train.
