@@ -80,7 +80,12 @@ def test_second_run_loads_from_the_cache_and_matches_the_cold_run_bit_for_bit(tm
   assert entries, os.listdir(cache)
   warm = _train(tmp_path, "warm", cache, default_emitters=True)
   assert "(from the compile cache)" in warm, warm
-  assert sorted(f for f in os.listdir(cache) if f.endswith("-cache")) == sorted(entries)
+  # The warm run rewrote none of the cold run's programs (same keys). A helper whose compile
+  # time sits near MIN_COMPILE_S may cross it on a loaded machine and add its own entry.
+  after = {f for f in os.listdir(cache) if f.endswith("-cache")}
+  assert set(entries) <= after, (entries, after)
+  programs = {f.rsplit("-", 2)[0] for f in entries}
+  assert not {f for f in after - set(entries) if f.rsplit("-", 2)[0] in programs}, after
 
   assert _rows(tmp_path / "cold") == _rows(tmp_path / "warm")
   a, _ = checkpoint.read(str(tmp_path / "cold"))
