@@ -29,6 +29,10 @@ CONFIGS = {
     "naf_pinv": TrainConfig(env="inverted_pendulum", horizon=T, buffer_capacity=500,
                             batch_size=16, hidden=(32, 32), updates_per_step=2,
                             eval_episodes=2, exploration="pinv", pinv_start_step=30),
+    # K = 4 envs side by side (the pendulum terminates: per-env resets inside the scan).
+    "naf_k4": TrainConfig(env="inverted_pendulum", horizon=T, buffer_capacity=500,
+                          batch_size=16, hidden=(32, 32), updates_per_step=2,
+                          eval_episodes=2, num_envs=4),
 }
 
 
@@ -68,11 +72,13 @@ def test_compiles_once_and_counts(compiled):
   state, ms = _run(c, 0, 3)
   # Other hyperparameter values are traced leaves: still no retrace.
   _run(c, 1, 1, HParams(lr=3e-4, noise_scale=1.0, tau=0.01))
-  steps = 3 * c.tr.steps_per_chunk
+  steps, K = 3 * c.tr.steps_per_chunk, cfg.num_envs
+  assert steps == 3 * T * K
   assert int(state.env_steps) == steps
-  assert int(state.replay.size) == steps
-  # Updates start once R holds a batch: I per env step from then on.
-  assert int(state.learner.updates) == cfg.updates_per_step * (steps - cfg.batch_size + 1)
+  assert int(state.replay.size) == steps  # K transitions per vector step
+  # Updates start once R holds a batch: I per vector step from then on.
+  first = -(-cfg.batch_size // K)  # the first vector step with a batch in R
+  assert int(state.learner.updates) == cfg.updates_per_step * (steps // K - first + 1)
   assert int(state.learner.nonfinite) == 0
   for m in ms:
     assert all(np.isfinite(v) for k, v in m.items() if k != "train_return"), m
@@ -103,6 +109,9 @@ PINNED = {
         11.05823608, 285.1052685, 0.06705525517, 1.855560793, 130, 7, 38],
     "naf_pinv": [0.04520554841, 1.460833549, 0.005579612218, 0.6985008838, 29.77228398,
         99.65462882, 11.06996134, 284.9759367, 0.06680378318, 1.840474038, 130, 9, 20],
+    # recorded when K envs were added (num_envs = 4): 2 * (80 - 4 + 1) updates, 34 episodes
+    "naf_k4": [0.04431102052, 1.336416027, 0.01150634287, 0.571938379, 29.44167984,
+        99.20924690, 10.91080926, 284.2175844, 0.06750413775, 1.887846999, 154, 34, 16],
 }
 
 
@@ -116,20 +125,28 @@ def test_results_are_pinned(compiled):
 
 
 def test_transitions_are_consistent(compiled):
-  """x' of step i is x of step i+1 within an episode; t counts 0..; episodes restart."""
-  _, c = compiled
+  """Per env: x' of step i is x of step i+1 within an episode; t counts 0..; episodes
+  restart. With K envs, vector step i's transitions are R's slots iK .. iK + K - 1."""
+  name, c = compiled
+  K = CONFIGS[name].num_envs
   state, _ = _run(c, 3, 1)
   n = int(state.replay.size)
   d = jax.device_get(state.replay.data)
-  t, x, x_next, term = d.t[:n], d.x[:n], d.x_next[:n], d.terminal[:n]
-  assert t[0] == 0
-  cont = (t[1:] == t[:-1] + 1)
-  ended = (term[:-1] > 0) | (t[:-1] == T - 1)
-  np.testing.assert_array_equal(cont, ~ended)  # a new episode starts exactly after an end
-  np.testing.assert_allclose(x[1:][cont], x_next[:-1][cont])
-  assert np.all(t < T)
-  # The pendulum falls under random early policies: terminations are recorded.
-  assert term.sum() >= 1
+  ends = 0
+  for j in range(K):
+    t, x, x_next, term = (a[:n][j::K] for a in (d.t, d.x, d.x_next, d.terminal))
+    assert t[0] == 0
+    cont = (t[1:] == t[:-1] + 1)
+    ended = (term[:-1] > 0) | (t[:-1] == T - 1)
+    np.testing.assert_array_equal(cont, ~ended)  # a new episode starts exactly after an end
+    np.testing.assert_allclose(x[1:][cont], x_next[:-1][cont])
+    assert np.all(t < T)
+    # The pendulum falls under random early policies: terminations are recorded.
+    assert term.sum() >= 1
+    ends += int(np.sum((term > 0) | (t == T - 1)))
+  assert int(state.episodes) == ends  # every env's episodes count
+  if K > 1:  # the envs start from different states and act on noise of their own
+    assert not np.allclose(d.x[0], d.x[1]) and not np.allclose(d.u[K], d.u[K + 1])
   # Stored actions are normalised to [-1, 1]; to_env maps them onto the actuator range.
   assert np.all(np.abs(d.u[:n]) <= 1.0)
   np.testing.assert_allclose(c.tr.task.to_env(-np.ones(1)), c.tr.task.action_low)
@@ -147,9 +164,11 @@ def test_evaluate_deterministic_policy(compiled):
   assert np.all((r1 >= 1) & (r1 <= T))
 
 
-def test_vmapped_step_matches_single():
-  """Two sweep members under vmap equal two single runs (same seeds, hparams)."""
-  c = Compiled(CONFIGS["naf"])
+@pytest.mark.parametrize("name", ["naf", "naf_k4"])
+def test_vmapped_step_matches_single(name):
+  """Two sweep members under vmap equal two single runs (same seeds, hparams), one env
+  per member or K."""
+  c = Compiled(CONFIGS[name])
   hps = [HParams(lr=1e-3), HParams(lr=1e-2, noise_scale=0.1)]
   keys = [jax.random.PRNGKey(11), jax.random.PRNGKey(12)]
   batched = jax.jit(jax.vmap(c.tr.init))(jnp.stack(keys),

@@ -57,6 +57,7 @@ def config(args):
   return TrainConfig(env=args.env, backend=args.backend, algo=args.algo, horizon=args.horizon,
                      buffer_capacity=args.buffer, batch_size=args.batch_size,
                      updates_per_step=args.updates_per_step, shared_trunk=args.shared_trunk,
+                     num_envs=args.num_envs,
                      hidden=tuple(args.hidden), model=args.model,
                      rollout_length=args.rollout_length,
                      refit_episodes=args.refit_episodes).validate()
@@ -75,7 +76,8 @@ def _measure(args) -> dict:
   task = tr.task
   hp = HParams()
   out = {"config": {k: getattr(cfg, k) for k in ("env", "backend", "algo", "horizon",
-                                                  "batch_size", "updates_per_step",
+                                                  "num_envs", "batch_size",
+                                                  "updates_per_step",
                                                   "shared_trunk", "hidden", "model",
                                                   "rollout_length", "refit_episodes")},
          "steps_per_chunk": tr.steps_per_chunk}
@@ -115,16 +117,19 @@ def _measure(args) -> dict:
     out["updates_per_env_step"] = per_chunk / tr.steps_per_chunk
     out["imagined_per_env_step"] = float(holder[0].mb.imagined) / float(holder[0].env_steps)
 
-  n_env = tr.steps_per_chunk
+  n_env, envs_ = tr.steps_per_chunk, trainer.PerEnv(cfg.num_envs)
 
   @jax.jit
-  def env_scan(env_state, key):
-    def f(s, k):
+  def env_scan(env_state, key):  # the K envs side by side, as train_step steps them
+    def one(s, k):
       u = jax.random.uniform(k, (task.action_size,), minval=task.action_low,
                              maxval=task.action_high)
-      return task.step(s, u), ()
-    return jax.lax.scan(f, env_state, jax.random.split(key, n_env))[0].obs
-  env_state = task.reset(jax.random.PRNGKey(1))
+      return task.step(s, u)
+
+    def f(s, k):
+      return envs_.map(one)(s, envs_.keys(k)), ()
+    return jax.lax.scan(f, env_state, jax.random.split(key, n_env // envs_.k))[0].obs
+  env_state = envs_.map(task.reset)(envs_.keys(jax.random.PRNGKey(1)))
   jax.block_until_ready(env_scan(env_state, jax.random.PRNGKey(2)))
   out["env_steps_per_s"] = n_env / timed(env_scan, env_state, jax.random.PRNGKey(2))
 
@@ -323,6 +328,8 @@ def main(argv=None) -> int:
   p.add_argument("--algo", default="naf", choices=["naf", "ddpg"])
   p.add_argument("--horizon", type=int, default=200,
                  help="env steps per timed chunk (and episode length T)")
+  p.add_argument("--num-envs", type=int, default=1,
+                 help="K envs stepped side by side (vmapped) in the training step")
   p.add_argument("--batch-size", type=int, default=64)
   p.add_argument("--updates-per-step", type=int, default=5)
   p.add_argument("--hidden", type=int, nargs="+", default=[200, 200])

@@ -291,14 +291,14 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals, run_dir: str)
   if resume and not saved_steps:
     raise UsageError(f"resume: no checkpoint in {checkpoint.directory(run_dir)}")
   episodes = cfg.episodes or catalog.default_episodes(cfg.env)
-  n_chunks = math.ceil(episodes / cfg.episodes_per_chunk)
+  n_chunks = math.ceil(episodes / cfg.chunk_episodes)
   session = _Session(args, cfg, hp, stop, run_dir, n_chunks)
   if resume:
     meta = _resume_meta(session.mngr, saved_steps[-1], session.static, session.hparams,
                         session.progress)
     done = meta["progress"]["chunk"]
     if done > n_chunks:
-      raise UsageError(f"episodes: {run_dir} has trained {done * cfg.episodes_per_chunk} "
+      raise UsageError(f"episodes: {run_dir} has trained {done * cfg.chunk_episodes} "
                        f"episodes; --episodes {episodes} is fewer (a resumed run can only "
                        f"be extended)")
     if done == n_chunks:
@@ -350,7 +350,7 @@ class _Session:
                          completed_steps=chunk * tr.steps_per_chunk,
                          run_options={k: getattr(args, k) for k in RUN_OPTIONS})
     self.log.info(f"{cfg.env} ({tr.task.backend}, T={T}, obs {tr.task.obs_size}, act "
-                  f"{tr.task.action_size}) {cfg.algo}: {self.n_chunks * cfg.episodes_per_chunk}"
+                  f"{tr.task.action_size}) {cfg.algo}: {self.n_chunks * cfg.chunk_episodes}"
                   f" episodes of {T} steps -> {self.run_dir}"
                   + (f" (resumed at chunk {chunk})" if state is not None else ""))
     state = self._compile(key, state)
@@ -416,7 +416,7 @@ class _Session:
           f"{e} after chunk {chunk + 1}; not saved; last good checkpoint: "
           + (checkpoint.path(self.mngr, last) if last is not None else "none")) from None
     m = {k: float(v) for k, v in jax.device_get(m).items()}
-    done_eps = (chunk + 1) * self.cfg.episodes_per_chunk
+    done_eps = (chunk + 1) * self.cfg.chunk_episodes
     if done_eps >= self.next_eval or chunk == self.n_chunks - 1:
       self._test(state, chunk, m)
       if done_eps >= self.next_eval:  # the extra test at the end leaves the schedule as is
@@ -540,7 +540,7 @@ def _complete(cfg: TrainConfig, run_dir: str, progress: dict) -> int:
   from jaxnaf import runlog
 
   print(f"jaxnaf-train: {run_dir} is complete ({progress['chunk']} chunks of "
-        f"{cfg.episodes_per_chunk} episodes); a larger --episodes extends it", flush=True)
+        f"{cfg.chunk_episodes} episodes); a larger --episodes extends it", flush=True)
   path = os.path.join(run_dir, "summary.json")
   if os.path.exists(path) and os.path.exists(os.path.join(run_dir, "curve.png")):
     try:

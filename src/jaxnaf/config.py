@@ -42,7 +42,8 @@ class TrainConfig:
   backend: str = "mjx"
   horizon: int = 0  # T; 0 = the task's default
   episodes: int = 0  # training length in episodes of T steps; 0 = the task's default
-  episodes_per_chunk: int = 1  # one compiled train_step runs this many * T env steps
+  episodes_per_chunk: int = 1  # one compiled train_step runs this many * T vector steps
+  num_envs: int = 1  # K environments stepped in parallel (vmapped); 1 = the paper
   buffer_capacity: int = 1_000_000  # replay R (DDPG's 1e6)
   batch_size: int = 64
   updates_per_step: int = 5  # I, for NAF and DDPG alike
@@ -94,8 +95,8 @@ class TrainConfig:
     for f in ("horizon", "episodes", "min_replay", "pinv_start_step"):
       if getattr(self, f) < 0:
         bad(f, f"must be >= 0, got {getattr(self, f)}")
-    for f in ("episodes_per_chunk", "buffer_capacity", "batch_size", "updates_per_step",
-              "eval_every", "eval_episodes"):
+    for f in ("episodes_per_chunk", "num_envs", "buffer_capacity", "batch_size",
+              "updates_per_step", "eval_every", "eval_episodes"):
       if getattr(self, f) < 1:
         bad(f, f"must be >= 1, got {getattr(self, f)}")
     for f in ("buffer_capacity", "fictional_capacity", "model_buffer", "batch_size"):
@@ -110,6 +111,12 @@ class TrainConfig:
     if self.batch_size > self.buffer_capacity:
       bad("batch_size", f"{self.batch_size} is larger than buffer_capacity "
           f"{self.buffer_capacity}: no batch could ever be sampled")
+    if self.num_envs > self.buffer_capacity:
+      bad("num_envs", f"{self.num_envs} transitions per vector step exceed buffer_capacity "
+          f"{self.buffer_capacity}")
+    if self.num_envs > 1 and self.model != "none":
+      bad("num_envs", "Algorithm 2 (--model) runs one environment; several envs need "
+          "--model none")
     if self.min_replay > self.buffer_capacity:
       bad("min_replay", f"{self.min_replay} exceeds buffer_capacity {self.buffer_capacity}")
     if self.min_replay and self.min_replay < self.batch_size:
@@ -147,6 +154,11 @@ class TrainConfig:
     if self.shared_trunk and self.algo != "naf":
       bad("shared_trunk", "applies to NAF's V, mu and L heads only")
     return self
+
+  @property
+  def chunk_episodes(self) -> int:
+    """Episodes of T steps one train_step runs: episodes_per_chunk per env, K envs."""
+    return self.episodes_per_chunk * self.num_envs
 
   @property
   def rollouts(self) -> int:

@@ -30,11 +30,14 @@ OPTIONS: dict[str, Option] = {
     "horizon": Option("episode length T in env steps (0 = the task's default)"),
     "episodes": Option("training length in episodes of T env steps (0 = a per-task "
                        "default)"),
-    "episodes_per_chunk": Option("episodes per compiled train_step call (progress/logging "
-                                 "grain)"),
+    "episodes_per_chunk": Option("episodes per env per compiled train_step call "
+                                 "(progress/logging grain)"),
+    "num_envs": Option("K: environments stepped in parallel (vmapped) inside the compiled "
+                       "step; each vector step stores K transitions and runs I updates "
+                       "(1 = the paper)"),
     "buffer_capacity": Option("replay buffer R capacity (transitions)"),
     "batch_size": Option("minibatch size"),
-    "updates_per_step": Option("I: gradient updates per env step"),
+    "updates_per_step": Option("I: gradient updates per (vector) env step"),
     "min_replay": Option("transitions in R before the first update (0 = batch size)"),
     "hidden": Option("hidden layer widths of every net, e.g. 200,200"),
     "batch_norm": Option("batch normalisation on the nets' inputs and hidden layers"),

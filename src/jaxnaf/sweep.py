@@ -373,7 +373,7 @@ def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
     if check_finite:
       _check_members(state, valid, chunk, pr, check_finite == "flag")
     m = {k: np.asarray(v)[valid] for k, v in jax.device_get(m).items()}
-    done_eps = (chunk + 1) * cfg.episodes_per_chunk
+    done_eps = (chunk + 1) * cfg.chunk_episodes
     test = None
     out_of_time = (time_limit_s is not None
                    and time.perf_counter() - t_start >= time_limit_s)

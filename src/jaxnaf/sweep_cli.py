@@ -253,11 +253,11 @@ def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:
   if not args.resume:
     rundir.write_json(os.path.join(run_dir, "sweep.json"), _record(argv, pl, [], "running"))
   cfg0 = pl.configs[0]
-  n_chunks = math.ceil(pl.episodes / cfg0.episodes_per_chunk)
+  n_chunks = math.ceil(pl.episodes / cfg0.chunk_episodes)
   members = sweep.members(pl.settings, pl.seeds)
   devs = jax.devices()
   print(f"{PROG}: {len(pl.settings)} settings x {len(pl.seeds)} seeds = {members.n} members "
-        f"per program, {n_chunks * cfg0.episodes_per_chunk} episodes each, on {len(devs)} "
+        f"per program, {n_chunks * cfg0.chunk_episodes} episodes each, on {len(devs)} "
         f"{devs[0].platform} device(s)", flush=True)
   if len(pl.configs) > 1:
     print(f"{PROG}: {len(pl.configs)} compiled programs, run one after another (static "

@@ -3,13 +3,18 @@
 `make(cfg)` returns a `Trainer` of pure functions closed over the static config:
 
     init(key, hp) -> TrainState
-    train_step(TrainState) -> (TrainState, metrics)   # episodes_per_chunk * T env steps
+    train_step(TrainState) -> (TrainState, metrics)   # episodes_per_chunk * T vector steps
     evaluate(TrainState, key) -> returns [eval_episodes]  # deterministic mu(x)
 
 Everything that changes lives in `TrainState` (HParams included), so
 `jax.jit(jax.vmap(train_step))` runs a sweep. Episodes last T steps or end earlier where
 the task terminates; the env resets inside the scan (no host round trip), and a chunk is a
 fixed number of env steps, so the program's shape never depends on episode lengths.
+
+With cfg.num_envs = K > 1, K environments step side by side (vmapped; their states,
+noise, step and return counters carry a leading [K] axis): each vector step stores K
+transitions in R and runs I updates, and every env's episodes count. K = 1 is the paper's
+program, one env, with unbatched state.
 
 The step is Algorithm 1 (NAF, or DDPG) with calls into Algorithm 2 (`model_based.py`)
 where the paper puts them: the behaviour of an iLQG episode, after each env step the
@@ -39,10 +44,12 @@ from jaxnaf.replay import Transition
 class TrainState(NamedTuple):
   learner: LearnerState
   replay: replay.ReplayState  # R (actions normalised to [-1, 1])
+  # Per env (a leading [K] axis on each leaf when num_envs K > 1):
   env_state: Any  # brax State of the episode in progress
   noise: exploration.NoiseState
-  t: jax.Array  # shape=(), int32: step within the current episode
-  episode_return: jax.Array  # shape=(): return so far of the current episode
+  t: jax.Array  # shape=() or [K], int32: step within the current episode
+  episode_return: jax.Array  # shape=() or [K]: return so far of the current episode
+  # Totals over the envs:
   env_steps: jax.Array  # shape=(), int32
   episodes: jax.Array  # shape=(), int32: completed training episodes
   key: jax.Array
@@ -70,10 +77,28 @@ class StepOut(NamedTuple):
   """What one env step reports; the scans stack it."""
 
   metrics: dict  # the I updates' mean metrics, and 'updated': 1.0 where they ran
-  end: jax.Array  # [] bool: the episode ended at this step
-  ret: jax.Array  # [] the episode's return so far
-  r: jax.Array  # [] r_t
-  k_reset: jax.Array  # the key `episode_end` resets the env with
+  end: jax.Array  # [] or [K] bool: the episode ended at this step
+  ret: jax.Array  # [] or [K]: the episode's return so far
+  r: jax.Array  # [] or [K]: r_t
+  k_reset: jax.Array  # the key `episode_end` resets the env(s) with
+
+
+class PerEnv(NamedTuple):
+  """How a function of one env's state serves num_envs K of them: `map(f, *in_axes)` is f
+  itself at K = 1 (the paper's program, unchanged) and its vmap otherwise; `keys(key)`
+  is one key per env; `lead` the shape of a per-env scalar."""
+
+  k: int
+
+  @property
+  def lead(self) -> tuple[int, ...]:
+    return () if self.k == 1 else (self.k,)
+
+  def map(self, f: Callable, in_axes=0) -> Callable:
+    return f if self.k == 1 else jax.vmap(f, in_axes=in_axes)
+
+  def keys(self, key: jax.Array) -> jax.Array:
+    return key if self.k == 1 else jax.random.split(key, self.k)
 
 
 def make_learner(cfg: TrainConfig, task: envs.Task) -> Learner:
@@ -101,15 +126,17 @@ def make(cfg: TrainConfig, episode_scan: bool | None = None) -> Trainer:
   return Trainer(
       cfg=cfg, task=task, learner=learner, init=make_init(cfg, task, learner, alg2),
       train_step=make_train_step(cfg, task, env_step, episode_end, alg2, by_episode),
-      evaluate=evaluate, steps_per_chunk=cfg.episodes_per_chunk * task.horizon,
+      evaluate=evaluate, steps_per_chunk=cfg.chunk_episodes * task.horizon,
       record=record)
 
 
 def make_init(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: ModelBased):
   """init(key, hp) -> TrainState."""
 
+  envs_ = PerEnv(cfg.num_envs)
+
   def init(key: jax.Array, hp: HParams) -> TrainState:
-    """Fresh learner, empty R, the first episode reset; Algorithm 2's state (or None)."""
+    """Fresh learner, empty R, the first episode(s) reset; Algorithm 2's state (or None)."""
     k_learner, k_env, key = jax.random.split(key, 3)
     # The model gets a key of its own, so turning it on leaves the other draws unchanged.
     k_model = jax.random.fold_in(key, 7)
@@ -117,10 +144,11 @@ def make_init(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: ModelBa
         learner=learner.init(k_learner),
         replay=replay.init(cfg.buffer_capacity,
                            replay.zero_transition(task.obs_size, task.action_size)),
-        env_state=task.reset(k_env),
-        noise=exploration.init(task.action_size),
-        t=jnp.zeros((), jnp.int32),
-        episode_return=jnp.zeros(()),
+        env_state=envs_.map(task.reset)(envs_.keys(k_env)),
+        noise=jax.tree.map(lambda a: jnp.broadcast_to(a, envs_.lead + a.shape),
+                           exploration.init(task.action_size)),
+        t=jnp.zeros(envs_.lead, jnp.int32),
+        episode_return=jnp.zeros(envs_.lead),
         env_steps=jnp.zeros((), jnp.int32),
         episodes=jnp.zeros((), jnp.int32),
         key=key,
@@ -132,22 +160,23 @@ def make_init(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: ModelBa
 
 
 def make_behaviour(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: ModelBased):
-  """behaviour(state, key) -> (u_t [du] normalised, noise state)."""
+  """behaviour(state, env_state, noise, t, key) -> (u_t [du] normalised, noise state), for
+  one env (`env_state`, `noise`, `t` that env's)."""
   low, high = -jnp.ones(task.action_size), jnp.ones(task.action_size)
 
-  def behaviour(state: TrainState, key):
+  def behaviour(state: TrainState, env_state, noise: exploration.NoiseState, t, key):
     """u_t = mu(x_t) + noise (the exploration rule), clipped to the action bounds; in an
     iLQG episode of Algorithm 2, the controller's action instead. -> (u [du], noise)."""
-    x = state.env_state.obs[None]
+    x = env_state.obs[None]
     if cfg.exploration == "pinv":
       mu, l_mat = learner.policy_and_l(state.learner, x)
       use_pinv = state.env_steps >= cfg.pinv_start_step
-      n, noise = exploration.step("pinv", state.noise, key, state.hp, l_mat[0], use_pinv)
+      n, noise = exploration.step("pinv", noise, key, state.hp, l_mat[0], use_pinv)
     else:
       mu = learner.policy(state.learner, x)
-      n, noise = exploration.step(cfg.exploration, state.noise, key, state.hp)
+      n, noise = exploration.step(cfg.exploration, noise, key, state.hp)
     u = exploration.act(mu[0], n, state.hp.noise_scale, low, high)
-    return alg2.act(state.mb, key, state.env_state, state.t, u), noise
+    return alg2.act(state.mb, key, env_state, t, u), noise
 
   return behaviour
 
@@ -155,7 +184,19 @@ def make_behaviour(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mo
 def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: ModelBased):
   """(env_step, episode_end): one env step, and the work where an episode ends."""
   T = task.horizon
+  envs_ = PerEnv(cfg.num_envs)
   behaviour = make_behaviour(cfg, task, learner, alg2)
+
+  def act(state: TrainState, env_state, noise, t, key):
+    """One env's action and step: (u [du], noise, next env state)."""
+    u, noise = behaviour(state, env_state, noise, t, key)
+    return u, noise, task.step(env_state, task.to_env(u))
+
+  act_all = envs_.map(act, in_axes=(None, 0, 0, 0, 0))
+  store = replay.add if envs_.k == 1 else replay.add_batch
+  # Where an episode ends its env's noise restarts from zero.
+  restart = envs_.map(lambda end, noise: jax.tree.map(
+      lambda a: jnp.where(end, jnp.zeros_like(a), a), noise))
   updates = functools.partial(minibatch_updates, learner, n=cfg.updates_per_step,
                               batch_size=cfg.batch_size)
 
@@ -165,16 +206,16 @@ def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mod
     return learner_state, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
   def env_step(state: TrainState, _) -> tuple[TrainState, StepOut]:
-    """Act, step the env, store in R, I updates from R. The env is never reset here: that,
-    and the end-of-episode work, is `episode_end`'s, with this step's k_reset."""
+    """Act, step the env(s), store in R, I updates from R. No env is reset here: that, and
+    the end-of-episode work, is `episode_end`'s, with this step's k_reset."""
     key, k_noise, k_update, k_reset = jax.random.split(state.key, 4)
     x = state.env_state.obs
-    u, noise = behaviour(state, k_noise)
-    nxt = task.step(state.env_state, task.to_env(u))
-    terminal = nxt.done if task.terminates else jnp.zeros(())
+    u, noise, nxt = act_all(state, state.env_state, state.noise, state.t,
+                            envs_.keys(k_noise))
+    terminal = nxt.done if task.terminates else jnp.zeros(envs_.lead)
     t_next = state.t + 1
     end = (terminal > 0) | (t_next >= T)
-    buffer = replay.add(state.replay, Transition(x, u, nxt.reward, nxt.obs, terminal, state.t))
+    buffer = store(state.replay, Transition(x, u, nxt.reward, nxt.obs, terminal, state.t))
     # Algorithm 2 draws from a key of its own, so turning it on leaves these draws as they
     # are. Its per-step work (B, the model, imagination) precedes this step's updates.
     k_mb, k_fictional = jax.random.split(jax.random.fold_in(k_update, 1))
@@ -188,9 +229,10 @@ def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mod
     ret = state.episode_return + nxt.reward
     state = state._replace(
         learner=learner_state, replay=buffer, env_state=nxt,
-        noise=jax.tree.map(lambda a: jnp.where(end, jnp.zeros_like(a), a), noise),
+        noise=restart(end, noise),
         t=jnp.where(end, 0, t_next), episode_return=jnp.where(end, 0.0, ret),
-        env_steps=state.env_steps + 1, episodes=state.episodes + end.astype(jnp.int32),
+        env_steps=state.env_steps + envs_.k,
+        episodes=state.episodes + jnp.sum(end.astype(jnp.int32)),
         key=key, mb=mb)
     out = StepOut(metrics={**m, "updated": ready.astype(jnp.float32)}, end=end, ret=ret,
                   r=nxt.reward, k_reset=k_reset)
@@ -198,14 +240,16 @@ def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mod
 
   def episode_end(state: TrainState, k_reset, end=None) -> TrainState:
     """Where an episode ends: Algorithm 2's end-of-episode work (every n-th episode the
-    refit and iLQG step, the next episode's behaviour), and the env resets. end: [] bool,
-    or None at the last step of a fixed-length episode, which always ends there."""
+    refit and iLQG step, the next episode's behaviour), and the env resets. end: [] (or
+    [K]) bool, or None at the last step of fixed-length episodes, which all end there."""
     ended = jnp.ones((), bool) if end is None else end
     mb = alg2.end_episode(state.mb, k_reset, ended, state.episodes, state.learner, state.hp)
+    keys = envs_.keys(k_reset)
     if end is None:
-      env_state = task.reset(k_reset)
-    else:
-      env_state = jax.lax.cond(end, lambda: task.reset(k_reset), lambda: state.env_state)
+      env_state = envs_.map(task.reset)(keys)
+    else:  # under vmap (K > 1) the cond is a select: every env's reset is computed
+      env_state = envs_.map(lambda e, k, s: jax.lax.cond(e, lambda: task.reset(k), lambda: s))(
+          end, keys, state.env_state)
     return state._replace(env_state=env_state, mb=mb)
 
   return env_step, episode_end
@@ -213,8 +257,8 @@ def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mod
 
 def make_train_step(cfg: TrainConfig, task: envs.Task, env_step: Callable,
                     episode_end: Callable, alg2: ModelBased, by_episode: bool):
-  """train_step(state) -> (state, metrics): a chunk of episodes_per_chunk * T env steps,
-  scanned by episode (by_episode) or by step."""
+  """train_step(state) -> (state, metrics): a chunk of episodes_per_chunk * T vector steps
+  (times num_envs env steps), scanned by episode (by_episode) or by step."""
   T = task.horizon
 
   def flat_step(state: TrainState, _):
@@ -232,7 +276,8 @@ def make_train_step(cfg: TrainConfig, task: envs.Task, env_step: Callable,
     return episode_end(state, out.k_reset[-1]), out
 
   def train_step(state: TrainState):
-    """Runs steps_per_chunk env steps; returns the new state and chunk metrics."""
+    """Runs steps_per_chunk env steps (episodes_per_chunk * T vector steps); returns the new
+    state and chunk metrics."""
     if by_episode:  # every episode is T steps and a chunk is whole episodes
       state, out = jax.lax.scan(episode, state, None, length=cfg.episodes_per_chunk)
       out = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), out)
@@ -244,8 +289,9 @@ def make_train_step(cfg: TrainConfig, task: envs.Task, env_step: Callable,
 
 
 def chunk_metrics(state: TrainState, out: StepOut) -> dict:
-  """Means over a chunk's steps ([N] each in `out`): update metrics over the steps that
-  updated, the return of the episodes that ended, the counters at its end."""
+  """Means over a chunk's steps ([N] each in `out`, [N, K] with K envs): update metrics
+  over the steps that updated, the return of the episodes that ended, the counters at its
+  end."""
   m, end = out.metrics, out.end
   n_upd = jnp.maximum(jnp.sum(m["updated"]), 1.0)
   n_end = jnp.sum(end)
