@@ -89,27 +89,33 @@ def test_tiny_run_writes_run_directory(tmp_path):
     assert events[key] == pytest.approx(v, rel=1e-6, abs=1e-30), key
 
 
-def test_num_envs_run_counts_every_env_and_resumes_bit_for_bit(tmp_path, capsys):
-  """--num-envs 2: a chunk is one 20-step episode in each env (40 env steps); 4 episodes
-  saved and resumed to 8 end where 8 uninterrupted episodes end, bit for bit."""
+def test_num_envs_and_time_limit_runs_resume_bit_for_bit(tmp_path, capsys):
+  """--num-envs 2: a chunk is one 20-step episode in each env (40 env steps). A run that
+  --time-limit stops after its first chunk (tested there, said so), resumed without the
+  limit, ends where the uninterrupted run ends, bit for bit, with the same metrics.csv."""
   from jaxnaf import checkpoint
 
-  args = [*TINY, "--num-envs", "2", "--threads", "auto"]
+  args = [*TINY, "--num-envs", "2", "--episodes", "8", "--threads", "auto"]
   ref, part = tmp_path / "ref", tmp_path / "part"
   # Brax broadcasts implicitly (conftest sets "raise"); process-wide, since an in-process
   # run traces its test episodes on a background thread.
   before = jax.config.jax_numpy_rank_promotion
   jax.config.update("jax_numpy_rank_promotion", "allow")
   try:
-    assert cli.main([*args, "--episodes", "8", "--run-dir", str(ref)]) == 0
-    assert cli.main([*args, "--episodes", "4", "--run-dir", str(part)]) == 0
-    assert cli.main(["--resume", str(part), "--episodes", "8", "--quiet", "--threads",
+    assert cli.main([*args, "--run-dir", str(ref)]) == 0
+    assert cli.main([*args, "--time-limit", "1e-9", "--run-dir", str(part)]) == 0
+    stopped = json.loads((part / "summary.json").read_text())
+    assert "time limit: 1e-09 min of training reached after chunk 1 of 4" in (
+        capsys.readouterr().out)
+    assert cli.main(["--resume", str(part), "--time-limit", "0", "--quiet", "--threads",
                      "auto"]) == 0
   finally:
     jax.config.update("jax_numpy_rank_promotion", before)
-  summary = json.loads((ref / "summary.json").read_text())
-  assert summary["env_steps"] == 160 and len((ref / "metrics.csv").read_text().splitlines()) == 5
   capsys.readouterr()
+  assert stopped["stopped_at_time_limit"] and stopped["env_steps"] == 40
+  summary = json.loads((ref / "summary.json").read_text())
+  assert summary["env_steps"] == 160 and not summary["stopped_at_time_limit"]
+  assert not json.loads((part / "summary.json").read_text())["stopped_at_time_limit"]
   a, _ = checkpoint.read(str(ref))
   b, _ = checkpoint.read(str(part))
   assert a.keys() == b.keys() and a[".env_steps"] == 160
@@ -118,8 +124,4 @@ def test_num_envs_run_counts_every_env_and_resumes_bit_for_bit(tmp_path, capsys)
   wall = ("wall_s", "env_steps_per_s")
   rows = [[{k: v for k, v in r.items() if k not in wall}
            for r in csv.DictReader(open(d / "metrics.csv", newline=""))] for d in (ref, part)]
-  assert float(rows[0][-1]["env_steps"]) == 160 and rows[0][-1]["test_return"]
-  # The 4-episode run tested at its end (chunk 2) as well; the rest is the same.
-  assert rows[0][1]["test_return"] == "" != rows[1][1]["test_return"]
-  rows[1][1]["test_return"] = ""
-  assert rows[0] == rows[1]
+  assert len(rows[0]) == 4 and rows[0] == rows[1]

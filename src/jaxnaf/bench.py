@@ -57,7 +57,7 @@ def config(args):
   return TrainConfig(env=args.env, backend=args.backend, algo=args.algo, horizon=args.horizon,
                      buffer_capacity=args.buffer, batch_size=args.batch_size,
                      updates_per_step=args.updates_per_step, shared_trunk=args.shared_trunk,
-                     num_envs=args.num_envs,
+                     num_envs=int(args.num_envs.split(",")[0]),
                      hidden=tuple(args.hidden), model=args.model,
                      rollout_length=args.rollout_length,
                      refit_episodes=args.refit_episodes).validate()
@@ -328,8 +328,9 @@ def main(argv=None) -> int:
   p.add_argument("--algo", default="naf", choices=["naf", "ddpg"])
   p.add_argument("--horizon", type=int, default=200,
                  help="env steps per timed chunk (and episode length T)")
-  p.add_argument("--num-envs", type=int, default=1,
-                 help="K envs stepped side by side (vmapped) in the training step")
+  p.add_argument("--num-envs", default="1",
+                 help="K envs stepped side by side (vmapped) in the training step; a comma "
+                      "list (1,8,32) measures each K in its own process")
   p.add_argument("--batch-size", type=int, default=64)
   p.add_argument("--updates-per-step", type=int, default=5)
   p.add_argument("--hidden", type=int, nargs="+", default=[200, 200])
@@ -359,7 +360,13 @@ def main(argv=None) -> int:
   p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
   try:
     args = p.parse_args(argv)
-    config(args)
+    ks = args.num_envs.split(",")
+    for k in ks:
+      if not k.isdigit():
+        raise UsageError(f"num-envs: expected positive integers such as 1,8,32, got {k!r}")
+      args.num_envs = k
+      config(args)
+    args.num_envs = ",".join(ks)
   except (ValueError, UsageError) as e:
     print(f"jaxnaf-bench: error: {e}", file=sys.stderr)
     return 2
@@ -385,11 +392,10 @@ def main(argv=None) -> int:
     return 0
 
   results = []
-  for threads in args.threads.split(","):
-    cmd = [sys.executable, "-m", "jaxnaf.bench", "--worker", "--threads", threads] + [
-        a for a in (argv if argv is not None else sys.argv[1:])]
-    # Later --threads wins in argparse: the worker sees this one thread setting.
-    cmd += ["--threads", threads]
+  for threads, k in [(t, k) for k in ks for t in args.threads.split(",")]:
+    # Later options win in argparse: the worker sees this one setting of each.
+    cmd = [sys.executable, "-m", "jaxnaf.bench", "--worker", *argv, "--threads", threads,
+           "--num-envs", k]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("JSON ")]
     if proc.returncode or not line:
@@ -397,7 +403,7 @@ def main(argv=None) -> int:
       return proc.returncode or 1
     res = json.loads(line[-1][5:])
     results.append(res)
-    print(f"threads={threads}: train {res['train_env_steps_per_s']:.0f} env-steps/s "
+    print(f"threads={threads} K={k}: train {res['train_env_steps_per_s']:.0f} env-steps/s "
           f"({res['train_updates_per_s']:.0f} updates/s), env {res['env_steps_per_s']:.0f} "
           f"steps/s, update alone {res['updates_per_s']:.0f}/s, compile "
           f"{res['compile_s']:.1f} s; FLOP ceiling {res['flop_ceiling_env_steps_per_s']:.0f} "

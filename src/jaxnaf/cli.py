@@ -50,7 +50,7 @@ class Parser(argparse.ArgumentParser):
 
 
 # Run options (not part of the program), recorded in config.json and kept by --resume.
-RUN_OPTIONS = ("checkpoint_every", "keep_checkpoints", "video_every")
+RUN_OPTIONS = ("checkpoint_every", "keep_checkpoints", "video_every", "time_limit")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -78,6 +78,11 @@ def build_parser() -> argparse.ArgumentParser:
   run.add_argument("--keep-checkpoints", type=int, default=3, metavar="N",
                    help="checkpoints kept, the latest N (0 = all; --resume keeps the run's "
                         "unless given)")
+  run.add_argument("--time-limit", type=float, default=0.0, metavar="MIN",
+                   help="stop after the first chunk that ends past MIN minutes of training "
+                        "in this process (compiles excluded); that chunk is tested, "
+                        "summary.json says so, and --resume continues for another MIN "
+                        "(0 = no limit)")
   run.add_argument("--video-every", type=int, default=0, metavar="K",
                    help="every K-th test also writes one test episode as an mp4 into "
                         "RUN_DIR/videos/ (rendered on the spare core; 0 = no videos)")
@@ -154,7 +159,7 @@ def resumed_config(args, argv, cfg: TrainConfig, hp: HParams) -> tuple[TrainConf
                      f"in {path}; only --episodes may change")
   extended = {k: getattr(cfg, k) for k in explicit & set(EXTENDABLE)}  # e.g. more episodes
   for name in set(RUN_OPTIONS) - explicit:  # the run's own, unless given again
-    if isinstance(run_options.get(name), int):
+    if isinstance(run_options.get(name), (int, float)):
       setattr(args, name, run_options[name])
   return dataclasses.replace(run_cfg, **extended), run_hp
 
@@ -381,7 +386,8 @@ class _Session:
     # wall_s counts every session's training
     self.t_start = time.perf_counter() - self.progress["wall_s"]
     chunk, m, every = self.progress["chunk"], None, self.args.checkpoint_every
-    while chunk < self.n_chunks and self.stop.signum is None:
+    self.out_of_time, self.session_start = False, time.perf_counter()
+    while chunk < self.n_chunks and self.stop.signum is None and not self.out_of_time:
       state, m = self._chunk(state, chunk)
       chunk += 1
       if every and chunk % every == 0 and chunk < self.n_chunks:
@@ -390,13 +396,18 @@ class _Session:
       self._save(state, chunk)  # the final checkpoint: the end, or the chunk a signal let finish
     if self.recorder is not None:
       self.recorder.finish()
-    if chunk < self.n_chunks:
+    if chunk < self.n_chunks and not self.out_of_time:
       self.log.close()
       name = signal.Signals(self.stop.signum).name
       print(f"jaxnaf-train: stopped by {name} after chunk {chunk} of {self.n_chunks}"
             f"{self.stop.hint}", file=sys.stderr, flush=True)
       return 128 + self.stop.signum
     summary = summarize(self.cfg, m, self.evals, self.run_dir)
+    summary["stopped_at_time_limit"] = self.out_of_time and chunk < self.n_chunks
+    if summary["stopped_at_time_limit"]:
+      self.log.info(f"time limit: {self.args.time_limit:g} min of training reached after "
+                    f"chunk {chunk} of {self.n_chunks}; continue with: jaxnaf-train --resume "
+                    f"{shlex.quote(self.run_dir)} --time-limit MIN")
     self.log.finish(summary, self.evals)
     return _verdict(summary)
 
@@ -417,7 +428,9 @@ class _Session:
           + (checkpoint.path(self.mngr, last) if last is not None else "none")) from None
     m = {k: float(v) for k, v in jax.device_get(m).items()}
     done_eps = (chunk + 1) * self.cfg.chunk_episodes
-    if done_eps >= self.next_eval or chunk == self.n_chunks - 1:
+    limit = self.args.time_limit
+    self.out_of_time = bool(limit) and time.perf_counter() - self.session_start >= 60 * limit
+    if done_eps >= self.next_eval or chunk == self.n_chunks - 1 or self.out_of_time:
       self._test(state, chunk, m)
       if done_eps >= self.next_eval:  # the extra test at the end leaves the schedule as is
         self.next_eval = done_eps + self.cfg.eval_every
@@ -438,7 +451,9 @@ class _Session:
     if self.evaluate is None:  # waiting on its compile is not training time
       wait = time.perf_counter()
       self.evaluate = self.pending_evaluate.result()
-      self.t_start += time.perf_counter() - wait
+      wait = time.perf_counter() - wait
+      self.t_start += wait
+      self.session_start += wait
     test_key = jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed + EVAL_KEY_OFFSET), chunk)
     test = np.asarray(self.evaluate(state, test_key))
     m["test_return"] = float(test.mean())
@@ -568,7 +583,7 @@ def _main(argv) -> int:
     list_envs()
     return 0
   for name in RUN_OPTIONS:
-    if getattr(args, name) < 0:
+    if not getattr(args, name) >= 0:  # NaN too
       raise UsageError(f"{name}: must be >= 0, got {getattr(args, name)}")
   if args.resume:
     from jaxnaf import rundir

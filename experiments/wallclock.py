@@ -1,0 +1,296 @@
+"""Test return against wall-clock minutes and env steps: K parallel envs per learner
+(`--num-envs`) against the paper's one, beside brax's SAC on the same task and machine.
+
+Each run is a process of its own, pinned to one core (jaxnaf-train's default; the peer
+likewise), trained for --minutes of wall-clock (`jaxnaf-train --time-limit`; the peer
+stops at its first evaluation past the limit). Every run directory holds its own record
+(jaxnaf-train's metrics.csv, the peer's evals.csv: wall_s, env_steps, test_return), so
+a run that is already complete is read, not run again, and an interrupted one resumes.
+
+    python experiments/wallclock.py --env ant --configs naf-k1,naf-k8,sac-k8 --seeds 0 \\
+        --minutes 30 --parallel 2 --out experiments/results/wallclock_ant
+
+writes results.md (per config: test return at fixed minutes, minutes to reach fixed
+returns, env-steps/s; mean over seeds, 95% CI where there are several) and curves.png
+(test return against minutes and against env steps) into --out. `--report` only reads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import subprocess
+import sys
+import time
+
+# name -> (learner, flags). The jaxnaf ones are jaxnaf-train options; "sac" is the peer.
+CONFIGS = {
+    "naf-k1": ("naf", ["--num-envs", "1", "--updates-per-step", "5", "--batch-size", "64"]),
+    "naf-k8": ("naf", ["--num-envs", "8", "--updates-per-step", "5", "--batch-size", "64"]),
+    "naf-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size", "128"]),
+    "ddpg-k8": ("ddpg", ["--num-envs", "8", "--updates-per-step", "5", "--batch-size", "64"]),
+    # brax.training.agents.sac: K envs, batch 256, `grad_updates_per_step` per vector step
+    "sac-k8": ("sac", dict(num_envs=8, grad_updates_per_step=5, batch_size=256)),
+    "sac-k32": ("sac", dict(num_envs=32, grad_updates_per_step=8, batch_size=256)),
+}
+EVAL_EPISODES = 5
+EVAL_EVERY_STEPS = 16_000  # env steps between tests, for every config alike
+AT_MINUTES = (10, 20, 30, 60)
+REACH = {"ant": (1500, 2000, 3000), "halfcheetah": (1000, 2000, 4000),
+         "walker2d": (500, 1000, 2000)}
+
+
+def run_dir(out, env, name, seed) -> str:
+  return os.path.join(out, env, name, f"seed-{seed}")
+
+
+def ours_command(env, name, seed, minutes, where) -> list[str]:
+  """jaxnaf-train for `minutes`, tested every EVAL_EVERY_STEPS env steps."""
+  algo, flags = CONFIGS[name]
+  k = int(flags[flags.index("--num-envs") + 1])
+  every = max(1, EVAL_EVERY_STEPS // 1000)  # episodes of T = 1000 steps (all three tasks)
+  if os.path.exists(os.path.join(where, "checkpoints")):
+    return [sys.executable, "-m", "jaxnaf.cli", "--resume", where, "--quiet"]
+  return [sys.executable, "-m", "jaxnaf.cli", "--env", env, "--algo", algo, *flags,
+          "--seed", str(seed), "--episodes", str(100_000 * k), "--time-limit", str(minutes),
+          "--eval-every", str(every), "--eval-episodes", str(EVAL_EPISODES), "--quiet",
+          "--checkpoint-every", "20", "--run-dir", where]
+
+
+def peer_command(env, name, seed, minutes, where) -> list[str]:
+  return [sys.executable, os.path.abspath(__file__), "--peer-worker", "--env", env,
+          "--configs", name, "--seeds", str(seed), "--minutes", str(minutes), "--out", where]
+
+
+def done(where) -> bool:
+  return os.path.exists(os.path.join(where, "summary.json"))
+
+
+def launch(env, name, seed, minutes, out):
+  where = run_dir(out, env, name, seed)
+  os.makedirs(os.path.dirname(where), exist_ok=True)
+  make = peer_command if CONFIGS[name][0] == "sac" else ours_command
+  log = open(where + ".log", "a")
+  return subprocess.Popen(make(env, name, seed, minutes, where), stdout=log,
+                          stderr=subprocess.STDOUT)
+
+
+def run_all(args, names, seeds):
+  """Every (config, seed) not yet done, --parallel at a time (each pins itself to the
+  idlest core)."""
+  todo = [(n, s) for n in names for s in seeds
+          if not done(run_dir(args.out, args.env, n, s))]
+  running = []
+  while todo or running:
+    while todo and len(running) < args.parallel:
+      n, s = todo.pop(0)
+      print(f"wallclock: {args.env} {n} seed {s} for {args.minutes:g} min", flush=True)
+      running.append(((n, s), launch(args.env, n, s, args.minutes, args.out)))
+      time.sleep(5)  # the next one sees this one's pinned core as busy
+    for item in list(running):
+      if item[1].poll() is not None:
+        running.remove(item)
+        if item[1].returncode:
+          print(f"wallclock: {item[0]} exited {item[1].returncode}; see its .log",
+                file=sys.stderr)
+    time.sleep(2)
+
+
+# --- the peer: brax's SAC ------------------------------------------------------------------
+
+
+class _TimeUp(Exception):
+  pass
+
+
+def peer_worker(args) -> int:
+  """brax SAC for --minutes on one pinned core; evals.csv gets (wall_s, env_steps,
+  test_return) at every evaluation, summary.json at the end."""
+  from jaxnaf import runtime
+
+  runtime.configure_threads("1")
+  import jax
+  import numpy as np
+
+  if not hasattr(jax, "device_put_replicated"):  # removed in JAX 0.10; brax 0.14.2 calls it
+    def device_put_replicated(x, devices):
+      """x stacked len(devices) times, one slice per device."""
+      sharding = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(devices), ("d",)),
+                                            jax.sharding.PartitionSpec("d"))
+      return jax.device_put(jax.tree.map(lambda a: np.stack([a] * len(devices)), x),
+                            sharding)
+    jax.device_put_replicated = device_put_replicated
+  from brax import envs
+  from brax.training.agents.sac import train as sac
+
+  (name,), (seed,) = args.configs.split(","), [int(s) for s in args.seeds.split(",")]
+  kw = CONFIGS[name][1]
+  where = args.out
+  os.makedirs(where, exist_ok=True)
+  rows, t0 = [], [None]
+  steps_per_s_guess = 2000  # bounds num_timesteps; the time limit ends the run first
+  total = int(steps_per_s_guess * 60 * args.minutes)
+
+  def progress(step, metrics):
+    now = time.perf_counter()
+    if t0[0] is None:
+      t0[0] = now  # the first call: after compiling and the initial evaluation
+    rows.append({"wall_s": now - t0[0], "env_steps": int(step),
+                 "test_return": float(metrics["eval/episode_reward"])})
+    with open(os.path.join(where, "evals.csv"), "w", newline="") as f:
+      w = csv.DictWriter(f, fieldnames=list(rows[0]))
+      w.writeheader()
+      w.writerows(rows)
+    if now - t0[0] >= 60 * args.minutes:
+      raise _TimeUp
+
+  env = envs.get_environment(args.env, backend="mjx")
+  try:
+    sac.train(environment=env, num_timesteps=total, episode_length=1000,
+              num_evals=max(2, total // EVAL_EVERY_STEPS), num_eval_envs=EVAL_EPISODES,
+              learning_rate=3e-4, discounting=0.99, tau=0.005, reward_scaling=1.0,
+              normalize_observations=True, min_replay_size=8192, max_replay_size=1_000_000,
+              seed=seed, deterministic_eval=True, progress_fn=progress, **kw)
+  except _TimeUp:
+    pass
+  last = rows[-1]
+  with open(os.path.join(where, "summary.json"), "w") as f:
+    json.dump({"config": name, "seed": seed, "wall_s": last["wall_s"],
+               "env_steps": last["env_steps"],
+               "env_steps_per_s": last["env_steps"] / max(last["wall_s"], 1e-9),
+               "best_test_return": max(r["test_return"] for r in rows),
+               "final_test_return": last["test_return"]}, f, indent=2)
+  return 0
+
+
+# --- the report ------------------------------------------------------------------------------
+
+
+def curve(where) -> tuple[list[float], list[float], list[float]] | None:
+  """(minutes, env steps, test return) of one run, or None if it has no test yet."""
+  path = os.path.join(where, "evals.csv")
+  if not os.path.exists(path):  # jaxnaf-train: the test rows of metrics.csv
+    path = os.path.join(where, "metrics.csv")
+  if not os.path.exists(path):
+    return None
+  with open(path, newline="") as f:
+    rows = [r for r in csv.DictReader(f) if r.get("test_return") not in ("", None, "nan")]
+  if not rows:
+    return None
+  return ([float(r["wall_s"]) / 60 for r in rows], [float(r["env_steps"]) for r in rows],
+          [float(r["test_return"]) for r in rows])
+
+
+def at_minute(c, minute) -> float:
+  """The last test return at or before `minute` (NaN where the run had not got there)."""
+  mins, _, rets = c
+  if mins[-1] < minute * 0.98:
+    return float("nan")
+  return [r for m, r in zip(mins, rets) if m <= minute * 1.02][-1]
+
+
+def reach_minute(c, level) -> float:
+  mins, _, rets = c
+  return next((m for m, r in zip(mins, rets) if r >= level), float("nan"))
+
+
+def report(args, names, seeds) -> str:
+  import numpy as np
+
+  from jaxnaf import report as rep
+
+  curves = {n: [c for s in seeds if (c := curve(run_dir(args.out, args.env, n, s)))]
+            for n in names}
+  reach = REACH.get(args.env, ())
+
+  def cell(values):
+    v = np.asarray([x for x in values if np.isfinite(x)])
+    if not len(v):
+      return "-"
+    if len(v) == 1:
+      return f"{v[0]:.0f}" if len(values) == 1 else f"{v[0]:.0f} (1 of {len(values)})"
+    m, h = rep.mean_ci(v)
+    return f"{m:.0f} ± {h:.0f}" + ("" if len(v) == len(values) else f" ({len(v)} of "
+                                                                    f"{len(values)})")
+
+  head = (["config", "seeds", "minutes run", "env-steps/s"]
+          + [f"return at {m} min" for m in AT_MINUTES] + [f"min to {r}" for r in reach]
+          + ["best return"])
+  lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+  for n in names:
+    cs = curves[n]
+    if not cs:
+      continue
+    speed = [c[1][-1] / max(c[0][-1] * 60, 1e-9) for c in cs]
+    lines.append("| " + " | ".join(
+        [n, str(len(cs)), cell([c[0][-1] for c in cs]), cell(speed)]
+        + [cell([at_minute(c, m) for c in cs]) for m in AT_MINUTES]
+        + [cell([reach_minute(c, r) for c in cs]) for r in reach]
+        + [cell([max(c[2]) for c in cs])]) + " |")
+  _plot(args, curves)
+  return "\n".join(lines)
+
+
+def _plot(args, curves):
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  from jaxnaf import rundir
+
+  fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+  for i, (n, cs) in enumerate(curves.items()):
+    for j, c in enumerate(cs):
+      kw = dict(color=f"C{i}", alpha=0.8, label=n if j == 0 else None)
+      axes[0].plot(c[0], c[2], **kw)
+      axes[1].plot(c[1], c[2], **kw)
+  axes[0].set_xlabel("wall-clock minutes (one core each)")
+  axes[1].set_xlabel("env steps")
+  for ax in axes:
+    ax.set_ylabel("test return")
+    ax.grid(alpha=0.3)
+  axes[0].legend()
+  fig.suptitle(f"{args.env}: test return, each seed a line")
+  fig.tight_layout()
+  rundir.write_atomically(os.path.join(args.out, f"curves_{args.env}.png"),
+                          lambda path: fig.savefig(path, dpi=100))
+  plt.close(fig)
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--env", default="ant", choices=sorted(REACH))
+  p.add_argument("--configs", default="naf-k1,naf-k8,sac-k8",
+                 help="comma-separated: " + ", ".join(CONFIGS))
+  p.add_argument("--seeds", default="0")
+  p.add_argument("--minutes", type=float, default=30.0)
+  p.add_argument("--parallel", type=int, default=2, help="runs at a time (one core each)")
+  p.add_argument("--out", default="experiments/results/wallclock")
+  p.add_argument("--report", action="store_true", help="only read the runs and report")
+  p.add_argument("--peer-worker", action="store_true", help=argparse.SUPPRESS)
+  args = p.parse_args(argv)
+  names = args.configs.split(",")
+  for n in names:
+    if n not in CONFIGS:
+      p.error(f"configs: unknown {n!r}; valid: {', '.join(CONFIGS)}")
+  seeds = [int(s) for s in args.seeds.split(",")]
+  if args.peer_worker:
+    return peer_worker(args)
+  if not args.report:
+    run_all(args, names, seeds)
+  table = report(args, names, seeds)
+  text = (f"# {args.env}: test return against wall-clock\n\n"
+          f"`python experiments/wallclock.py {' '.join(argv or sys.argv[1:])}`\n\n{table}\n")
+  os.makedirs(args.out, exist_ok=True)
+  with open(os.path.join(args.out, f"results_{args.env}.md"), "w") as f:
+    f.write(text)
+  print(text)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
