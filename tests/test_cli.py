@@ -28,6 +28,9 @@ def _run(*args, timeout=600):
     (["--batch-size", "128", "--buffer-capacity", "100"], "batch_size: 128 is larger than"),
     (["--exploration", "pinv", "--algo", "ddpg"], "exploration:"),
     (["--threads", "many"], "threads:"),
+    (["--num-envs", "2", "--model", "fitted", "--env", "reacher_single"],
+     "num_envs: Algorithm 2 (--model) runs one environment; several envs need --model none"),
+    (["--time-limit", "nan"], "time_limit: must be >= 0, got nan"),
 ])
 def test_bad_input_is_one_line_exit_2(args, needle):
   p = _run(*args, timeout=120)

@@ -299,10 +299,17 @@ def test_oversized_buffer_is_bad_input_and_leaves_nothing(tmp_path, capsys, capa
   assert not run_dir.exists()
 
 
-def test_bench_bad_env_is_one_line_exit_2(capsys):
-  assert bench.main(["--env", "nope"]) == 2
+@pytest.mark.parametrize("args,needle", [
+    (["--env", "nope"], "env: unknown environment 'nope'"),
+    (["--num-envs", "1,x"], "num-envs: expected positive integers such as 1,8,32, got 'x'"),
+    (["--num-envs", "8,0"], "num_envs: must be >= 1, got 0"),
+    (["--num-envs", "4", "--model", "fitted", "--env", "reacher_single"],
+     "num_envs: Algorithm 2 (--model) runs one environment"),
+])
+def test_bench_bad_input_is_one_line_exit_2(capsys, args, needle):
+  assert bench.main(args) == 2
   (line,) = _lines(capsys.readouterr().err)
-  assert line.startswith("jaxnaf-bench: error: env: unknown environment 'nope'")
+  assert line.startswith(f"jaxnaf-bench: error: {needle}"), line
 
 
 # --- 6. a diverged run says so -----------------------------------------------------------
