@@ -37,7 +37,7 @@ CONFIGS = {
 }
 EVAL_EPISODES = 5
 EVAL_EVERY_STEPS = 16_000  # env steps between tests, for every config alike
-AT_MINUTES = (10, 20, 30, 60)
+AT_MINUTES = (5, 10, 15, 20, 30, 60)  # those up to --minutes are reported
 REACH = {"ant": (1500, 2000, 3000), "halfcheetah": (1000, 2000, 4000),
          "walker2d": (500, 1000, 2000)}
 
@@ -215,9 +215,10 @@ def report(args, names, seeds) -> str:
     return f"{m:.0f} ± {h:.0f}" + ("" if len(v) == len(values) else f" ({len(v)} of "
                                                                     f"{len(values)})")
 
-  head = (["config", "seeds", "minutes run", "env-steps/s"]
-          + [f"return at {m} min" for m in AT_MINUTES] + [f"min to {r}" for r in reach]
-          + ["best return"])
+  at = [m for m in AT_MINUTES if m <= args.minutes]
+  head = (["config", "seeds", "minutes run", "env-steps/s", "first test"]
+          + [f"return at {m} min" for m in at] + [f"min to {r}" for r in reach]
+          + ["best return", "final return"])
   lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
   for n in names:
     cs = curves[n]
@@ -225,10 +226,10 @@ def report(args, names, seeds) -> str:
       continue
     speed = [c[1][-1] / max(c[0][-1] * 60, 1e-9) for c in cs]
     lines.append("| " + " | ".join(
-        [n, str(len(cs)), cell([c[0][-1] for c in cs]), cell(speed)]
-        + [cell([at_minute(c, m) for c in cs]) for m in AT_MINUTES]
+        [n, str(len(cs)), cell([c[0][-1] for c in cs]), cell(speed), cell([c[2][0] for c in cs])]
+        + [cell([at_minute(c, m) for c in cs]) for m in at]
         + [cell([reach_minute(c, r) for c in cs]) for r in reach]
-        + [cell([max(c[2]) for c in cs])]) + " |")
+        + [cell([max(c[2]) for c in cs]), cell([c[2][-1] for c in cs])]) + " |")
   _plot(args, curves)
   return "\n".join(lines)
 
@@ -256,7 +257,7 @@ def _plot(args, curves):
   fig.suptitle(f"{args.env}: test return, each seed a line")
   fig.tight_layout()
   rundir.write_atomically(os.path.join(args.out, f"curves_{args.env}.png"),
-                          lambda path: fig.savefig(path, dpi=100))
+                          lambda path: fig.savefig(path, dpi=100, format="png"))
   plt.close(fig)
 
 
@@ -283,8 +284,13 @@ def main(argv=None) -> int:
   if not args.report:
     run_all(args, names, seeds)
   table = report(args, names, seeds)
+  command = [a for a in (argv if argv is not None else sys.argv[1:]) if a != "--report"]
   text = (f"# {args.env}: test return against wall-clock\n\n"
-          f"`python experiments/wallclock.py {' '.join(argv or sys.argv[1:])}`\n\n{table}\n")
+          f"`python experiments/wallclock.py {' '.join(command)}`\n\n"
+          f"Each run on one core of its own, {args.parallel} at a time; minutes of training "
+          f"(compiles excluded), tests of {EVAL_EPISODES} episodes every "
+          f"~{EVAL_EVERY_STEPS} env steps. 'first test': the barely trained policy (brax's "
+          f"ant pays ~1,000 for standing still).\n\n{table}\n")
   os.makedirs(args.out, exist_ok=True)
   with open(os.path.join(args.out, f"results_{args.env}.md"), "w") as f:
     f.write(text)

@@ -66,8 +66,8 @@ def pytest_configure(config):
 FILE_SECONDS = {
     "test_suite.py": 294, "test_model_based.py": 169, "test_sweep.py": 159,
     "test_envs.py": 150, "test_sweep_resume.py": 100, "test_reliability.py": 103,
-    "test_eval.py": 95, "test_compile_cache.py": 91, "test_trainer.py": 85,
-    "test_checkpoint.py": 57, "test_naf.py": 44, "test_cli.py": 38, "test_dynamics.py": 20,
+    "test_eval.py": 95, "test_compile_cache.py": 91, "test_trainer.py": 110,
+    "test_checkpoint.py": 57, "test_naf.py": 44, "test_cli.py": 90, "test_dynamics.py": 20,
     "test_ddpg.py": 16, "test_ilqg.py": 9, "test_exploration.py": 6, "test_replay.py": 4,
 }
 
