@@ -5,14 +5,17 @@ Each run is a process of its own, pinned to one core (jaxnaf-train's default; th
 likewise), trained for --minutes of wall-clock (`jaxnaf-train --time-limit`; the peer
 stops at its first evaluation past the limit). Every run directory holds its own record
 (jaxnaf-train's metrics.csv, the peer's evals.csv: wall_s, env_steps, test_return), so
-a run that is already complete is read, not run again, and an interrupted one resumes.
+a run that is already complete is read, not run again; a jaxnaf run that is interrupted,
+or has trained fewer than --minutes (an earlier, shorter invocation), resumes for the
+minutes it lacks. The peer cannot resume: its runs are taken as they are.
 
     python experiments/wallclock.py --env ant --configs naf-k1,naf-k8,sac-k8 --seeds 0 \\
         --minutes 30 --parallel 2 --out experiments/results/wallclock_ant
 
-writes results.md (per config: test return at fixed minutes, minutes to reach fixed
-returns, env-steps/s; mean over seeds, 95% CI where there are several) and curves.png
-(test return against minutes and against env steps) into --out. `--report` only reads.
+writes results_ENV_MINmin.md (per config: test return at fixed minutes, minutes to reach
+fixed returns, env-steps/s; mean over seeds, 95% CI where there are several) and
+curves_ENV_MINmin.png (test return against minutes and against env steps) into --out.
+`--report` only reads.
 """
 
 from __future__ import annotations
@@ -46,13 +49,25 @@ def run_dir(out, env, name, seed) -> str:
   return os.path.join(out, env, name, f"seed-{seed}")
 
 
+def trained_minutes(where) -> float:
+  """Minutes a jaxnaf run has trained (0 before its first checkpointed summary)."""
+  path = os.path.join(where, "summary.json")
+  if not os.path.exists(path):
+    return 0.0
+  with open(path) as f:
+    return json.load(f)["wall_s"] / 60
+
+
 def ours_command(env, name, seed, minutes, where) -> list[str]:
-  """jaxnaf-train for `minutes`, tested every EVAL_EVERY_STEPS env steps."""
+  """jaxnaf-train for `minutes`, tested every EVAL_EVERY_STEPS env steps; a run that has
+  trained less resumes for the rest."""
   algo, flags = CONFIGS[name]
   k = int(flags[flags.index("--num-envs") + 1])
   every = max(1, EVAL_EVERY_STEPS // 1000)  # episodes of T = 1000 steps (all three tasks)
   if os.path.exists(os.path.join(where, "checkpoints")):
-    return [sys.executable, "-m", "jaxnaf.cli", "--resume", where, "--quiet"]
+    rest = max(minutes - trained_minutes(where), 0.01)
+    return [sys.executable, "-m", "jaxnaf.cli", "--resume", where, "--quiet",
+            "--time-limit", f"{rest:.3f}"]
   return [sys.executable, "-m", "jaxnaf.cli", "--env", env, "--algo", algo, *flags,
           "--seed", str(seed), "--episodes", str(100_000 * k), "--time-limit", str(minutes),
           "--eval-every", str(every), "--eval-episodes", str(EVAL_EPISODES), "--quiet",
@@ -64,8 +79,10 @@ def peer_command(env, name, seed, minutes, where) -> list[str]:
           "--configs", name, "--seeds", str(seed), "--minutes", str(minutes), "--out", where]
 
 
-def done(where) -> bool:
-  return os.path.exists(os.path.join(where, "summary.json"))
+def done(where, name, minutes) -> bool:
+  if not os.path.exists(os.path.join(where, "summary.json")):
+    return False
+  return CONFIGS[name][0] == "sac" or trained_minutes(where) >= 0.98 * minutes
 
 
 def launch(env, name, seed, minutes, out):
@@ -81,7 +98,7 @@ def run_all(args, names, seeds):
   """Every (config, seed) not yet done, --parallel at a time (each pins itself to the
   idlest core)."""
   todo = [(n, s) for n in names for s in seeds
-          if not done(run_dir(args.out, args.env, n, s))]
+          if not done(run_dir(args.out, args.env, n, s), n, args.minutes)]
   running = []
   while todo or running:
     while todo and len(running) < args.parallel:
@@ -256,7 +273,7 @@ def _plot(args, curves):
   axes[0].legend()
   fig.suptitle(f"{args.env}: test return, each seed a line")
   fig.tight_layout()
-  rundir.write_atomically(os.path.join(args.out, f"curves_{args.env}.png"),
+  rundir.write_atomically(os.path.join(args.out, f"curves_{args.env}_{args.minutes:g}min.png"),
                           lambda path: fig.savefig(path, dpi=100, format="png"))
   plt.close(fig)
 
@@ -292,7 +309,7 @@ def main(argv=None) -> int:
           f"~{EVAL_EVERY_STEPS} env steps. 'first test': the barely trained policy (brax's "
           f"ant pays ~1,000 for standing still).\n\n{table}\n")
   os.makedirs(args.out, exist_ok=True)
-  with open(os.path.join(args.out, f"results_{args.env}.md"), "w") as f:
+  with open(os.path.join(args.out, f"results_{args.env}_{args.minutes:g}min.md"), "w") as f:
     f.write(text)
   print(text)
   return 0
