@@ -154,7 +154,8 @@ def test_resume_keeps_checkpoint_every_and_keep_checkpoints(extended):
   assert checkpoint.steps(str(extended)) == list(range(1, 9))
   assert not [d for d in (extended / "checkpoints").iterdir() if "tmp" in d.name]
   record = json.loads((extended / "config.json").read_text())
-  assert record["run"] == {"checkpoint_every": 1, "keep_checkpoints": 0, "video_every": 0}
+  assert record["run"] == {"checkpoint_every": 1, "keep_checkpoints": 0, "video_every": 0,
+                           "time_limit": 0.0}
 
 
 def test_resume_may_change_the_run_options(extended, tmp_path, capsys):

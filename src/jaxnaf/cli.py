@@ -402,8 +402,8 @@ class _Session:
       print(f"jaxnaf-train: stopped by {name} after chunk {chunk} of {self.n_chunks}"
             f"{self.stop.hint}", file=sys.stderr, flush=True)
       return 128 + self.stop.signum
-    summary = summarize(self.cfg, m, self.evals, self.run_dir)
-    summary["stopped_at_time_limit"] = self.out_of_time and chunk < self.n_chunks
+    summary = summarize(self.cfg, m, self.evals, self.run_dir,
+                        stopped_at_time_limit=self.out_of_time and chunk < self.n_chunks)
     if summary["stopped_at_time_limit"]:
       self.log.info(f"time limit: {self.args.time_limit:g} min of training reached after "
                     f"chunk {chunk} of {self.n_chunks}; continue with: jaxnaf-train --resume "
@@ -512,8 +512,10 @@ def _check_memory(shapes) -> None:
                      f"{total / 2**30:.1f} GiB; lower --buffer-capacity")
 
 
-def summarize(cfg: TrainConfig, m: dict, evals, run_dir: str) -> dict:
-  """summary.json's record from the last chunk's metrics `m` and the test history."""
+def summarize(cfg: TrainConfig, m: dict, evals, run_dir: str,
+              stopped_at_time_limit: bool = False) -> dict:
+  """summary.json's record from the last chunk's metrics `m` and the test history; a run
+  that --time-limit stopped before its last chunk says so."""
 
   eps, steps, rets = zip(*evals)
   best, at = report.paper_metric(eps, rets)
@@ -528,7 +530,7 @@ def summarize(cfg: TrainConfig, m: dict, evals, run_dir: str) -> dict:
       "wall_s": m["wall_s"], "updates": m["updates"], "skipped_updates": m["nonfinite"],
       "skipped_fraction": m["nonfinite"] / total if total else 0.0,
       "diverged": bool(total and m["nonfinite"] > DIVERGED_FRACTION * total),
-      "run_dir": run_dir, "model": cfg.model,
+      "run_dir": run_dir, "model": cfg.model, "stopped_at_time_limit": stopped_at_time_limit,
   }
   if cfg.model != "none":
     summary.update(imagined=m["imagined"], fictional_updates=m["fictional_updates"],
