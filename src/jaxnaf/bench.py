@@ -50,14 +50,26 @@ def write_report(path: str, report: dict) -> None:
     print(f"wrote {path}")
 
 
-def config(args):
-  """The measured TrainConfig (validated: bad input is one line before any worker starts)."""
+def num_envs(text: str) -> list[int]:
+  """--num-envs: one K, or a comma list of them (each measured in its own process)."""
+  from jaxnaf.cli import UsageError
+
+  ks = text.split(",")
+  for k in ks:
+    if not k.isdigit():
+      raise UsageError(f"num-envs: expected positive integers such as 1,8,32, got {k!r}")
+  return [int(k) for k in ks]
+
+
+def config(args, k: int | None = None):
+  """The measured TrainConfig with K = k envs (default: the first of --num-envs), validated:
+  bad input is one line before any worker starts."""
   from jaxnaf.config import TrainConfig
 
   return TrainConfig(env=args.env, backend=args.backend, algo=args.algo, horizon=args.horizon,
                      buffer_capacity=args.buffer, batch_size=args.batch_size,
                      updates_per_step=args.updates_per_step, shared_trunk=args.shared_trunk,
-                     num_envs=int(args.num_envs.split(",")[0]),
+                     num_envs=num_envs(args.num_envs)[0] if k is None else k,
                      hidden=tuple(args.hidden), model=args.model,
                      rollout_length=args.rollout_length,
                      refit_episodes=args.refit_episodes).validate()
@@ -360,13 +372,9 @@ def main(argv=None) -> int:
   p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
   try:
     args = p.parse_args(argv)
-    ks = args.num_envs.split(",")
+    ks = num_envs(args.num_envs)
     for k in ks:
-      if not k.isdigit():
-        raise UsageError(f"num-envs: expected positive integers such as 1,8,32, got {k!r}")
-      args.num_envs = k
-      config(args)
-    args.num_envs = ",".join(ks)
+      config(args, k)
   except (ValueError, UsageError) as e:
     print(f"jaxnaf-bench: error: {e}", file=sys.stderr)
     return 2
@@ -395,7 +403,7 @@ def main(argv=None) -> int:
   for threads, k in [(t, k) for k in ks for t in args.threads.split(",")]:
     # Later options win in argparse: the worker sees this one setting of each.
     cmd = [sys.executable, "-m", "jaxnaf.bench", "--worker", *argv, "--threads", threads,
-           "--num-envs", k]
+           "--num-envs", str(k)]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("JSON ")]
     if proc.returncode or not line:
