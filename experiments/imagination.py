@@ -55,8 +55,11 @@ PAPER = {
 
 def run_variant(env, label, seeds, episodes, eval_every, extra,
                 member_batch="auto") -> tuple[list, float]:
+  """The seeds of one variant as one sweep (`jaxnaf.sweep.run`, so tested on the schedule
+  and test keys jaxnaf-train and jaxnaf-sweep use). -> (rows, meta)."""
+  import math
+
   import jax
-  import jax.numpy as jnp
   import numpy as np
 
   from jaxnaf import sweep, trainer
@@ -64,39 +67,27 @@ def run_variant(env, label, seeds, episodes, eval_every, extra,
 
   cfg = TrainConfig(env=env, eval_every=eval_every, **extra).validate()
   tr = trainer.make(cfg)
-  if tr.task.terminates:
-    raise SystemExit(f"{env}: episodes end early; this script counts one episode per chunk")
-  keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
-  hp = HParams()
-  with jax.numpy_rank_promotion("allow"):
-    init = jax.jit(jax.vmap(tr.init, in_axes=(0, None)))
-    state = init(keys, hp.as_arrays())
-    t0 = time.perf_counter()
-    n = len(seeds)
-    b = {"auto": sweep.default_member_batch(n), "all": n}.get(member_batch, member_batch)
-    over = (jax.vmap(tr.train_step) if b == n else
-            lambda s: jax.lax.map(tr.train_step, s, batch_size=None if b == 1 else b))
-    step = jax.jit(over, donate_argnums=0).lower(state).compile()
-    evaluate = jax.jit(jax.vmap(tr.evaluate)).lower(state, keys).compile()
-  compile_s = time.perf_counter() - t0
-  print(f"{label}: compiled in {compile_s:.0f} s", flush=True)
+  sw = sweep.make(tr, sweep.members([HParams()], seeds), member_batch=member_batch)
   rows = []  # (seed, episode, env_steps, train_return, test_return, imagined, fictional updates)
-  t0 = time.perf_counter()
-  for ep in range(1, episodes + 1):
-    state, m = step(state)
-    test = [np.nan] * len(seeds)
-    if ep % eval_every == 0 or ep == episodes:
-      ek = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, ep)
-      test = np.asarray(evaluate(state, ek)).mean(-1)
-    m = jax.device_get(m)
+  t0 = [time.perf_counter()]
+
+  def on_chunk(chunk, m, test):
+    if chunk == 0:
+      print(f"{label}: compiled in {time.perf_counter() - t0[0]:.0f} s", flush=True)
+    test = np.full(len(seeds), np.nan) if test is None else test
+    zeros = np.zeros(len(seeds))
     for i, s in enumerate(seeds):
-      rows.append((s, ep, float(m["env_steps"][i]), float(m["train_return"][i]),
-                   float(test[i]), float(m.get("imagined", np.zeros(len(seeds)))[i]),
-                   float(m.get("fictional_updates", np.zeros(len(seeds)))[i])))
-    if ep % (5 * eval_every) == 0:
-      print(f"{label}: episode {ep}, test {np.nanmean(test):.2f}, "
-            f"{time.perf_counter() - t0:.0f} s", flush=True)
-  return rows, {"wall_s": time.perf_counter() - t0, "device": jax.devices()[0].device_kind}
+      rows.append((s, float(m["episodes"][i]), float(m["env_steps"][i]),
+                   float(m["train_return"][i]), float(test[i]),
+                   float(m.get("imagined", zeros)[i]), float(m.get("fictional_updates", zeros)[i])))
+    if (chunk + 1) % (5 * eval_every) == 0:
+      print(f"{label}: episode {m['episodes'][0]:.0f}, test {np.nanmean(test):.2f}, "
+            f"{time.perf_counter() - t0[0]:.0f} s", flush=True)
+
+  with jax.numpy_rank_promotion("allow"):
+    _, hist = sweep.run(sw, math.ceil(episodes / cfg.chunk_episodes), on_chunk=on_chunk)
+  return rows, {"wall_s": hist.wall_s, "compile_s": hist.compile_s,
+                "device": jax.devices()[0].device_kind}
 
 
 def load_runs(out, variants) -> dict:
@@ -120,7 +111,7 @@ def load_runs(out, variants) -> dict:
 def summarise(rows_by_variant, out, args) -> None:
   import numpy as np
 
-  from jaxnaf.report import paper_metric
+  from jaxnaf.report import curve_band, markdown_table, mean_ci, paper_metric, write_csv
 
   os.makedirs(os.path.join(out, "runs"), exist_ok=True)
   table = []
@@ -140,9 +131,7 @@ def summarise(rows_by_variant, out, args) -> None:
                     "wall_s_all_seeds": meta["wall_s"], "device": meta.get("device", "?")})
     with open(os.path.join(out, "runs", f"{variant}.json"), "w") as f:
       json.dump(meta, f)
-  def ci(v):
-    v = np.asarray(v, float)
-    return v.mean(), (1.96 * v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else 0.0)
+  ci = mean_ci  # the one interval: 95% Student-t over seeds
 
   # A common bar as well: the first test at or above the no-model runs' mean best (within
   # 5%), since "within 5% of its own best" flatters a run whose best is poor.
@@ -155,36 +144,34 @@ def summarise(rows_by_variant, out, args) -> None:
             if e[0] == r["seed"] and np.isfinite(e[4])]
       hit = [ep for ep, v in ev if v >= bar]
       r["episodes_to_bar"] = float(hit[0]) if hit else float("nan")
-  with open(os.path.join(out, "results.csv"), "w", newline="") as f:
-    w = csv.DictWriter(f, fieldnames=list(table[0]))
-    w.writeheader()
-    w.writerows(table)
-
-  lines = [f"# NAF with imagination rollouts on {args.env}", "",
-           f"Seeds {args.seeds}; {args.episodes} episodes per run; test every "
-           f"{args.eval_every} episodes (mean of the test episodes, deterministic mu). "
-           f"Command: `python experiments/imagination.py {shlex.join(sys.argv[1:])}`", "",
-           "| variant | best test return (mean ± 95% CI) | episodes to within 5% of best | "
-           + (f"episodes to {bar:.2f} (runs that got there) | " if bar is not None else "")
-           + "final test return | wall s (all seeds), device | the paper |",
-           "|---|---|---|---|---|---|" + ("---|" if bar is not None else "")]
+  write_csv(os.path.join(out, "results.csv"), table)
+  head = (["variant", "best test return (mean ± 95% CI)", "episodes to within 5% of best"]
+          + ([f"episodes to {bar:.2f} (runs that got there)"] if bar is not None else [])
+          + ["final test return", "wall s (all seeds), device", "the paper"])
+  rows = []
   for variant in rows_by_variant:
     sel = [r for r in table if r["variant"] == variant]
     b, bc = ci([r["best_test_return"] for r in sel])
     e, ec = ci([r["episodes_to_within_5pct"] for r in sel])
     fin, fc = ci([r["final_test_return"] for r in sel])
-    to_bar = ""
+    to_bar = []
     if bar is not None:
       hits = [r["episodes_to_bar"] for r in sel if np.isfinite(r["episodes_to_bar"])]
-      to_bar = (f"{np.mean(hits):.0f} ({len(hits)}/{len(sel)}) | " if hits
-                else f"- (0/{len(sel)}) | ")
-    lines.append(f"| {variant} | {b:.2f} ± {bc:.2f} | {e:.0f} ± {ec:.0f} | {to_bar}"
-                 f"{fin:.2f} ± {fc:.2f} | {sel[0]['wall_s_all_seeds']:.0f}, {sel[0]['device']} | "
-                 f"{PAPER.get(variant, '')} |")
-  lines += ["", "Per run:", "", "| variant | seed | best | episodes to within 5% | final |",
-            "|---|---|---|---|---|"]
-  lines += [f"| {r['variant']} | {r['seed']} | {r['best_test_return']:.2f} | "
-            f"{r['episodes_to_within_5pct']:.0f} | {r['final_test_return']:.2f} |" for r in table]
+      to_bar = [f"{np.mean(hits):.0f} ({len(hits)}/{len(sel)})" if hits
+                else f"- (0/{len(sel)})"]
+    rows.append([variant, f"{b:.2f} ± {bc:.2f}", f"{e:.0f} ± {ec:.0f}", *to_bar,
+                 f"{fin:.2f} ± {fc:.2f}", f"{sel[0]['wall_s_all_seeds']:.0f}, "
+                 f"{sel[0]['device']}", PAPER.get(variant, "")])
+  lines = [f"# NAF with imagination rollouts on {args.env}", "",
+           f"Seeds {args.seeds}; {args.episodes} episodes per run; tested as jaxnaf-train "
+           f"tests (after episode 1, then every {args.eval_every} episodes, and the last; "
+           f"mean of the test episodes, deterministic mu); intervals: 95% Student-t over "
+           f"seeds. Command: `python experiments/imagination.py {shlex.join(sys.argv[1:])}`",
+           "", *markdown_table(head, rows), "", "Per run:", "",
+           *markdown_table(["variant", "seed", "best", "episodes to within 5%", "final"],
+                           [[r["variant"], r["seed"], f"{r['best_test_return']:.2f}",
+                             f"{r['episodes_to_within_5pct']:.0f}",
+                             f"{r['final_test_return']:.2f}"] for r in table])]
   with open(os.path.join(out, "results.md"), "w") as f:
     f.write("\n".join(lines) + "\n")
 
@@ -198,8 +185,7 @@ def summarise(rows_by_variant, out, args) -> None:
     seeds = sorted({r[0] for r in rows})
     eps = sorted({r[1] for r in rows if np.isfinite(r[4])})
     y = np.array([[r[4] for r in rows if r[0] == s and r[1] in eps] for s in seeds])
-    mean = y.mean(0)
-    half = 1.96 * y.std(0, ddof=1) / np.sqrt(len(seeds)) if len(seeds) > 1 else 0 * mean
+    mean, half = curve_band(y.T)
     ax.plot(eps, mean, color=f"C{i}", label=f"{variant} ({len(seeds)} seeds)")
     ax.fill_between(eps, mean - half, mean + half, color=f"C{i}", alpha=0.2)
   ax.set_xlabel("episode")

@@ -33,6 +33,7 @@ def main(argv=None) -> int:
   p.add_argument("--out", required=True)
   p.add_argument("extra", nargs="*", help="more jaxnaf-train options, after --")
   args = p.parse_args(argv)
+  from jaxnaf.report import write_csv
 
   os.makedirs(args.out, exist_ok=True)
   jobs = [(a, int(s)) for a in args.algos.split(",") for s in args.seeds.split(",")]
@@ -66,10 +67,7 @@ def main(argv=None) -> int:
                  "final_test_return": s["final_test_return"], "episodes": s["episodes"],
                  "env_steps": s["env_steps"], "wall_s": s["wall_s"],
                  "env_steps_per_s": s["env_steps_per_s"]})
-  with open(os.path.join(args.out, "results.csv"), "w", newline="") as f:
-    w = csv.DictWriter(f, fieldnames=list(rows[0]))
-    w.writeheader()
-    w.writerows(rows)
+  write_csv(os.path.join(args.out, "results.csv"), rows)
   write_markdown(args, rows)
   plot(args, sorted(done))
   print(open(os.path.join(args.out, "results.md")).read())
@@ -79,21 +77,22 @@ def main(argv=None) -> int:
 def write_markdown(args, rows) -> None:
   import numpy as np
 
-  lines = [f"# {args.env}: {', '.join(args.algos.split(','))}, seeds {args.seeds}, "
-           f"{args.episodes} x T env steps each", "",
-           "| algo | seed | best test return | episodes to within 5% | final test return "
-           "| env steps | wall s | env-steps/s |", "|---|---|---|---|---|---|---|---|"]
-  for r in rows:
-    lines.append(f"| {r['algo']} | {r['seed']} | {r['best_test_return']:.1f} | "
-                 f"{r['episodes_to_within_5pct']:.0f} | {r['final_test_return']:.1f} | "
-                 f"{r['env_steps']:.0f} | {r['wall_s']:.0f} | {r['env_steps_per_s']:.0f} |")
+  from jaxnaf.report import markdown_table
+
+  table = [[r["algo"], r["seed"], f"{r['best_test_return']:.1f}",
+            f"{r['episodes_to_within_5pct']:.0f}", f"{r['final_test_return']:.1f}",
+            f"{r['env_steps']:.0f}", f"{r['wall_s']:.0f}", f"{r['env_steps_per_s']:.0f}"]
+           for r in rows]
   for algo in args.algos.split(","):
     sel = [r for r in rows if r["algo"] == algo]
-    lines.append(f"| **{algo} mean** | | {np.mean([r['best_test_return'] for r in sel]):.1f} | "
-                 f"{np.mean([r['episodes_to_within_5pct'] for r in sel]):.0f} | "
-                 f"{np.mean([r['final_test_return'] for r in sel]):.1f} | | "
-                 f"{np.mean([r['wall_s'] for r in sel]):.0f} | "
-                 f"{np.mean([r['env_steps_per_s'] for r in sel]):.0f} |")
+    mean = lambda k, fmt, sel=sel: format(np.mean([r[k] for r in sel]), fmt)  # noqa: E731
+    table.append([f"**{algo} mean**", "", mean("best_test_return", ".1f"),
+                  mean("episodes_to_within_5pct", ".0f"), mean("final_test_return", ".1f"),
+                  "", mean("wall_s", ".0f"), mean("env_steps_per_s", ".0f")])
+  lines = [f"# {args.env}: {', '.join(args.algos.split(','))}, seeds {args.seeds}, "
+           f"{args.episodes} x T env steps each", "",
+           *markdown_table(["algo", "seed", "best test return", "episodes to within 5%",
+                            "final test return", "env steps", "wall s", "env-steps/s"], table)]
   with open(os.path.join(args.out, "results.md"), "w") as f:
     f.write("\n".join(lines) + "\n")
 

@@ -127,6 +127,7 @@ def main(argv=None) -> int:
                  help="judge every run on its first EPISODES episodes (default: on the "
                       "fewest env steps any run of a task's sweeps made)")
   args = p.parse_args(argv)
+  from jaxnaf.report import markdown_table
 
   tasks = [t for t in PAPER if task_dirs(args.out, t)]
   if not tasks:
@@ -141,12 +142,11 @@ def main(argv=None) -> int:
            "every run judged on the same env steps (episodes: the range the runs finished "
            "in them, where episodes end early). "
            "Ours and the paper's rewards are on different scales (other task definitions), "
-           "so compare the pattern, not the numbers.", "",
-           "| task | episodes | random | DDPG best | DDPG episodes "
-           "| DDPG setting | NAF best | NAF episodes | NAF setting | winner | paper: random, "
-           "DDPG best (eps), NAF best (eps), winner |",
-           "|---|---|---|---|---|---|---|---|---|---|---|"]
-  commands, loaded = [], {}
+           "so compare the pattern, not the numbers.", ""]
+  head = ["task", "episodes", "random", "DDPG best", "DDPG episodes", "DDPG setting",
+          "NAF best", "NAF episodes", "NAF setting", "winner",
+          "paper: random, DDPG best (eps), NAF best (eps), winner"]
+  commands, loaded, rows = [], {}, []
   for t in tasks:
     best, (lo, hi, _) = loaded[t] = load(task_dirs(args.out, t), args.budget)
     budget = f"{lo:.0f}" if lo == hi else f"{lo:.0f}-{hi:.0f}"  # runs end episodes early
@@ -169,10 +169,10 @@ def main(argv=None) -> int:
     p_win = who_wins(p_ddpg[0], p_naf[0])
     rnd = random.get(t)
     rnd = f"{rnd['mean']:.3g}" if rnd else "-"
-    lines.append(f"| {t} | {budget} | {rnd} | {dc[0]} | {dc[1]} | {dc[2]} | {nc[0]} | "
-                 f"{nc[1]} | {nc[2]} | {winner} | {name}: {p_rand}, {p_ddpg[0]} ({p_ddpg[1]}), "
-                 f"{p_naf[0]} ({p_naf[1]}), {p_win} |")
+    rows.append([t, budget, rnd, *dc, *nc, winner, f"{name}: {p_rand}, {p_ddpg[0]} "
+                 f"({p_ddpg[1]}), {p_naf[0]} ({p_naf[1]}), {p_win}"])
     commands += [f"- {t}, {a}: `{b['command']}`" for a, b in sorted(best.items())]
+  lines += markdown_table(head, rows)
   lines += ["", "Seeds per setting and the grid are in each task's `sweep.json`; per-member "
             "curves in `evals.csv`, per-setting tables in `results.md`.", "",
             "Commands (one per row):", "", *commands,
@@ -185,7 +185,8 @@ def main(argv=None) -> int:
 
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
-  import numpy as np
+
+  from jaxnaf.report import curve_band
 
   cols = min(3, len(tasks))
   rows = -(-len(tasks) // cols)
@@ -193,9 +194,7 @@ def main(argv=None) -> int:
   for ax, t in zip(axes.flat, tasks):
     for i, (algo, r) in enumerate(sorted(loaded[t][0].items())):
       eps, y = r["curve"]
-      mean = y.mean(1)
-      half = (1.96 * y.std(1, ddof=1) / np.sqrt(y.shape[1]) if y.shape[1] > 1
-              else np.zeros_like(mean))
+      mean, half = curve_band(y)
       ax.plot(eps, mean, color=f"C{i}", label=f"{algo.upper()} ({y.shape[1]} seeds)")
       ax.fill_between(eps, mean - half, mean + half, color=f"C{i}", alpha=0.2)
     ax.set_title(t)

@@ -200,6 +200,15 @@ def curve(where) -> tuple[list[float], list[float], list[float]] | None:
           [float(r["test_return"]) for r in rows])
 
 
+def until(c, minutes):
+  """The curve up to its first test at or past `minutes` (where a --time-limit of that
+  many minutes stopped it): a report at a shorter duration than the runs were later
+  resumed to reads what that duration's runs had."""
+  mins = c[0]
+  n = next((i + 1 for i, m in enumerate(mins) if m >= minutes), len(mins))
+  return tuple(v[:n] for v in c)
+
+
 def at_minute(c, minute) -> float:
   """The last test return at or before `minute` (NaN where the run had not got there)."""
   mins, _, rets = c
@@ -218,8 +227,8 @@ def report(args, names, seeds) -> str:
 
   from jaxnaf import report as rep
 
-  curves = {n: [c for s in seeds if (c := curve(run_dir(args.out, args.env, n, s)))]
-            for n in names}
+  curves = {n: [until(c, args.minutes) for s in seeds
+                if (c := curve(run_dir(args.out, args.env, n, s)))] for n in names}
   reach = REACH.get(args.env, ())
 
   def cell(values):
@@ -236,19 +245,19 @@ def report(args, names, seeds) -> str:
   head = (["config", "seeds", "minutes run", "env-steps/s", "first test"]
           + [f"return at {m} min" for m in at] + [f"min to {r}" for r in reach]
           + ["best return", "final return"])
-  lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+  rows = []
   for n in names:
     cs = curves[n]
     if not cs:
       continue
     speed = [c[1][-1] / max(c[0][-1] * 60, 1e-9) for c in cs]
-    lines.append("| " + " | ".join(
+    rows.append(
         [n, str(len(cs)), cell([c[0][-1] for c in cs]), cell(speed), cell([c[2][0] for c in cs])]
         + [cell([at_minute(c, m) for c in cs]) for m in at]
         + [cell([reach_minute(c, r) for c in cs]) for r in reach]
-        + [cell([max(c[2]) for c in cs]), cell([c[2][-1] for c in cs])]) + " |")
+        + [cell([max(c[2]) for c in cs]), cell([c[2][-1] for c in cs])])
   _plot(args, curves)
-  return "\n".join(lines)
+  return "\n".join(rep.markdown_table(head, rows))
 
 
 def _plot(args, curves):

@@ -20,7 +20,7 @@ import pytest
 from tbevents import scalars
 
 from jaxnaf import report, sweep, trainer
-from jaxnaf.config import HParams, TrainConfig
+from jaxnaf.config import EVAL_KEY_OFFSET, HParams, TrainConfig
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -110,7 +110,7 @@ def single(swept):
     tests = []
     for chunk in range(CHUNKS):
       state, _ = step(state)
-      key = jax.random.fold_in(jax.random.PRNGKey(seed + sweep.EVAL_KEY_OFFSET), chunk)
+      key = jax.random.fold_in(jax.random.PRNGKey(seed + EVAL_KEY_OFFSET), chunk)
       tests.append(float(np.mean(evaluate(state, key))))
     return state, np.asarray(tests)
   return run
@@ -232,14 +232,33 @@ def test_time_limit_stops_after_a_tested_chunk(swept):
   np.testing.assert_array_equal(h1.test_returns[0], hist.test_returns[0])
 
 
-def test_cli_time_limit_writes_the_episodes_done(background):
+def test_cli_time_limit_writes_the_episodes_done_and_resume_trains_on(background):
+  """--time-limit 0 stops after chunk 1 with its results written and the status
+  "time-limit"; --resume (another limit, given again) trains on to the end, and its tests
+  equal the uninterrupted "cli" sweep's (the same members, sharded there)."""
   run_dir, text = _wait(background, "limit")
   assert f"time limit: stopped after 1/{CHUNKS} chunks (1 episodes)" in text, text[-3000:]
-  prog = json.load(open(os.path.join(run_dir, "sweep.json")))["programs"][0]
-  assert prog["stopped_at_time_limit"] and prog["episodes_done"] == 1
+  info = json.load(open(os.path.join(run_dir, "sweep.json")))
+  assert info["status"] == "time-limit"
+  assert info["programs"][0]["stopped_at_time_limit"] and info["programs"][0]["episodes_done"] == 1
   assert len(list(csv.DictReader(open(os.path.join(run_dir, "members.csv"))))) == 3
   evals = list(csv.DictReader(open(os.path.join(run_dir, "evals.csv"))))
   assert len(evals) == 3 and {float(e["episodes"]) for e in evals} == {1.0}
+
+  out = subprocess.run([sys.executable, "-m", "jaxnaf.sweep_cli", "--resume", run_dir,
+                        "--time-limit", "1e9"], capture_output=True, text=True, timeout=600,
+                       env=_env(XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
+                                + " --xla_force_host_platform_device_count=2"))
+  assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+  assert "resumed at chunk 1 of 3" in out.stdout, out.stdout[-2000:]
+  info = json.load(open(os.path.join(run_dir, "sweep.json")))
+  assert info["status"] == "complete" and not info["programs"][0]["stopped_at_time_limit"]
+  full, _ = _wait(background, "cli")
+  got, want = (sorted((int(e["member"]), float(e["episodes"]), float(e["test_return"]))
+                      for e in csv.DictReader(open(os.path.join(d, "evals.csv"))))
+               for d in (run_dir, full))
+  assert [g[:2] for g in got] == [w[:2] for w in want] and len(got) == 3 * CHUNKS
+  np.testing.assert_allclose([g[2] for g in got], [w[2] for w in want], rtol=1e-5)
 
 
 @pytest.mark.parametrize("args,needle", [

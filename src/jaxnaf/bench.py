@@ -75,6 +75,24 @@ def config(args, k: int | None = None):
                      refit_episodes=args.refit_episodes).validate()
 
 
+def _train_laps(step, state, cfg, n: int):
+  """n chunks of training through the loop jaxnaf-train runs (`driver.run`, tests off):
+  (state, each chunk's seconds, its metrics fetched)."""
+  from jaxnaf import driver
+
+  laps, t = [], [time.perf_counter()]
+
+  def lap(chunk, m, test):
+    now = time.perf_counter()
+    laps.append(now - t[0])
+    t[0] = now
+
+  state, _ = driver.run(step, state, driver.Progress(),
+                        driver.Plan(n, cfg.chunk_episodes, eval_every=n * cfg.chunk_episodes),
+                        test=None, on_chunk=lap)
+  return state, laps
+
+
 def _measure(args) -> dict:
   import jax
   import jax.numpy as jnp
@@ -115,19 +133,15 @@ def _measure(args) -> dict:
                                          // tr.steps_per_chunk) + 1
   for _ in range(warm):
     state, _ = step(state)
-  holder = [state]
-
-  def run_chunk():
-    holder[0], m = step(holder[0])
-    return m
-  u0 = int(holder[0].learner.updates)
-  out["train_chunk_s"] = timed(run_chunk)
-  per_chunk = (int(holder[0].learner.updates) - u0) / args.repeats
+  u0 = int(state.learner.updates)
+  state, laps = _train_laps(step, state, cfg, args.repeats)
+  out["train_chunk_s"] = float(np.median(laps))
+  per_chunk = (int(state.learner.updates) - u0) / args.repeats
   out["train_env_steps_per_s"] = tr.steps_per_chunk / out["train_chunk_s"]
   out["train_updates_per_s"] = per_chunk / out["train_chunk_s"]
   if cfg.model != "none":
     out["updates_per_env_step"] = per_chunk / tr.steps_per_chunk
-    out["imagined_per_env_step"] = float(holder[0].mb.imagined) / float(holder[0].env_steps)
+    out["imagined_per_env_step"] = float(state.mb.imagined) / float(state.env_steps)
 
   n_env, envs_ = tr.steps_per_chunk, trainer.PerEnv(cfg.num_envs)
 
@@ -146,14 +160,14 @@ def _measure(args) -> dict:
   out["env_steps_per_s"] = n_env / timed(env_scan, env_state, jax.random.PRNGKey(2))
 
   n_upd = args.updates
-  buffer = holder[0].replay
+  buffer = state.replay
 
   @jax.jit
   def update_scan(ls, key):
     def f(ls, k):
       return tr.learner.update(ls, replay.sample(buffer, k, cfg.batch_size), hp)[0], ()
     return jax.lax.scan(f, ls, jax.random.split(key, n_upd))[0].updates
-  ls = holder[0].learner
+  ls = state.learner
   jax.block_until_ready(update_scan(ls, jax.random.PRNGKey(3)))
   out["updates_per_s"] = n_upd / timed(update_scan, ls, jax.random.PRNGKey(3))
   out["update_bound_env_steps_per_s"] = out["updates_per_s"] / cfg.updates_per_step

@@ -29,11 +29,10 @@ import os
 import shlex
 import signal
 import sys
-import threading
 import time
 
-from jaxnaf import compile_cache, options, report, runtime, videos
-from jaxnaf.config import EVAL_KEY_OFFSET, HParams, TrainConfig
+from jaxnaf import compile_cache, driver, options, report, runtime, videos
+from jaxnaf.config import HParams, TrainConfig
 
 UsageError = runtime.UsageError
 
@@ -164,59 +163,6 @@ def resumed_config(args, argv, cfg: TrainConfig, hp: HParams) -> tuple[TrainConf
   return dataclasses.replace(run_cfg, **extended), run_hp
 
 
-class StopSignals:
-  """SIGINT / SIGTERM set `signum` instead of killing the process, so the driver can
-  finish the chunk in flight and checkpoint; a second signal ends the process at once
-  with 128 + signal, the last checkpoint staying as it is.
-
-  "At once" holds during a compiled chunk or a compile too, when the main thread is
-  inside XLA and Python-level handlers cannot run until it returns: the C-level handler
-  writes each signal's number to a wakeup pipe, and a watcher thread reads it.
-  """
-
-  SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-  def __init__(self, prog: str = "jaxnaf-train"):
-    self.prog, self.signum = prog, None
-    self.hint = ""  # appended to the second signal's line (how to resume)
-    self._previous, self._wakeup = {}, None
-
-  def __enter__(self):
-    if threading.current_thread() is not threading.main_thread():  # only it sets handlers
-      return self
-    r, w = os.pipe()
-    os.set_blocking(w, False)
-    for sig in self.SIGNALS:
-      self._previous[sig] = signal.signal(sig, self._handle)
-    self._wakeup = (signal.set_wakeup_fd(w, warn_on_full_buffer=False), w)
-    threading.Thread(target=self._watch, args=(r,), daemon=True).start()
-    return self
-
-  def _handle(self, signum, frame):  # runs in the main thread, once it is back in Python
-    self.signum = self.signum or signum
-
-  def _watch(self, r):
-    seen = 0
-    with os.fdopen(r, "rb", buffering=0) as pipe:
-      while byte := pipe.read(1):
-        if byte[0] not in self.SIGNALS:
-          continue
-        seen += 1
-        self.signum = self.signum or byte[0]
-        if seen == 2:
-          print(f"{self.prog}: stopped at once by a second {signal.Signals(byte[0]).name}"
-                f"{self.hint}", file=runtime.stderr(), flush=True)
-          os._exit(128 + byte[0])
-
-  def __exit__(self, *exc):
-    for sig, handler in self._previous.items():
-      signal.signal(sig, handler)
-    if self._wakeup is not None:
-      old, w = self._wakeup
-      signal.set_wakeup_fd(old)
-      os.close(w)  # the watcher reads EOF and ends
-
-
 def _shapes(state):
   import jax
 
@@ -257,23 +203,8 @@ def run(args, cfg: TrainConfig, hp: HParams) -> int:
   """Trains (with args.resume: continues) one run; returns the exit code."""
   run_dir = args.resume or args.run_dir or os.path.join(
       "runs", f"{cfg.env}-{cfg.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
-  return in_run_dir("jaxnaf-train", run_dir,
-                    lambda stop: _train(args, cfg, hp, stop, run_dir))
-
-
-def in_run_dir(prog: str, run_dir: str, body) -> int:
-  """body(stop) -> exit code, owning `run_dir` (`rundir.claim`) with SIGINT / SIGTERM
-  deferred to the next chunk boundary (`StopSignals`); bad input (a ValueError) leaves no
-  empty run directory behind."""
-  from jaxnaf import rundir
-
-  with StopSignals(prog) as stop, rundir.claim(run_dir) as claim:
-    stop.hint = "; no checkpoint was written"
-    try:
-      return body(stop)
-    except ValueError:
-      claim.release_if_empty()
-      raise
+  return driver.in_run_dir("jaxnaf-train", run_dir,
+                           lambda stop: _train(args, cfg, hp, stop, run_dir))
 
 
 # A run that skipped more than this fraction of its updates (non-finite loss or gradient)
@@ -281,7 +212,8 @@ def in_run_dir(prog: str, run_dir: str, body) -> int:
 DIVERGED_FRACTION = 0.1
 
 
-def _train(args, cfg: TrainConfig, hp: HParams, stop: StopSignals, run_dir: str) -> int:
+def _train(args, cfg: TrainConfig, hp: HParams, stop: driver.StopSignals,
+           run_dir: str) -> int:
   """Checks the run directory (and with --resume the checkpoint, before building
   anything: a mismatch or a finished run is quick), then trains the run's chunks."""
   from jaxnaf import checkpoint, rundir
@@ -318,8 +250,8 @@ class _Session:
   `progress` is the driver's record checkpointed with the state (metrics.csv holds
   `chunk` rows; `evals` the test history; `wall_s` every session's training time)."""
 
-  def __init__(self, args, cfg: TrainConfig, hp: HParams, stop: StopSignals, run_dir: str,
-               n_chunks: int):
+  def __init__(self, args, cfg: TrainConfig, hp: HParams, stop: driver.StopSignals,
+               run_dir: str, n_chunks: int):
     from jaxnaf import checkpoint
 
     self.args, self.cfg, self.hp, self.stop, self.run_dir = args, cfg, hp, stop, run_dir
@@ -328,6 +260,7 @@ class _Session:
     self.hparams = {k: float(v) for k, v in hp._asdict().items()}
     self.progress = {"chunk": 0, "next_eval": 0, "evals": [], "wall_s": 0.0}
     self.mngr = checkpoint.LazyManager(run_dir, keep=args.keep_checkpoints)
+    self.m = None  # the last chunk's metrics
 
   def run(self, restore_step: int | None) -> int:
     import jax
@@ -379,45 +312,37 @@ class _Session:
     return state
 
   def _chunks(self, state) -> int:
-    """The chunk loop, the final checkpoint, and the run's end (or its stop)."""
+    """The chunk loop (`driver.run`), the final checkpoint, and the run's end (or stop)."""
     self.evaluate = None
     self.evals = [tuple(e) for e in self.progress["evals"]]  # (episodes, env_steps, return)
-    self.next_eval = self.progress["next_eval"]
-    # wall_s counts every session's training
-    self.t_start = time.perf_counter() - self.progress["wall_s"]
-    chunk, m, every = self.progress["chunk"], None, self.args.checkpoint_every
-    self.out_of_time, self.session_start = False, time.perf_counter()
-    while chunk < self.n_chunks and self.stop.signum is None and not self.out_of_time:
-      state, m = self._chunk(state, chunk)
-      chunk += 1
-      if every and chunk % every == 0 and chunk < self.n_chunks:
-        self._save(state, chunk)
-    if chunk not in self.mngr.all_steps():
-      self._save(state, chunk)  # the final checkpoint: the end, or the chunk a signal let finish
+    pr = driver.Progress(self.progress["chunk"], self.progress["next_eval"],
+                         self.progress["wall_s"])
+    self.clock = driver.Clock(pr.wall_s)  # this session's training, and every session's
+    plan = driver.Plan(self.n_chunks, self.cfg.chunk_episodes, self.cfg.eval_every,
+                       60 * self.args.time_limit or None, self.args.checkpoint_every)
+    state, out = driver.run(self.step, state, pr, plan, test=self._test,
+                            on_chunk=self._log_chunk, guard=self._guard, stop=self.stop,
+                            save=lambda st, final: self._save(st, pr), clock=self.clock)
     if self.recorder is not None:
       self.recorder.finish()
-    if chunk < self.n_chunks and not self.out_of_time:
+    if out.stopped:
       self.log.close()
-      name = signal.Signals(self.stop.signum).name
-      print(f"jaxnaf-train: stopped by {name} after chunk {chunk} of {self.n_chunks}"
-            f"{self.stop.hint}", file=sys.stderr, flush=True)
+      print(f"jaxnaf-train: stopped by {signal.Signals(self.stop.signum).name} after chunk "
+            f"{pr.chunk} of {self.n_chunks}{self.stop.hint}", file=sys.stderr, flush=True)
       return 128 + self.stop.signum
-    summary = summarize(self.cfg, m, self.evals, self.run_dir,
-                        stopped_at_time_limit=self.out_of_time and chunk < self.n_chunks)
-    if summary["stopped_at_time_limit"]:
+    summary = summarize(self.cfg, self.m, self.evals, self.run_dir,
+                        stopped_at_time_limit=out.out_of_time)
+    if out.out_of_time:
       self.log.info(f"time limit: {self.args.time_limit:g} min of training reached after "
-                    f"chunk {chunk} of {self.n_chunks}; continue with: jaxnaf-train --resume "
-                    f"{shlex.quote(self.run_dir)} --time-limit MIN")
+                    f"chunk {pr.chunk} of {self.n_chunks}; continue with: jaxnaf-train "
+                    f"--resume {shlex.quote(self.run_dir)} --time-limit MIN")
     self.log.finish(summary, self.evals)
     return _verdict(summary)
 
-  def _chunk(self, state, chunk: int):
-    """One compiled chunk, the non-finite guard, the tests due, the log row."""
-    import jax
-
+  def _guard(self, state, chunk: int) -> None:
+    """The non-finite guard: a state holding NaN or inf is never saved."""
     from jaxnaf import checkpoint
 
-    state, m = self.step(state)
     try:
       checkpoint.check_finite(state)
     except checkpoint.NonFiniteError as e:
@@ -426,51 +351,45 @@ class _Session:
       raise checkpoint.NonFiniteError(
           f"{e} after chunk {chunk + 1}; not saved; last good checkpoint: "
           + (checkpoint.path(self.mngr, last) if last is not None else "none")) from None
-    m = {k: float(v) for k, v in jax.device_get(m).items()}
-    done_eps = (chunk + 1) * self.cfg.chunk_episodes
-    limit = self.args.time_limit
-    self.out_of_time = bool(limit) and time.perf_counter() - self.session_start >= 60 * limit
-    if done_eps >= self.next_eval or chunk == self.n_chunks - 1 or self.out_of_time:
-      self._test(state, chunk, m)
-      if done_eps >= self.next_eval:  # the extra test at the end leaves the schedule as is
-        self.next_eval = done_eps + self.cfg.eval_every
+
+  def _log_chunk(self, chunk: int, m: dict, test) -> None:
+    """The chunk's row (metrics.csv, TensorBoard, the progress bar), its test included."""
+    m = {k: float(v) for k, v in m.items()}
+    if test is not None:
+      m["test_return"] = float(test.mean())
+      self.evals.append((m["episodes"], m["env_steps"], m["test_return"]))
     if m["nonfinite"] > 0 and not all(map(math.isfinite, (m["loss"], m["q"]))):
       self.log.info(f"warning: non-finite loss at chunk {chunk}")
-    elapsed = time.perf_counter() - self.t_start
-    m["wall_s"] = elapsed
+    m["wall_s"] = elapsed = self.clock.total()
     m["env_steps_per_s"] = m["env_steps"] / elapsed
     self.log.chunk(m)
-    return state, m
+    self.m = m
 
-  def _test(self, state, chunk: int, m: dict) -> None:
-    """The test episodes after `chunk`, from PRNGKey(seed + EVAL_KEY_OFFSET) folded with
-    the chunk; m gets test_return."""
-    import jax
+  def _test(self, state, chunk: int):
+    """The test episodes after `chunk` (`driver.test_key`): their returns [E]."""
     import numpy as np
 
     if self.evaluate is None:  # waiting on its compile is not training time
-      wait = time.perf_counter()
-      self.evaluate = self.pending_evaluate.result()
-      wait = time.perf_counter() - wait
-      self.t_start += wait
-      self.session_start += wait
-    test_key = jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed + EVAL_KEY_OFFSET), chunk)
-    test = np.asarray(self.evaluate(state, test_key))
-    m["test_return"] = float(test.mean())
-    self.evals.append((m["episodes"], m["env_steps"], m["test_return"]))
-    if self.recorder is not None:
-      self.recorder.after_test(len(self.evals), state, test_key, m["episodes"])
+      with self.clock.excluded():
+        self.evaluate = self.pending_evaluate.result()
+    key = driver.test_key(self.cfg.seed, chunk)
+    returns = np.asarray(self.evaluate(state, key))
+    if self.recorder is not None:  # the test this makes is evals' next
+      self.recorder.after_test(len(self.evals) + 1, state, key, int(state.episodes))
+    return returns
 
-  def _save(self, state, chunks_done: int) -> None:
+  def _save(self, state, pr: driver.Progress) -> None:
     from jaxnaf import checkpoint
 
+    if pr.chunk in self.mngr.all_steps():  # stopped before a chunk ran: saved already
+      return
     # A failed write (a full disk) prints asyncio tracebacks from tensorstore's threads
     # before and after it raises: the one error line is all that reaches the terminal.
     with runtime.quiet_stderr(stay_on=(OSError,)):
-      checkpoint.save(self.mngr, chunks_done, state, self.static, self.hparams, {
-          "chunk": chunks_done, "next_eval": self.next_eval, "evals": self.evals,
-          "wall_s": time.perf_counter() - self.t_start})
-    self.stop.hint = _resume_hint(self.mngr, chunks_done, self.run_dir)
+      checkpoint.save(self.mngr, pr.chunk, state, self.static, self.hparams, {
+          "chunk": pr.chunk, "next_eval": pr.next_eval, "evals": self.evals,
+          "wall_s": pr.wall_s})
+    self.stop.hint = _resume_hint(self.mngr, pr.chunk, self.run_dir)
 
 
 def _resume_hint(mngr, step: int, run_dir: str) -> str:

@@ -59,7 +59,8 @@ def _key(args, cfg, tr, meta, step: int):
   """(key, episodes, what) of the evaluation."""
   import jax
 
-  from jaxnaf.config import EVAL_KEY_OFFSET, seed_error
+  from jaxnaf import driver
+  from jaxnaf.config import seed_error
 
   if not args.last_test:
     if (why := seed_error(args.seed)) is not None:
@@ -72,7 +73,7 @@ def _key(args, cfg, tr, meta, step: int):
     raise cli.UsageError(f"last-test: checkpoint {step} was not written right after a test "
                          f"(its last test ran at env step "
                          f"{evals[-1][1] if evals else 'none'}); use --seed")
-  key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed + EVAL_KEY_OFFSET), step - 1)
+  key = driver.test_key(cfg.seed, step - 1)
   return key, cfg.eval_episodes, f"the run's test after chunk {step} (return {evals[-1][2]:.6g})"
 
 
@@ -109,8 +110,8 @@ def _member_state(args):
   import jax
   import numpy as np
 
-  from jaxnaf import trainer
-  from jaxnaf.config import EVAL_KEY_OFFSET, HParams, TrainConfig
+  from jaxnaf import driver, trainer
+  from jaxnaf.config import HParams, TrainConfig
 
   path = os.path.join(args.run_dir, "sweep.json")
   try:
@@ -144,7 +145,7 @@ def _member_state(args):
     last = [r for r in csv.DictReader(f) if int(r["program"]) == args.program
             and int(r["member"]) == args.member][-1]
   chunk = round(float(last["env_steps"]) / tr.steps_per_chunk) - 1
-  key = jax.random.fold_in(jax.random.PRNGKey(seed + EVAL_KEY_OFFSET), chunk)
+  key = driver.test_key(seed, chunk)
   return (tr, state, key, cfg.eval_episodes,
           f"the sweep's last test of member {args.member} (return "
           f"{float(last['test_return']):.6g})", None)

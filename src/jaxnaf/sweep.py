@@ -49,7 +49,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxnaf.config import EVAL_KEY_OFFSET, HParams, TrainConfig
+from jaxnaf import driver
+from jaxnaf.config import HParams, TrainConfig
 from jaxnaf.trainer import Trainer, TrainState
 
 SWEEP_AXIS = "sweep"
@@ -257,8 +258,7 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
 
   def eval_members(state, seeds, chunk):
     def one(st, seed):
-      key = jax.random.fold_in(jax.random.PRNGKey(seed + EVAL_KEY_OFFSET), chunk)
-      return tr.evaluate(st, key)
+      return tr.evaluate(st, driver.test_key(seed, chunk))
     return jax.vmap(one)(state, seeds)
 
   if sharding is not None:
@@ -294,27 +294,27 @@ class History(NamedTuple):
   wall_s: float  # training wall time, compile excluded
   compile_s: float
   diverged: dict | None = None  # member -> chunk after which its state was non-finite
+  out_of_time: bool = False  # the time limit stopped it before its last chunk
 
 
 @dataclasses.dataclass
-class Progress:
-  """Where one sweep program stands between chunks: what `run` needs to continue exactly
-  (chunks done, the test schedule, the history so far, training time) and what a
-  checkpoint's meta holds (`to_json` / `from_json`; NaN survives the round trip)."""
+class Progress(driver.Progress):
+  """Where one sweep program stands between chunks (`driver.Progress`: chunks done, the
+  test schedule, training time) with its history so far: what `run` needs to continue
+  exactly and what a checkpoint's meta holds (`to_json` / `from_json`; NaN survives the
+  round trip)."""
 
-  chunk: int = 0
-  next_eval: int = 0
   metrics: dict = dataclasses.field(default_factory=dict)  # name -> per chunk [N] float32
   eval_episodes: list = dataclasses.field(default_factory=list)  # per test [N] float64
   eval_env_steps: list = dataclasses.field(default_factory=list)  # per test, a float
   test_returns: list = dataclasses.field(default_factory=list)  # per test [N] float32
-  wall_s: float = 0.0
   diverged: dict = dataclasses.field(default_factory=dict)  # member -> chunk
 
   def history(self, compile_s: float = 0.0) -> History:
+    stack = lambda a: np.stack(a) if a else np.zeros((0, 0))  # noqa: E731
     return History({k: np.stack(v) for k, v in self.metrics.items()},
-                   np.stack(self.eval_episodes), np.asarray(self.eval_env_steps),
-                   np.stack(self.test_returns), self.wall_s, compile_s, dict(self.diverged))
+                   stack(self.eval_episodes), np.asarray(self.eval_env_steps),
+                   stack(self.test_returns), self.wall_s, compile_s, dict(self.diverged))
 
   def to_json(self) -> dict:
     rows = lambda a: [np.asarray(v).tolist() for v in a]  # noqa: E731
@@ -327,23 +327,25 @@ class Progress:
   @classmethod
   def from_json(cls, d: dict) -> Progress:
     f32 = lambda a: [np.asarray(v, np.float32) for v in a]  # noqa: E731
-    return cls(d["chunk"], d["next_eval"], {k: f32(v) for k, v in d["metrics"].items()},
-               [np.asarray(v, float) for v in d["eval_episodes"]],
-               [float(v) for v in d["eval_env_steps"]], f32(d["test_returns"]),
-               float(d["wall_s"]), {int(k): int(v) for k, v in d["diverged"].items()})
+    return cls(chunk=d["chunk"], next_eval=d["next_eval"], wall_s=float(d["wall_s"]),
+               metrics={k: f32(v) for k, v in d["metrics"].items()},
+               eval_episodes=[np.asarray(v, float) for v in d["eval_episodes"]],
+               eval_env_steps=[float(v) for v in d["eval_env_steps"]],
+               test_returns=f32(d["test_returns"]),
+               diverged={int(k): int(v) for k, v in d["diverged"].items()})
 
 
 def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
         on_chunk: Callable | None = None, state: TrainState | None = None,
         check_finite: bool | str = False, time_limit_s: float | None = None,
         progress: Progress | None = None, stop: Callable | None = None,
-        after_chunk: Callable | None = None):
-  """Trains every member for n_chunks chunks, testing as jaxnaf-train does (every
-  eval_every episodes and after the last chunk). Returns (state, History).
+        save: Callable | None = None, checkpoint_every: int = 0):
+  """Trains every member for n_chunks chunks over `driver.run`, tested as jaxnaf-train
+  tests (the same schedule and keys). Returns (state, History).
 
-  time_limit_s: stop after the first chunk that ends past this many seconds of training
-  (compile excluded), testing after it, so a run on a rented machine ends with results;
-  History then holds the chunks done (len(History.metrics['episodes'])).
+  time_limit_s: stop after the first chunk that ends past this many seconds of training in
+  this call (compile excluded), testing after it, so a run on a rented machine ends with
+  results; History then holds the chunks done (len(History.metrics['episodes'])).
 
   on_chunk(chunk, metrics [N] numpy dict, test_returns [N] or None) is called per chunk.
   The History holds the N real members only (padding dropped); the state keeps them all.
@@ -352,49 +354,47 @@ def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
   member whose state went non-finite (History.diverged) and trains the others on (a
   member's numbers never mix with another's).
   progress, state: continue from a checkpointed `Progress` and its state (exactly as if
-  never stopped). stop() -> bool, asked after each chunk: True ends the loop there (no
-  extra test). after_chunk(state, progress, last) runs after each chunk (checkpoints);
-  last: the loop ends after this one.
+  never stopped). stop() -> bool, asked before each chunk: True ends the loop there.
+  save(state, progress, final): checkpoints, every checkpoint_every chunks and once at the
+  end (`driver.run`).
   """
   import time
 
   cfg = sw.trainer.cfg
-  eval_every = cfg.eval_every if eval_every is None else eval_every
+  plan = driver.Plan(n_chunks, cfg.chunk_episodes,
+                     cfg.eval_every if eval_every is None else eval_every,
+                     time_limit_s, checkpoint_every)
   t0 = time.perf_counter()
   state = sw.init() if state is None else state
   step = sw.compile(state)  # the step and the test episodes; a no-op if done already
   compile_s = time.perf_counter() - t0
   pr = Progress() if progress is None else progress
-  t_start = time.perf_counter() - pr.wall_s
   valid = np.asarray(sw.members.valid)
-  while pr.chunk < n_chunks:
-    chunk = pr.chunk
-    state, m = step(state)
-    if check_finite:
-      _check_members(state, valid, chunk, pr, check_finite == "flag")
-    m = {k: np.asarray(v)[valid] for k, v in jax.device_get(m).items()}
-    done_eps = (chunk + 1) * cfg.chunk_episodes
-    test = None
-    out_of_time = (time_limit_s is not None
-                   and time.perf_counter() - t_start >= time_limit_s)
-    if done_eps >= pr.next_eval or chunk == n_chunks - 1 or out_of_time:
-      test = np.asarray(sw.evaluate(state, chunk)).mean(axis=-1)[valid]
-      test[list(pr.diverged)] = np.nan  # a non-finite policy's test means nothing
+
+  def guard(state, chunk):
+    _check_members(state, valid, chunk, pr, check_finite == "flag")
+
+  def test(state, chunk):
+    returns = np.asarray(sw.evaluate(state, chunk)).mean(axis=-1)[valid]
+    returns[list(pr.diverged)] = np.nan  # a non-finite policy's test means nothing
+    return returns
+
+  def chunk_done(chunk, m, returns):
+    m = {k: np.asarray(v)[valid] for k, v in m.items()}
+    if returns is not None:
       pr.eval_episodes.append(np.asarray(m["episodes"], float))
       pr.eval_env_steps.append(float(m["env_steps"][0]))
-      pr.test_returns.append(test)
-      pr.next_eval = done_eps + eval_every
+      pr.test_returns.append(returns)
     for k, v in m.items():
       pr.metrics.setdefault(k, []).append(v)
-    pr.chunk, pr.wall_s = chunk + 1, time.perf_counter() - t_start
     if on_chunk is not None:
-      on_chunk(chunk, m, test)
-    last = out_of_time or pr.chunk == n_chunks or (stop is not None and stop())
-    if after_chunk is not None:
-      after_chunk(state, pr, last)
-    if last:
-      break
-  return state, pr.history(compile_s)
+      on_chunk(chunk, m, returns)
+
+  state, outcome = driver.run(
+      step, state, pr, plan, test=test, on_chunk=chunk_done,
+      guard=guard if check_finite else None, stop=stop or (lambda: False),
+      save=None if save is None else (lambda st, final: save(st, pr, final)))
+  return state, pr.history(compile_s)._replace(out_of_time=outcome.out_of_time)
 
 
 def _check_members(state, valid, chunk: int, pr: Progress, flag: bool) -> None:

@@ -29,7 +29,7 @@ import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
-from jaxnaf import cli, compile_cache, options, report, rundir, runlog, runtime
+from jaxnaf import cli, compile_cache, driver, options, report, rundir, runlog, runtime
 from jaxnaf.config import HParams, TrainConfig, seed_error
 
 PROG = "jaxnaf-sweep"
@@ -88,8 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
                       "all on GPU), 'all', or N")
   r.add_argument("--time-limit", type=float, default=None, metavar="S",
                  help="stop each program after the first chunk that ends past S seconds of "
-                      "training (compile excluded) and write results for the episodes done; "
-                      "sweep.json records how many")
+                      "training in this process (compile excluded), tested, and write "
+                      "results for the episodes done; sweep.json says so (status "
+                      "time-limit), and --resume trains on for another S")
   r.add_argument("--save-params", action="store_true",
                  help="write each program's final parameters, leaves [members, ...], to "
                       "params-P.npz (leaf order: jax.tree.leaves)")
@@ -228,7 +229,7 @@ class Context(NamedTuple):
   n_chunks: int
   say: Callable
   bar: Any  # (rich Progress, its task) or None
-  stop: cli.StopSignals
+  stop: driver.StopSignals
 
 
 def run(args, pl: Plan, argv: list[str]) -> int:
@@ -236,7 +237,7 @@ def run(args, pl: Plan, argv: list[str]) -> int:
   cfg0 = pl.configs[0]
   run_dir = args.run_dir or os.path.join(
       "runs", f"sweep-{cfg0.env}-{cfg0.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
-  return cli.in_run_dir(PROG, run_dir, lambda stop: _sweep(args, pl, argv, run_dir, stop))
+  return driver.in_run_dir(PROG, run_dir, lambda stop: _sweep(args, pl, argv, run_dir, stop))
 
 
 def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:
@@ -269,14 +270,16 @@ def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:
   stopped = False
   try:
     for p_i, cfg in enumerate(pl.configs):
-      stopped = stop.signum is not None or not _program(ctx, p_i, cfg, rows)
+      stopped = stop() or not _program(ctx, p_i, cfg, rows)
       if stopped:  # the programs not begun start on --resume
         break
   finally:
     if ctx.bar is not None:
       ctx.bar[0].stop()
   results = tabulate(pl, rows["summary"])
-  write(run_dir, argv, pl, rows, results, versions(), "stopped" if stopped else "complete")
+  limited = any(r["stopped_at_time_limit"] for r in rows["programs"])
+  write(run_dir, argv, pl, rows, results, versions(),
+        "stopped" if stopped else "time-limit" if limited else "complete")
   if stopped:
     print(f"{PROG}: stopped by {signal.Signals(stop.signum).name}; wrote the results so far "
           f"to {run_dir}{stop.hint}", file=sys.stderr, flush=True)
@@ -308,7 +311,8 @@ def _program_dir(run_dir: str, p_i: int) -> str:
 
 def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict) -> bool:
   """Trains (or continues, or with a finished checkpoint reads back) program p_i and adds
-  its rows; False when a signal stopped it (its checkpoint and rows so far are kept)."""
+  its rows; False when a signal stopped it (its checkpoint and rows so far are kept). One
+  the time limit stopped is saved unfinished too, for --resume to train on."""
   import jax
 
   from jaxnaf import checkpoint, sweep, trainer
@@ -358,33 +362,33 @@ def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict) -> bool:
                             purge_step=pr.chunk * tr.steps_per_chunk if pr.chunk else None)
   on_chunk = _progress_bar(ctx, tag, board)
 
-  def save(st, progress, ended):
+  def save(st, progress, final):
+    """Every K chunks, and when the loop ends: ended when the program has trained all its
+    chunks (a signal or the time limit leaves it to --resume)."""
+    if progress.chunk in mngr.all_steps():  # stopped before a chunk ran: saved already
+      return
     with runtime.quiet_stderr(stay_on=(OSError,)):
       checkpoint.save(mngr, progress.chunk, st, static, hparams,
-                      {"sweep": progress.to_json(), "ended": ended, "record": record})
+                      {"sweep": progress.to_json(), "ended": progress.chunk == ctx.n_chunks,
+                       "record": record})
     ctx.stop.hint = (f"; checkpoint {checkpoint.path(mngr, progress.chunk)}; continue with: "
                      f"{PROG} --resume {shlex.quote(ctx.run_dir)}")
 
-  def after_chunk(st, progress, last):
-    """Every K chunks, and the last: ended unless a signal stopped the program early."""
-    signalled = ctx.stop.signum is not None and progress.chunk < ctx.n_chunks
-    if last:
-      save(st, progress, not signalled)
-    elif args.checkpoint_every and progress.chunk % args.checkpoint_every == 0:
-      save(st, progress, False)
-
   state, hist = sweep.run(sw, ctx.n_chunks, on_chunk=on_chunk, state=state,
                           check_finite="flag", time_limit_s=args.time_limit, progress=pr,
-                          stop=lambda: ctx.stop.signum is not None, after_chunk=after_chunk)
-  chunks_done = len(hist.metrics["env_steps"])
-  stopped = ctx.stop.signum is not None and chunks_done < ctx.n_chunks
+                          stop=ctx.stop, save=save, checkpoint_every=args.checkpoint_every)
+  chunks_done = len(hist.metrics.get("env_steps", ()))
+  stopped = chunks_done < ctx.n_chunks and not hist.out_of_time
+  if not chunks_done:  # stopped before its first chunk: nothing to report yet
+    return False
   if args.save_params and not stopped:  # mu(x)'s parameters and batch-norm moments
     _save_params(ctx.run_dir, p_i, state, members.n)
   _add_rows(ctx, p_i, static_label, hist, record, rows, sw=sw)
   prog = rows["programs"][-1]
-  if chunks_done < ctx.n_chunks and not stopped:
+  if hist.out_of_time:
     ctx.say(f"{tag}: time limit: stopped after {chunks_done}/{ctx.n_chunks} chunks "
-            f"({prog['episodes_done']:.0f} episodes)")
+            f"({prog['episodes_done']:.0f} episodes); --resume {shlex.quote(ctx.run_dir)} "
+            f"trains it on")
   ctx.say(f"{tag}: compiled in {compile_s:.1f} s{cached.suffix()}, trained in "
           f"{hist.wall_s:.1f} s ({prog['aggregate_env_steps_per_s']:.0f} env-steps/s "
           f"aggregate)")
@@ -532,7 +536,8 @@ def _csv(path, rows):
 
 def _record(argv, pl: Plan, programs: list, status: str, vers=None) -> dict:
   """sweep.json: the command (its argv re-plans the sweep on --resume), the plan, each
-  program's record, and whether the sweep is running, stopped or complete."""
+  program's record, and whether the sweep is running, stopped (by a signal), time-limit
+  (a program stopped at --time-limit: --resume trains on) or complete."""
   return {"command": f"{PROG} " + " ".join(map(shlex.quote, argv)), "argv": list(argv),
           "status": status, "settings": [h._asdict() for h in pl.settings], "seeds": pl.seeds,
           "static_swept": pl.static_swept, "hparams_swept": pl.hp_swept,
@@ -585,7 +590,7 @@ def plot(path, pl, eval_rows, results, top: int = 10):
 
 
 # What a --resume may give beside it: how to run, never what to train.
-RESUME_OPTIONS = ("quiet", "checkpoint_every", "keep_checkpoints", "compile_cache")
+RESUME_OPTIONS = ("quiet", "checkpoint_every", "keep_checkpoints", "compile_cache", "time_limit")
 
 
 def resumed(args, argv) -> tuple[argparse.Namespace, list[str]] | None:

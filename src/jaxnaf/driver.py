@@ -1,0 +1,220 @@
+"""The one chunk loop: jaxnaf-train, jaxnaf-sweep, jaxnaf-bench and the experiments drive
+their compiled train_step through `run`, so they share one test schedule and key stream,
+one non-finite guard hook, one time limit, one stop rule and one checkpoint cadence.
+
+    state, outcome = run(step, state, progress, plan, test=..., on_chunk=..., ...)
+
+Python only: nothing here is traced. A chunk is cfg.chunk_episodes episodes (in every
+env); after chunk c (from 0) a run has trained (c + 1) * chunk_episodes of them.
+
+- **Tests** (`due`): after the chunk whose episodes reach `next_eval` (which then moves
+  eval_every past them), after the run's last chunk, and after a chunk that ends past the
+  time limit; the last two leave the schedule as it is, so a resumed run tests where an
+  uninterrupted one does. Chunk c's test episodes draw from `test_key(seed, c)`, a stream
+  training never touches (config.EVAL_KEY_OFFSET).
+- **Time limit**: per process (`Plan.time_limit_s` of this session's training, waits the
+  caller excludes not counted): the run stops after the first chunk that ends past it,
+  tested; a resume trains for another limit.
+- **Stop**: `stop()` is asked before every chunk (SIGINT / SIGTERM via `StopSignals`),
+  so the chunk in flight finishes and is saved.
+- **Checkpoints**: `save(state, final)` every `checkpoint_every` chunks and once when the
+  loop ends, however it ends.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+from jaxnaf import runtime
+from jaxnaf.config import EVAL_KEY_OFFSET
+
+
+def test_key(seed, chunk):
+  """The key of the test episodes after chunk `chunk` (from 0) of the run with `seed`."""
+  import jax
+
+  return jax.random.fold_in(jax.random.PRNGKey(seed + EVAL_KEY_OFFSET), chunk)
+
+
+@dataclasses.dataclass
+class Progress:
+  """Where a run stands between chunks; checkpointed with its state. Drivers that record
+  more (a test history, per-member metrics) extend it."""
+
+  chunk: int = 0  # chunks done
+  next_eval: int = 0  # the episode count whose chunk is tested next
+  wall_s: float = 0.0  # training time of every session so far (compiles excluded)
+
+
+class Plan(NamedTuple):
+  """What a run's loop is asked to do (static for a session)."""
+
+  n_chunks: int
+  chunk_episodes: int
+  eval_every: int  # episodes between scheduled tests
+  time_limit_s: float | None = None  # this session's training (None: no limit)
+  checkpoint_every: int = 0  # chunks between checkpoints (0: only when the loop ends)
+
+
+class Outcome(NamedTuple):
+  metrics: Any  # the last chunk's metrics (host numpy), None when no chunk ran
+  out_of_time: bool  # the time limit ended the loop before the run's last chunk
+  stopped: bool  # stop() ended the loop before the run's last chunk
+
+  @property
+  def complete(self) -> bool:
+    return not (self.out_of_time or self.stopped)
+
+
+class Clock:
+  """Training time: this session's and the run's total (`before`: earlier sessions'), with
+  the spans a caller marks `excluded()` (waiting on a background compile) left out."""
+
+  def __init__(self, before: float = 0.0):
+    self.before, self.t0 = before, time.perf_counter()
+
+  def session(self) -> float:
+    return time.perf_counter() - self.t0
+
+  def total(self) -> float:
+    return self.before + self.session()
+
+  @contextlib.contextmanager
+  def excluded(self):
+    t = time.perf_counter()
+    try:
+      yield
+    finally:
+      self.t0 += time.perf_counter() - t
+
+
+def due(plan: Plan, pr: Progress, chunk: int, out_of_time: bool) -> tuple[bool, bool]:
+  """(test after chunk `chunk`?, is it the scheduled one, which moves next_eval?)."""
+  scheduled = (chunk + 1) * plan.chunk_episodes >= pr.next_eval
+  return scheduled or chunk == plan.n_chunks - 1 or out_of_time, scheduled
+
+
+def run(step: Callable, state, pr: Progress, plan: Plan, *, test: Callable | None,
+        on_chunk: Callable, guard: Callable | None = None,
+        stop: Callable[[], bool] = lambda: False, save: Callable | None = None,
+        clock: Clock | None = None):
+  """Trains chunk by chunk from `pr` (mutated: chunk, next_eval, wall_s) until the run's
+  last chunk, the time limit or stop(). Returns (state, Outcome).
+
+  step(state) -> (state, metrics): one compiled chunk (it may donate its input).
+  guard(state, chunk): after the chunk, before anything reads it: raise (the state is
+  not saved) or record what went non-finite.
+  test(state, chunk) -> test returns, when due (None: no tests).
+  on_chunk(chunk, metrics, test_or_None): the chunk's metrics (host numpy) and test, after
+  `pr` counts the chunk.
+  save(state, final): checkpoints (every plan.checkpoint_every chunks; final once at the
+  end, also when no chunk ran).
+  clock: the session's training clock (a caller excludes its waits from it).
+  """
+  import jax
+
+  clock = Clock(pr.wall_s) if clock is None else clock
+  limit = plan.time_limit_s
+  m, out_of_time, saved_at = None, False, None
+  while pr.chunk < plan.n_chunks and not out_of_time and not stop():
+    chunk = pr.chunk
+    state, m = step(state)
+    if guard is not None:
+      guard(state, chunk)
+    m = jax.device_get(m)
+    out_of_time = limit is not None and clock.session() >= limit
+    tested = None
+    go, scheduled = due(plan, pr, chunk, out_of_time)
+    if go and test is not None:
+      tested = test(state, chunk)
+    if scheduled:
+      pr.next_eval = (chunk + 1) * plan.chunk_episodes + plan.eval_every
+    pr.chunk, pr.wall_s = chunk + 1, clock.total()
+    on_chunk(chunk, m, tested)
+    every = plan.checkpoint_every
+    if save is not None and every and pr.chunk % every == 0 and pr.chunk < plan.n_chunks:
+      save(state, False)
+      saved_at = pr.chunk
+  if save is not None and saved_at != pr.chunk:
+    save(state, True)
+  left = pr.chunk < plan.n_chunks
+  return state, Outcome(m, out_of_time and left, left and not out_of_time)
+
+
+class StopSignals:
+  """SIGINT / SIGTERM set `signum` instead of killing the process, so the driver can
+  finish the chunk in flight and checkpoint; a second signal ends the process at once
+  with 128 + signal, the last checkpoint staying as it is.
+
+  "At once" holds during a compiled chunk or a compile too, when the main thread is
+  inside XLA and Python-level handlers cannot run until it returns: the C-level handler
+  writes each signal's number to a wakeup pipe, and a watcher thread reads it.
+  """
+
+  SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+  def __init__(self, prog: str = "jaxnaf-train"):
+    self.prog, self.signum = prog, None
+    self.hint = ""  # appended to the second signal's line (how to resume)
+    self._previous, self._wakeup = {}, None
+
+  def __call__(self) -> bool:
+    """A signal has arrived (the driver's stop())."""
+    return self.signum is not None
+
+  def __enter__(self):
+    if threading.current_thread() is not threading.main_thread():  # only it sets handlers
+      return self
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+    for sig in self.SIGNALS:
+      self._previous[sig] = signal.signal(sig, self._handle)
+    self._wakeup = (signal.set_wakeup_fd(w, warn_on_full_buffer=False), w)
+    threading.Thread(target=self._watch, args=(r,), daemon=True).start()
+    return self
+
+  def _handle(self, signum, frame):  # runs in the main thread, once it is back in Python
+    self.signum = self.signum or signum
+
+  def _watch(self, r):
+    seen = 0
+    with os.fdopen(r, "rb", buffering=0) as pipe:
+      while byte := pipe.read(1):
+        if byte[0] not in self.SIGNALS:
+          continue
+        seen += 1
+        self.signum = self.signum or byte[0]
+        if seen == 2:
+          print(f"{self.prog}: stopped at once by a second {signal.Signals(byte[0]).name}"
+                f"{self.hint}", file=runtime.stderr(), flush=True)
+          os._exit(128 + byte[0])
+
+  def __exit__(self, *exc):
+    for sig, handler in self._previous.items():
+      signal.signal(sig, handler)
+    if self._wakeup is not None:
+      old, w = self._wakeup
+      signal.set_wakeup_fd(old)
+      os.close(w)  # the watcher reads EOF and ends
+
+
+def in_run_dir(prog: str, run_dir: str, body) -> int:
+  """body(stop) -> exit code, owning `run_dir` (`rundir.claim`) with SIGINT / SIGTERM
+  deferred to the next chunk boundary (`StopSignals`); bad input (a ValueError) leaves no
+  empty run directory behind."""
+  from jaxnaf import rundir
+
+  with StopSignals(prog) as stop, rundir.claim(run_dir) as claim:
+    stop.hint = "; no checkpoint was written"
+    try:
+      return body(stop)
+    except ValueError:
+      claim.release_if_empty()
+      raise
