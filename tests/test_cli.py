@@ -29,7 +29,7 @@ def _run(*args, timeout=600):
     (["--exploration", "pinv", "--algo", "ddpg"], "exploration:"),
     (["--threads", "many"], "threads:"),
     (["--num-envs", "2", "--model", "fitted", "--env", "reacher_single"],
-     "num_envs: Algorithm 2 (--model) runs one environment; several envs need --model none"),
+     "refit_episodes: 5 is not a multiple of num_envs 2: B fills with K episodes at a time"),
     (["--time-limit", "nan"], "time_limit: must be >= 0, got nan"),
 ])
 def test_bad_input_is_one_line_exit_2(args, needle):

@@ -31,6 +31,9 @@ def test_defaults_validate():
     dict(min_replay=64, batch_size=64, buffer_capacity=64),
     dict(hidden=(1,)),
     dict(env="swimmer", backend="generalized"),
+    dict(env="reacher_single", model="fitted", num_envs=4, refit_episodes=8, ilqg_mix=0.5),
+    dict(env="cartpole_swingup", model="nn", num_envs=5),  # n = 5, a multiple of K = 5
+    dict(env="inverted_pendulum", model="true", num_envs=1),  # K = 1 may terminate
 ] + [dict(backend=b) for b in BACKENDS] + [dict(env=e) for e in envs.names()])
 def test_valid_configs(kw):
   cfg = TrainConfig(**kw)
@@ -66,6 +69,12 @@ INVALID = [
     (dict(l_diag_bound=math.nan), "l_diag_bound"),
     (dict(l_diag_bound=math.inf), "l_diag_bound"),
     (dict(shared_trunk=True, algo="ddpg"), "shared_trunk"),
+    # Algorithm 2 with K envs: B fills with K whole episodes at a time.
+    (dict(env="reacher_single", model="fitted", num_envs=2), "refit_episodes"),
+    (dict(env="reacher_single", model="nn", num_envs=4, refit_episodes=6), "refit_episodes"),
+    (dict(env="inverted_pendulum", model="true", num_envs=2, refit_episodes=4), "num_envs"),
+    (dict(env="reacher_single", model="nn", num_envs=4, refit_episodes=4, model_buffer=2),
+     "model_buffer"),
 ]
 
 

@@ -1,7 +1,9 @@
 """Algorithm 2 inside the compiled step: imagination rollouts under the fitted, true and
 NN models on a real (small) task compile once, keep their bookkeeping straight, switch
 off on schedule, and the true model reproduces real transitions; iLQG-guided episodes
-(with the fitted model) mix in at the configured rate."""
+(with the fitted model) mix in at the configured rate; with K envs, B takes K episodes
+per vector episode into the right slots, refits every n / K of them, imagines at the
+paper's rate, and draws iLQG episodes per env."""
 
 import chex
 import jax
@@ -244,3 +246,136 @@ def test_episode_scan_equals_the_flat_step_also_vmapped():
   for s in (b, c):
     assert int(s.mb.ilqg_episodes) == int(a.mb.ilqg_episodes)
     np.testing.assert_array_equal(s.env_state.obs, a.env_state.obs)
+
+
+# --- Algorithm 2 with K envs side by side -------------------------------------------------
+
+TK, K, NK, MK, LK = 10, 4, 8, 3, 2  # T, envs, n (a multiple of K), m (< K: 1 or 2 rounds), l
+
+
+def config_k():
+  """K = 4 envs on a fixed-length task: B takes 4 episodes per vector episode, a refit every
+  n / K = 2 of them (= 2 chunks); m = 3 < K, so a vector step runs 1 or 2 rounds."""
+  return TrainConfig(env="reacher_single", horizon=TK, buffer_capacity=500, batch_size=8,
+                     hidden=(16, 16), updates_per_step=I, eval_episodes=1, model="fitted",
+                     rollout_length=LK, rollout_every=MK, refit_episodes=NK, num_envs=K,
+                     fictional_capacity=400, ilqg_mix=0.5)
+
+
+@pytest.fixture(scope="module")
+def run_k():
+  """4 chunks of one vector episode (T vector steps, K episodes) each: 2 refits."""
+  c = Compiled(config_k())
+  state = c.init(jax.random.PRNGKey(0), HParams())
+  starts = []
+  for _ in range(4):
+    starts.append(jax.device_get(state))
+    state, _ = c.step(state)
+  return c, starts, jax.device_get(state)
+
+
+def test_k_envs_compile_once_and_count(run_k):
+  c, starts, state = run_k
+  c.step(state._replace(hp=HParams(lr=3e-4, noise_scale=0.1).as_arrays()))  # no retrace
+  assert int(state.env_steps) == 4 * TK * K and int(state.episodes) == 4 * K
+  assert int(state.mb.refits) == int(state.episodes) // NK == 2
+  assert [int(s.mb.refits) for s in starts] == [0, 0, 1, 1]
+  assert int(state.learner.nonfinite) == 0
+
+
+def test_k_envs_fill_their_episode_slots(run_k):
+  """Vector step i stores env j's transition as R's slot i K + j and as step t of B's
+  episode slot (episodes + j) % n: chunk 1 fills slots 0..3 of B, chunk 2 slots 4..7,
+  after which B is full, refits and becomes B_old."""
+  c, starts, state = run_k
+  s1 = starts[1]  # after the first vector episode: B half full, no refit yet
+  np.testing.assert_array_equal(s1.mb.B.w, np.repeat([[1.0], [0.0]], K, 0) * np.ones(TK))
+  u = s1.replay.data.u[:TK * K].reshape(TK, K, -1).transpose(1, 0, 2)  # [K, T, du]
+  np.testing.assert_array_equal(s1.mb.B.u[:K], u)
+  s2 = starts[2]  # after the second: refitted, B_old = both vector episodes, B empty
+  assert np.all(s2.mb.B_old.w == 1.0) and np.all(s2.mb.B.w == 0.0)
+  u2 = s2.replay.data.u[TK * K:2 * TK * K].reshape(TK, K, -1).transpose(1, 0, 2)
+  np.testing.assert_array_equal(s2.mb.B_old.u[K:], u2)
+  np.testing.assert_array_equal(s2.mb.B_old.u[:K], u)
+  # Consecutive steps of one slot are one env's trajectory: x' at t is x at t + 1.
+  np.testing.assert_allclose(s2.mb.B_old.x[:, 1:], s2.mb.B_old.x_next[:, :-1], atol=1e-6)
+
+
+def test_k_envs_imagine_at_the_paper_rate(run_k):
+  """Imagination starts once B_old exists (the second refit's chunks), one round of m
+  rollouts per m env steps, and the I * l fictional updates run per vector step."""
+  c, starts, state = run_k
+  mb = state.mb
+  assert int(starts[2].mb.imagined) == 0
+  rounds = sum(int(model_based.imagination_rounds(e, K, MK))
+               for e in range(2 * TK * K, 4 * TK * K, K))
+  assert rounds == 27  # the multiples of 3 in [80, 160): 81, 84, .., 159
+  # Branches stop at the horizon or where they leave B_old's box: at most m * l per round,
+  # and more than one round per vector step would give at most (2 T vector steps).
+  assert 2 * TK * MK * LK < int(mb.imagined) <= rounds * MK * LK
+  assert int(mb.fictional.size) == int(mb.imagined)
+  # Once R_f holds a batch (from the second imagining vector step on: the first runs one
+  # round, <= m * l = 6 < 8 transitions), every vector step: I * l updates.
+  assert int(mb.fictional_updates) == (2 * TK - 1) * I * LK
+
+
+def test_k_envs_draw_ilqg_episodes_independently(run_k):
+  """use_ilqg is per env ([K]); each chunk is one vector episode, so the envs' draws at its
+  start are its iLQG episodes, and ilqg_episodes counts them over all envs."""
+  c, starts, state = run_k
+  assert state.mb.use_ilqg.shape == (K,) and state.mb.controller.K.shape[0] == TK
+  kinds = np.stack([s.mb.use_ilqg for s in starts])  # [chunks, K]
+  assert not kinds[:2].any()  # no controller before the first refit
+  assert int(state.mb.ilqg_episodes) == int(kinds.sum()) > 0
+  assert 0 < kinds[2:].sum() < 2 * K  # ilqg_mix = 0.5, drawn per env
+
+
+def test_k_envs_imagination_rounds():
+  """Multiples of m in [e, e + k): at k = 1 the paper's every m env steps."""
+  rounds = lambda e, k, m: int(model_based.imagination_rounds(jnp.int32(e), k, m))  # noqa: E731
+  assert [rounds(e, 1, 3) for e in range(7)] == [1, 0, 0, 1, 0, 0, 1]
+  assert [rounds(e, 4, 3) for e in range(0, 24, 4)] == [2, 1, 1, 2, 1, 1]
+  assert [rounds(e, 8, 2) for e in range(0, 24, 8)] == [4, 4, 4]
+  assert sum(rounds(e, 4, 64) for e in range(0, 640, 4)) == 10
+
+
+def test_k_envs_buffers_take_k_transitions_as_k_single_adds():
+  """B's and the nn model's batched adds equal K single adds (the K = 1 functions)."""
+  from jaxnaf import nn_dynamics
+  keys = jax.random.split(jax.random.PRNGKey(0), 3)
+  x, u, x_next = (jax.random.normal(k, (3, d)) for k, d in zip(keys, (4, 2, 4)))
+  slots, t = jnp.array([5, 6, 7]), jnp.array([2, 2, 2])
+  b = imagination.buffer_init(8, 5, 4, 2)
+  one = b
+  for j in range(3):
+    one = imagination.buffer_add(one, slots[j], t[j], x[j], u[j], x_next[j])
+  for a, c in zip(imagination.buffer_add_batch(b, slots, t, x, u, x_next), one):
+    np.testing.assert_array_equal(a, c)
+  d = nn_dynamics.init(jax.random.PRNGKey(1), 4, 2, (8,), 10)
+  one = d
+  for j in range(3):
+    one = nn_dynamics.observe(one, x[j], u[j], x_next[j])
+  for a, c in zip(jax.tree.leaves(nn_dynamics.observe_batch(d, x, u, x_next)),
+                  jax.tree.leaves(one)):
+    np.testing.assert_allclose(a, c, rtol=1e-5, atol=1e-7)  # scanned vs eager Welford
+
+
+def test_k_envs_vmapped_member_matches_the_run_alone(run_k):
+  """A sweep of two members with K envs each: member 0 (the fixture's seed and hparams)
+  equals the fixture's run after 2 chunks (a refit, counters exact, parameters to
+  batched-matmul rounding)."""
+  c, starts, _ = run_k
+  keys = jnp.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(1)])
+  hps = jax.tree.map(lambda *v: jnp.asarray(v), HParams(), HParams(lr=1e-2))
+  state = jax.jit(jax.vmap(c.tr.init))(keys, hps)
+  step = jax.jit(jax.vmap(c.tr.train_step))
+  for _ in range(2):
+    state, _ = step(state)
+  got, alone = jax.tree.map(lambda a: a[0], jax.device_get(state)), starts[2]
+  for f in ("refits", "ilqg_episodes"):
+    assert int(getattr(got.mb, f)) == int(getattr(alone.mb, f)), f
+  np.testing.assert_array_equal(got.mb.use_ilqg, alone.mb.use_ilqg)
+  assert int(got.learner.updates) == int(alone.learner.updates) > 0
+  for a, b in zip(jax.tree.leaves(got.learner.params), jax.tree.leaves(alone.learner.params)):
+    np.testing.assert_allclose(a, b, rtol=1e-2, atol=2e-3)
+  np.testing.assert_allclose(got.mb.B_old.x, alone.mb.B_old.x, rtol=1e-3, atol=1e-4)

@@ -305,7 +305,9 @@ def test_oversized_buffer_is_bad_input_and_leaves_nothing(tmp_path, capsys, capa
     (["--num-envs", "1,x"], "num-envs: expected positive integers such as 1,8,32, got 'x'"),
     (["--num-envs", "8,0"], "num_envs: must be >= 1, got 0"),
     (["--num-envs", "4", "--model", "fitted", "--env", "reacher_single"],
-     "num_envs: Algorithm 2 (--model) runs one environment"),
+     "refit_episodes: 5 is not a multiple of num_envs 4"),
+    (["--num-envs", "4", "--model", "fitted", "--env", "hopper", "--refit-episodes", "8"],
+     "num_envs: Algorithm 2 with 4 envs needs fixed-length episodes"),
 ])
 def test_bench_bad_input_is_one_line_exit_2(capsys, args, needle):
   assert bench.main(args) == 2

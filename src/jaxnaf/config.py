@@ -59,7 +59,10 @@ class TrainConfig:
   model: str = "none"  # none | fitted (time-varying linear) | true (simulator) | nn
   rollout_length: int = 10  # l: steps per imagination rollout
   rollout_every: int = 0  # m: every m env steps, m rollouts from B_old; 0 = batch_size
-  refit_episodes: int = 5  # n: episodes per B; refit and B_old <- B when B is full
+  # n: episodes per B; refit and B_old <- B when B is full. With num_envs K > 1, B fills
+  # with K episodes at a time (env j's into slot (episodes + j) % n), so n must be a
+  # multiple of K: a refit then follows exactly every n / K vector episodes.
+  refit_episodes: int = 5
   imagination_episodes: int = 0  # switch imagination off after this many episodes; 0 = never
   fictional_capacity: int = 100_000  # R_f capacity (transitions)
   prior_strength: float = 1.0  # weight of the pooled NIW prior, in samples
@@ -114,9 +117,6 @@ class TrainConfig:
     if self.num_envs > self.buffer_capacity:
       bad("num_envs", f"{self.num_envs} transitions per vector step exceed buffer_capacity "
           f"{self.buffer_capacity}")
-    if self.num_envs > 1 and self.model != "none":
-      bad("num_envs", "Algorithm 2 (--model) runs one environment; several envs need "
-          "--model none")
     if self.min_replay > self.buffer_capacity:
       bad("min_replay", f"{self.min_replay} exceeds buffer_capacity {self.buffer_capacity}")
     if self.min_replay and self.min_replay < self.batch_size:
@@ -134,6 +134,17 @@ class TrainConfig:
     for f in ("rollout_every", "imagination_episodes"):
       if getattr(self, f) < 0:
         bad(f, f"must be >= 0, got {getattr(self, f)}")
+    if self.model != "none" and self.num_envs > 1:
+      # K envs fill B with K whole episodes side by side: all must last T steps.
+      if envs.terminates(self.env):
+        bad("num_envs", f"Algorithm 2 with {self.num_envs} envs needs fixed-length "
+            f"episodes, and env {self.env!r} ends episodes early; use --num-envs 1")
+      if self.refit_episodes % self.num_envs:
+        bad("refit_episodes", f"{self.refit_episodes} is not a multiple of num_envs "
+            f"{self.num_envs}: B fills with K episodes at a time")
+      if self.model == "nn" and self.num_envs > self.model_buffer:
+        bad("model_buffer", f"{self.model_buffer} is below num_envs {self.num_envs}, "
+            "the transitions the nn model stores per vector step")
     if self.model != "none":
       if self.rollout_length * self.rollouts > self.fictional_capacity:
         bad("fictional_capacity", f"{self.fictional_capacity} cannot hold one batch of "
@@ -162,7 +173,9 @@ class TrainConfig:
 
   @property
   def rollouts(self) -> int:
-    """m: rollouts per imagination round, one round every m env steps (Algorithm 2)."""
+    """m: rollouts per imagination round, one round every m env steps (Algorithm 2); with
+    K envs (K env steps per vector step) one round per multiple of m a vector step
+    crosses, so imagined:real transitions stay l:1 as at K = 1."""
     return self.rollout_every or self.batch_size
 
   @property

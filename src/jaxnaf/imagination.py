@@ -2,7 +2,9 @@
 
 B holds the current batch of n episodes as [n, T] arrays of states (the model-based state
 vector x of `envs/models.py`, not the observation), so the time-varying fit reads step t
-of every episode at once; a 0/1 weight marks the steps an episode actually reached.
+of every episode at once; a 0/1 weight marks the steps an episode actually reached. With
+K envs side by side, each vector step writes K steps at once, one per episode slot
+(`buffer_add_batch`).
 
 A rollout starts from m transitions drawn from B_old, acts with the current policy plus
 exploration noise, steps the time index and the model l times, and returns observation
@@ -46,6 +48,16 @@ def buffer_add(b: EpisodeBuffer, episode: jax.Array, t: jax.Array, x, u, x_next)
                                         (episode, t) + (0,) * v.ndim)
   return EpisodeBuffer(put(b.x, x), put(b.u, u), put(b.x_next, x_next),
                        put(b.w, jnp.ones(())))
+
+
+def buffer_add_batch(b: EpisodeBuffer, episode: jax.Array, t: jax.Array, x, u,
+                     x_next) -> EpisodeBuffer:
+  """Stores step t[j] of episode slot episode[j] for each of K transitions (episode, t:
+  [K] int32, distinct slots; x, x_next: [K, dx]; u: [K, du])."""
+  def put(buf, v):
+    return buf.at[episode, t].set(v.astype(buf.dtype))
+  return EpisodeBuffer(put(b.x, x), put(b.u, u), put(b.x_next, x_next),
+                       put(b.w, jnp.ones(episode.shape)))
 
 
 def buffer_clear(b: EpisodeBuffer) -> EpisodeBuffer:

@@ -4,12 +4,12 @@
 `ModelBasedState` (optax style), which the trainer calls where Algorithm 2 puts its lines:
 
     init(key) -> mb                                B, B_old, R_f, the model M, pi_iLQG
-    act(mb, key, env_state, t, u) -> u             this episode's behaviour: u = mu + noise,
-                                                   or in an iLQG episode u ~ pi_iLQG(x_t)
+    act(mb, use_ilqg, key, env_state, t, u) -> u   one env's behaviour: u = mu + noise, or
+                                                   in an iLQG episode u ~ pi_iLQG(x_t)
     observe(mb, key, env_state, u, env_next, learner_state, hp, *, t, episodes, env_steps)
-        -> mb        after each env step: (x_t, u_t, x_{t+1}) into B (nn: into M's data and
-                     one step on M); every m steps, once B_old is full, m rollouts of l
-                     steps from B_old under mu + noise -> R_f
+        -> mb        after each (vector) env step: (x_t, u_t, x_{t+1}) into B (nn: into
+                     M's data and one step on M); every m env steps, once B_old is full,
+                     m rollouts of l steps from B_old under mu + noise -> R_f
     fictional_updates(mb, key, learner_state, hp, episodes) -> (learner_state, mb)
                      I * l updates from R_f, after the I from R
     end_episode(mb, key, end, episodes, learner_state, hp) -> mb
@@ -23,6 +23,19 @@ time-varying linear-Gaussian model, the true simulator, a global NN) is a `Model
 kind in `MODELS`; iLQG-guided exploration (cfg.ilqg_mix > 0) is a `Guide`, beside the one
 that always acts with mu + noise. With cfg.model "none", `make` gives the identity (as
 `optax.identity`), whose state is None.
+
+With cfg.num_envs = K > 1 (fixed-length tasks only: all K episodes start and end together)
+the trainer passes K envs' states, actions and times t [K] to `observe`:
+- B fills with K episodes at a time, env j's transition at step t into episode slot
+  (episodes + j) % n (episodes counts every env's); n is a multiple of K (`validate`), so
+  B is full, and the refit runs, exactly when the count reaches a multiple of n.
+- Imagination: a vector step is K env steps; it runs one round of m rollouts for each
+  multiple of m env steps it crosses (at K = 1, every m env steps), so imagined:real stays
+  l:1 as in the paper. The I * l fictional updates, like the I from R, are per vector step.
+- The nn model takes all K transitions and one training step per vector step.
+- Each env draws its next episode's behaviour independently (use_ilqg [K]); pi_iLQG is
+  shared. ilqg_episodes counts every env's iLQG episodes.
+K = 1 is the paper's program, with unbatched state.
 """
 
 from __future__ import annotations
@@ -51,8 +64,8 @@ class ModelBasedState(NamedTuple):
   fictional_updates: jax.Array  # [] int32
   controller: Any  # ilqg.Controller (with ilqg_mix > 0), else ()
   eta: jax.Array  # [] iLQG's dual variable, carried from refit to refit
-  use_ilqg: jax.Array  # [] bool: the current episode acts with the iLQG controller
-  ilqg_episodes: jax.Array  # [] int32: episodes that did
+  use_ilqg: jax.Array  # [] or [K] bool: each env's current episode acts with pi_iLQG
+  ilqg_episodes: jax.Array  # [] int32: episodes that did, over all envs
   ilqg_kl: jax.Array  # [] sum_t KL of the last iLQG step
   ilqg_iterations: jax.Array  # [] int32: dual-search iterations of the last step
   ilqg_failures: jax.Array  # [] int32: steps that came out non-finite (controller kept)
@@ -63,8 +76,11 @@ class ModelBased(NamedTuple):
   module docstring)."""
 
   init: Callable  # key -> mb
-  act: Callable  # (mb, key, env_state, t, u) -> u, pi_iLQG's action in an iLQG episode
-  # (mb, key, env_state, u, env_next, learner_state, hp, *, t, episodes, env_steps) -> mb
+  # (mb, use_ilqg, key, env_state, t, u) -> u: one env's (use_ilqg [], its entry of
+  # mb.use_ilqg), pi_iLQG's action in an iLQG episode
+  act: Callable
+  # (mb, key, env_state, u, env_next, learner_state, hp, *, t, episodes, env_steps) -> mb;
+  # env_state, u, env_next and t with a leading [K] axis where num_envs K > 1
   observe: Callable
   fictional_updates: Callable  # (mb, key, learner_state, hp, episodes) -> (learner_state, mb)
   end_episode: Callable  # (mb, key, end, episodes, learner_state, hp) -> mb
@@ -77,6 +93,9 @@ def make(cfg, task, learner) -> ModelBased:
     return identity()
   if task.model is None:
     raise ValueError(f"model: env {cfg.env!r} has no model spec for model-based training")
+  if cfg.num_envs > 1 and task.terminates:  # `validate` says so first
+    raise ValueError(f"num_envs: env {cfg.env!r} ends episodes early; Algorithm 2 with K "
+                     "envs needs fixed-length episodes")
   model = MODELS[cfg.model](cfg, task)
   guide = (ilqg_guide if cfg.ilqg_mix > 0 else policy_guide)(cfg, task, learner)
   observe, fictional_updates = _make_imagination(cfg, task, learner, model)
@@ -88,7 +107,7 @@ def make(cfg, task, learner) -> ModelBased:
 
 def identity() -> ModelBased:
   """Algorithm 2 off: no state (TrainState.mb is None), every hook leaves things as they are."""
-  return ModelBased(init=lambda key: None, act=lambda mb, key, env_state, t, u: u,
+  return ModelBased(init=lambda key: None, act=lambda mb, use, key, env_state, t, u: u,
                     observe=lambda mb, *_, **__: mb,
                     fictional_updates=lambda mb, key, learner_state, *_: (learner_state, mb),
                     end_episode=lambda mb, *_: mb, metrics=lambda mb: {})
@@ -104,8 +123,13 @@ def _init(cfg, task, model: Model, guide: Guide, key: jax.Array) -> ModelBasedSt
       fictional=replay.init(cfg.fictional_capacity, replay.zero_transition(task.obs_size, du)),
       dynamics=model.init(key), ready=jnp.zeros((), bool), refits=zero, imagined=zero,
       fictional_updates=zero, controller=guide.init(), eta=jnp.ones(()),
-      use_ilqg=jnp.zeros((), bool), ilqg_episodes=zero, ilqg_kl=jnp.zeros(()),
+      use_ilqg=jnp.zeros(_lead(cfg), bool), ilqg_episodes=zero, ilqg_kl=jnp.zeros(()),
       ilqg_iterations=zero, ilqg_failures=zero)
+
+
+def _lead(cfg) -> tuple[int, ...]:
+  """The shape of a per-env scalar: () at K = 1, (K,) otherwise (`trainer.PerEnv.lead`)."""
+  return () if cfg.num_envs == 1 else (cfg.num_envs,)
 
 
 def noise_std(cfg, hp) -> jax.Array:
@@ -115,10 +139,21 @@ def noise_std(cfg, hp) -> jax.Array:
   return hp.noise_scale * hp.ou_sigma / jnp.sqrt(2.0 * hp.ou_theta)
 
 
+def imagination_rounds(env_steps, k: int, m: int):
+  """Rounds of m rollouts the vector step of k env steps from env_steps on runs: the
+  multiples of m in [env_steps, env_steps + k), [] int32 (at k = 1: env_steps % m == 0).
+  Over any run that is one round per m env steps, whatever k, so imagined:real is l:1."""
+  return (env_steps + k - 1) // m - (env_steps - 1) // m  # floor division: (0 - 1) // m = -1
+
+
 def _make_imagination(cfg, task, learner, model: Model):
   """(observe, fictional_updates): Algorithm 2's work in every env step."""
-  spec = task.model
+  spec, K, m, n = task.model, cfg.num_envs, cfg.rollouts, cfg.refit_episodes
   n_fictional = cfg.updates_per_step * cfg.rollout_length  # I * l
+  state_of = spec.state if K == 1 else jax.vmap(spec.state)
+  add = imagination.buffer_add if K == 1 else imagination.buffer_add_batch
+  # Env j writes episode slot (episodes + j) % n: K distinct slots, n being a multiple of K.
+  slots = (lambda e: e % n) if K == 1 else (lambda e: (e + jnp.arange(K)) % n)
 
   def imagining(episodes):
     """Imagination is on (the paper switches it off after some episodes): [] bool."""
@@ -140,14 +175,21 @@ def _make_imagination(cfg, task, learner, model: Model):
 
   def observe(mb: ModelBasedState, key, env_state, u, env_next, learner_state, hp, *, t,
               episodes, env_steps) -> ModelBasedState:
-    """After env step t of this episode (u: [du]): (x_t, u_t, x_{t+1}) into B and M; every
-    m env steps, once a model exists, imagination. Runs before this step's updates."""
+    """After env step t of this episode (u: [du]; [K, du], t [K] with K envs): (x_t, u_t,
+    x_{t+1}) into B and M; once a model exists, imagination every m env steps: one round
+    per multiple of m in [env_steps, env_steps + K) (at K = 1, where env_steps % m == 0).
+    Runs before this step's updates."""
     k_model, k_imagine = jax.random.split(key)
-    x, x_next = spec.state(env_state), spec.state(env_next)
-    B = imagination.buffer_add(mb.B, episodes % cfg.refit_episodes, t, x, u, x_next)
+    x, x_next = state_of(env_state), state_of(env_next)
+    B = add(mb.B, slots(episodes), t, x, u, x_next)
     mb = mb._replace(B=B, dynamics=model.observe(mb.dynamics, k_model, x, u, x_next, hp))
-    go = mb.ready & imagining(episodes) & (env_steps % cfg.rollouts == 0)
-    return jax.lax.cond(go, imagine, lambda mb, *_: mb, mb, learner_state, k_imagine, hp)
+    rounds = imagination_rounds(env_steps, K, m)
+    go = mb.ready & imagining(episodes) & (rounds > 0)
+    if K <= m:  # at most one round per vector step
+      return jax.lax.cond(go, imagine, lambda mb, *_: mb, mb, learner_state, k_imagine, hp)
+    return jax.lax.fori_loop(
+        0, jnp.where(go, rounds, 0),
+        lambda i, mb: imagine(mb, learner_state, jax.random.fold_in(k_imagine, i), hp), mb)
 
   def fictional_updates(mb: ModelBasedState, key, learner_state, hp, episodes):
     """I * l updates from R_f while imagination is on and R_f holds a minibatch."""
@@ -175,10 +217,11 @@ def _make_end_episode(cfg, model: Model, guide: Guide) -> Callable:
                        ready=jnp.ones((), bool), refits=mb.refits + 1)
 
   def end_episode(mb: ModelBasedState, key, end, episodes, learner_state, hp):
-    """Where an episode ends (`end`, [] bool; `episodes` counts it): every n-th refits;
-    then the next episode's behaviour is drawn from `key`."""
-    mb = jax.lax.cond(end & (episodes % cfg.refit_episodes == 0), refit, lambda mb, *_: mb,
-                      mb, learner_state, hp)
+    """Where an episode ends (`end`: [] bool, or [K] from the flat step with K envs, which
+    all end together; `episodes` counts them): every n-th refits; then the next
+    episode's behaviour is drawn from `key`."""
+    full = jnp.any(end) & (episodes % cfg.refit_episodes == 0)
+    mb = jax.lax.cond(full, refit, lambda mb, *_: mb, mb, learner_state, hp)
     return guide.draw(mb, key, end)
 
   return end_episode
@@ -200,7 +243,9 @@ class Model(NamedTuple):
 
   init: Callable  # key -> M before any data (LinearGaussian, NNDynamicsState or ())
   step: Callable  # (M, key, x, u, t) -> x_{t+1} [dx]
-  observe: Callable  # (M, key, x, u, x_next, hp) -> M, after each real transition
+  # (M, key, x, u, x_next, hp) -> M, after each real transition (x, u, x_next with a
+  # leading [K] axis where num_envs K > 1: the vector step's K transitions)
+  observe: Callable
   refit: Callable  # (M, B, B_old) -> M, when B holds n episodes
   bounded: bool  # imagined branches stop where they leave B_old's data (`data_box`)
   metrics: Callable  # M -> {name: []}
@@ -246,8 +291,11 @@ def nn_model(cfg, task) -> Model:
   dx, du = task.model.state_size, task.action_size
 
   def observe(dyn, key, x, u, x_next, hp):
-    dyn = nn_dynamics.observe(dyn, x, u, x_next)
-    # One Adam step per env step, once its data hold a minibatch.
+    dyn = (nn_dynamics.observe if cfg.num_envs == 1 else nn_dynamics.observe_batch)(
+        dyn, x, u, x_next)
+    # One Adam step per (vector) env step, once its data hold a minibatch: with K envs
+    # the model, like the learner's I updates, keeps its steps per vector step and sees
+    # K-fold data; K steps would scale its cost with K, the work vmapping envs amortises.
     return jax.lax.cond(dyn.data.size >= cfg.batch_size,
                         lambda d: nn_dynamics.train_step(d, key, cfg.batch_size, hp.model_lr),
                         lambda d: d, dyn)
@@ -269,7 +317,7 @@ class Guide(NamedTuple):
   """The behaviour of Algorithm 2's episodes: mu + noise with probability p, else pi_iLQG."""
 
   init: Callable  # () -> pi_iLQG before any plan (ilqg.Controller, or ())
-  act: Callable  # (mb, key, env_state, t, u [du]) -> u [du]
+  act: Callable  # (mb, use_ilqg [], key, env_state, t, u [du]) -> u [du], for one env
   plan: Callable  # (mb, M, B, learner_state, hp) -> mb, after M <- fit(B)
   draw: Callable  # (mb, key, end) -> mb: where an episode ends, the next one's behaviour
   metrics: Callable  # mb -> {name: []}
@@ -277,7 +325,7 @@ class Guide(NamedTuple):
 
 def policy_guide(cfg, task, learner) -> Guide:
   """Every episode acts with mu + noise (p = 1)."""
-  return Guide(init=lambda: (), act=lambda mb, key, env_state, t, u: u,
+  return Guide(init=lambda: (), act=lambda mb, use, key, env_state, t, u: u,
                plan=lambda mb, *_: mb, draw=lambda mb, *_: mb, metrics=lambda mb: {})
 
 
@@ -288,9 +336,9 @@ def ilqg_guide(cfg, task, learner) -> Guide:
   dx = spec.state_size
   low, high = -jnp.ones(du), jnp.ones(du)
 
-  def act(mb: ModelBasedState, key, env_state, t, u):
+  def act(mb: ModelBasedState, use_ilqg, key, env_state, t, u):
     u_ilqg = ilqg.act(mb.controller, jax.random.fold_in(key, 3), spec.state(env_state), t)
-    return jnp.where(mb.use_ilqg, jnp.clip(u_ilqg, low, high), u)
+    return jnp.where(use_ilqg, jnp.clip(u_ilqg, low, high), u)
 
   def plan(mb: ModelBasedState, dyn, b, learner_state, hp) -> ModelBasedState:
     """One iLQG step on M: cost = -reward through the mean dynamics, in a trust region
@@ -314,11 +362,13 @@ def ilqg_guide(cfg, task, learner) -> Guide:
                        ilqg_failures=mb.ilqg_failures + (~ok).astype(jnp.int32))
 
   def draw(mb: ModelBasedState, key, end) -> ModelBasedState:
-    """Where an episode ends, the next one uses pi_iLQG with probability ilqg_mix (once
-    a controller exists)."""
-    use = jax.random.uniform(jax.random.fold_in(key, 5)) < cfg.ilqg_mix
+    """Where an env's episode ends, its next one uses pi_iLQG with probability ilqg_mix
+    (once a controller exists), each env drawing independently (end: [] or [K])."""
+    lead = mb.use_ilqg.shape
+    end = jnp.broadcast_to(end, lead)
+    use = jax.random.uniform(jax.random.fold_in(key, 5), lead) < cfg.ilqg_mix
     return mb._replace(
-        ilqg_episodes=mb.ilqg_episodes + (end & mb.use_ilqg).astype(jnp.int32),
+        ilqg_episodes=mb.ilqg_episodes + jnp.sum(end & mb.use_ilqg).astype(jnp.int32),
         use_ilqg=jnp.where(end, use & (mb.refits > 0), mb.use_ilqg))
 
   def metrics(mb: ModelBasedState) -> dict:

@@ -2,7 +2,8 @@
 
 x_{t+1} = x_t + sd_d * g([x_t; u_t] normalised) + mean_d: a ReLU MLP on standardised
 inputs predicting the standardised state change, trained by Adam on squared error from
-every real state transition (one minibatch per env step, inside the compiled step).
+every real state transition (one minibatch per (vector) env step, inside the compiled
+step).
 Standardisation uses running moments (Welford) of the inputs and of the changes, so the
 velocities and positions of x weigh alike. Deterministic predictions: the paper's NN model
 gives means only.
@@ -70,6 +71,17 @@ def observe(state: NNDynamicsState, x, u, x_next) -> NNDynamicsState:
   return state._replace(data=replay.add(state.data, (x, u, x_next)),
                         inputs=_moments_add(state.inputs, jnp.concatenate([x, u])),
                         deltas=_moments_add(state.deltas, x_next - x))
+
+
+def observe_batch(state: NNDynamicsState, x, u, x_next) -> NNDynamicsState:
+  """Adds K real transitions (x, x_next: [K, dx], u: [K, du]) in order: the state K
+  `observe` calls would give."""
+  def add(m, v):
+    return _moments_add(m, v), None
+  inputs, _ = jax.lax.scan(add, state.inputs, jnp.concatenate([x, u], -1))
+  deltas, _ = jax.lax.scan(add, state.deltas, x_next - x)
+  return state._replace(data=replay.add_batch(state.data, (x, u, x_next)), inputs=inputs,
+                        deltas=deltas)
 
 
 def predict(state: NNDynamicsState, x: jax.Array, u: jax.Array) -> jax.Array:

@@ -53,10 +53,11 @@ OPTIONS: dict[str, Option] = {
                     "global NN model", MODELS),
     "rollout_length": Option("l: steps per imagination rollout (the paper: 10 on reacher, 5 "
                              "on gripper/cheetah)"),
-    "rollout_every": Option("m: every m env steps, m rollouts start from B_old (0 = batch "
-                            "size, as in Algorithm 2)"),
+    "rollout_every": Option("m: every m env steps (K per vector step), m rollouts start from "
+                            "B_old (0 = batch size, as in Algorithm 2)"),
     "refit_episodes": Option("n: episodes per buffer B; when B is full the model is refitted "
-                             "on it and B_old <- B"),
+                             "on it and B_old <- B (with K envs a multiple of K: B fills "
+                             "with K episodes at a time)"),
     "imagination_episodes": Option("switch imagination (and the fictional updates) off after "
                                    "this many episodes (0 = never)"),
     "fictional_capacity": Option("fictional buffer R_f capacity (transitions)"),

@@ -14,7 +14,9 @@ fixed number of env steps, so the program's shape never depends on episode lengt
 With cfg.num_envs = K > 1, K environments step side by side (vmapped; their states,
 noise, step and return counters carry a leading [K] axis): each vector step stores K
 transitions in R and runs I updates, and every env's episodes count. K = 1 is the paper's
-program, one env, with unbatched state.
+program, one env, with unbatched state. With a model (fixed-length tasks only) the K
+episodes run side by side into K slots of B, and a refit follows every n / K of these
+vector episodes (see `model_based.py`).
 
 The step is Algorithm 1 (NAF, or DDPG) with calls into Algorithm 2 (`model_based.py`)
 where the paper puts them: the behaviour of an iLQG episode, after each env step the
@@ -160,11 +162,12 @@ def make_init(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: ModelBa
 
 
 def make_behaviour(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: ModelBased):
-  """behaviour(state, env_state, noise, t, key) -> (u_t [du] normalised, noise state), for
-  one env (`env_state`, `noise`, `t` that env's)."""
+  """behaviour(state, env_state, noise, t, use_ilqg, key) -> (u_t [du] normalised, noise
+  state), for one env (`env_state`, `noise`, `t`, `use_ilqg` that env's)."""
   low, high = -jnp.ones(task.action_size), jnp.ones(task.action_size)
 
-  def behaviour(state: TrainState, env_state, noise: exploration.NoiseState, t, key):
+  def behaviour(state: TrainState, env_state, noise: exploration.NoiseState, t, use_ilqg,
+                key):
     """u_t = mu(x_t) + noise (the exploration rule), clipped to the action bounds; in an
     iLQG episode of Algorithm 2, the controller's action instead. -> (u [du], noise)."""
     x = env_state.obs[None]
@@ -176,7 +179,7 @@ def make_behaviour(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mo
       mu = learner.policy(state.learner, x)
       n, noise = exploration.step(cfg.exploration, noise, key, state.hp)
     u = exploration.act(mu[0], n, state.hp.noise_scale, low, high)
-    return alg2.act(state.mb, key, env_state, t, u), noise
+    return alg2.act(state.mb, use_ilqg, key, env_state, t, u), noise
 
   return behaviour
 
@@ -187,12 +190,12 @@ def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mod
   envs_ = PerEnv(cfg.num_envs)
   behaviour = make_behaviour(cfg, task, learner, alg2)
 
-  def act(state: TrainState, env_state, noise, t, key):
+  def act(state: TrainState, env_state, noise, t, use_ilqg, key):
     """One env's action and step: (u [du], noise, next env state)."""
-    u, noise = behaviour(state, env_state, noise, t, key)
+    u, noise = behaviour(state, env_state, noise, t, use_ilqg, key)
     return u, noise, task.step(env_state, task.to_env(u))
 
-  act_all = envs_.map(act, in_axes=(None, 0, 0, 0, 0))
+  act_all = envs_.map(act, in_axes=(None, 0, 0, 0, 0, 0))
   store = replay.add if envs_.k == 1 else replay.add_batch
   # Where an episode ends its env's noise restarts from zero.
   restart = envs_.map(lambda end, noise: jax.tree.map(
@@ -210,7 +213,9 @@ def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mod
     the end-of-episode work, is `episode_end`'s, with this step's k_reset."""
     key, k_noise, k_update, k_reset = jax.random.split(state.key, 4)
     x = state.env_state.obs
-    u, noise, nxt = act_all(state, state.env_state, state.noise, state.t,
+    # Each env's episode kind (Algorithm 2's iLQG episodes; None without a model).
+    use_ilqg = None if state.mb is None else state.mb.use_ilqg
+    u, noise, nxt = act_all(state, state.env_state, state.noise, state.t, use_ilqg,
                             envs_.keys(k_noise))
     terminal = nxt.done if task.terminates else jnp.zeros(envs_.lead)
     t_next = state.t + 1

@@ -77,6 +77,12 @@ def backends(name: str) -> tuple[str, ...]:
   return ("mjx",) if name in TASKS else BRAX_TASKS[name][1]
 
 
+def terminates(name: str) -> bool:
+  """Whether task `name` can end an episode before T (`Task.terminates`, without building
+  the task; the suite's tasks never do)."""
+  return name in BRAX_TASKS and BRAX_TASKS[name][3]
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Task:
   name: str
