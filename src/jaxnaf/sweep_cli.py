@@ -16,9 +16,7 @@ curves.png (test-return curves per setting). NOT a jittable function: Python dri
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
-import io
 import json
 import math
 import os
@@ -511,27 +509,12 @@ def _pm(m, h) -> str:
 def markdown(pl: Plan, results: list[dict]) -> str:
   keys = _label_keys(pl)
   head = ["rank"] + keys + ["seeds", "best test return", "episodes to 5%"]
-  lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-  for i, r in enumerate(results):
-    cells = [str(i + 1)] + [_fmt(r[k]) for k in keys] + [
-        str(r["seeds"]) + (f" ({r['diverged']} diverged)" if r.get("diverged") else ""),
-        _pm(r["best_test_return_mean"], r["best_test_return_ci95"]),
-        _pm(r["episodes_to_5pct_mean"], r["episodes_to_5pct_ci95"])]
-    lines.append("| " + " | ".join(cells) + " |")
-  return "\n".join(lines)
-
-
-def _csv(path, rows):
-  """rows as CSV at `path`, atomically."""
-  fields = []
-  for r in rows:
-    fields += [k for k in r if k not in fields]
-  out = io.StringIO(newline="")
-  w = csv.DictWriter(out, fieldnames=fields)
-  w.writeheader()
-  for r in rows:
-    w.writerow({k: r.get(k, "") for k in fields})
-  rundir.write_text(path, out.getvalue())
+  return "\n".join(report.markdown_table(head, [
+      [str(i + 1)] + [_fmt(r[k]) for k in keys] + [
+          str(r["seeds"]) + (f" ({r['diverged']} diverged)" if r.get("diverged") else ""),
+          _pm(r["best_test_return_mean"], r["best_test_return_ci95"]),
+          _pm(r["episodes_to_5pct_mean"], r["episodes_to_5pct_ci95"])]
+      for i, r in enumerate(results)]))
 
 
 def _record(argv, pl: Plan, programs: list, status: str, vers=None) -> dict:
@@ -551,8 +534,8 @@ def write(run_dir, argv, pl, rows, results, vers, status: str = "complete"):
                     json.loads(json.dumps(_record(argv, pl, rows["programs"], status, vers),
                                           default=float)))
   for name in ("members", "evals", "summary"):
-    _csv(os.path.join(run_dir, f"{name}.csv"), rows[name])
-  _csv(os.path.join(run_dir, "results.csv"), results)
+    report.write_csv(os.path.join(run_dir, f"{name}.csv"), rows[name])
+  report.write_csv(os.path.join(run_dir, "results.csv"), results)
   rundir.write_text(os.path.join(run_dir, "results.md"),
                     f"Mean ± 95% CI over {len(pl.seeds)} seeds, best first.\n\n"
                     + markdown(pl, results) + "\n")
