@@ -32,7 +32,7 @@ import sys
 import time
 
 from jaxnaf import compile_cache, driver, options, report, runtime, videos
-from jaxnaf.config import HParams, TrainConfig
+from jaxnaf.config import MODELS, HParams, TrainConfig
 
 UsageError = runtime.UsageError
 
@@ -191,12 +191,12 @@ def list_envs() -> None:
   from jaxnaf import envs
   from jaxnaf.envs.catalog import CATALOG
 
-  models = set(envs.model_names())
+  models, kinds = set(envs.model_names()), ",".join(m for m in MODELS if m != "none")
   print(f"{'env':26s} {'backends':34s} {'obs':>4s} {'act':>4s} {'T':>5s}  terminates  --model")
   for name in envs.names():
     obs, act, horizon, terminates = CATALOG[name]
     print(f"{name:26s} {','.join(envs.backends(name)):34s} {obs:4d} {act:4d} {horizon:5d}  "
-          f"{'yes' if terminates else 'no ':10s}  {'fitted,true,nn' if name in models else '-'}")
+          f"{'yes' if terminates else 'no ':10s}  {kinds if name in models else '-'}")
 
 
 def run(args, cfg: TrainConfig, hp: HParams) -> int:
