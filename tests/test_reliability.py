@@ -247,11 +247,18 @@ def test_unwritable_run_dir_parent_is_an_os_error(mounted, capsys, monkeypatch, 
 
 
 def test_full_disk_mid_save_is_one_line_exit_3_and_keeps_the_last_checkpoint(mounted):
-  """Checkpoint 1 (~200 kB) fits on a 350 kB tmpfs, checkpoint 2 does not."""
-  disk = mounted("size=350k")
-  if disk is None:
+  """A tmpfs sized to 1.5x what a run with one checkpoint uses: checkpoint 1 fits, 2 does
+  not. (The size is measured: tensorstore writes a checkpoint in a number of files that
+  varies with timing, and tmpfs counts whole pages, so a fixed size was flaky.)"""
+  probe = mounted("size=8m")
+  if probe is None:
     pytest.skip("this machine cannot mount a tmpfs: "
                 "test_checkpoint_write_errors_are_os_errors simulates ENOSPC instead")
+  p = _cli(*TINY, "--episodes", "1", "--run-dir", str(probe / "run"))
+  assert p.returncode == 0, p.stderr[-3000:]
+  st = os.statvfs(probe)
+  used = (st.f_blocks - st.f_bfree) * st.f_frsize
+  disk = mounted(f"size={int(1.5 * used) // 1024}k")
   run_dir = disk / "run"
   p = _cli(*TINY, "--episodes", "5", "--checkpoint-every", "1", "--run-dir", str(run_dir))
   assert p.returncode == 3, p.stderr[-3000:]
