@@ -315,8 +315,9 @@ def main(argv=None) -> int:
           f"`python experiments/wallclock.py {' '.join(command)}`\n\n"
           f"Each run on one core of its own, {args.parallel} at a time; minutes of training "
           f"(compiles excluded), tests of {EVAL_EPISODES} episodes every "
-          f"~{EVAL_EVERY_STEPS} env steps. 'first test': the barely trained policy (brax's "
-          f"ant pays ~1,000 for standing still).\n\n{table}\n")
+          f"~{EVAL_EVERY_STEPS} env steps. 'first test': the barely trained policy"
+          + (" (brax's ant pays ~1,000 for standing still)" if args.env == "ant" else "")
+          + f".\n\n{table}\n")
   os.makedirs(args.out, exist_ok=True)
   with open(os.path.join(args.out, f"results_{args.env}_{args.minutes:g}min.md"), "w") as f:
     f.write(text)
