@@ -123,3 +123,65 @@ def test_sampling_matches_the_model_moments():
   s = jax.vmap(lambda k: dynamics.sample(m, k, x, u, t))(keys)
   np.testing.assert_allclose(s.mean(0), dynamics.predict(m, x, u, t), atol=0.01)
   np.testing.assert_allclose(jnp.cov(s.T), m.N[t], atol=0.01 * float(jnp.max(m.N[t])) + 1e-4)
+
+
+def test_linearise_is_exact_on_a_linear_system_and_ilqg_on_it_is_ilqg_on_F():
+  """iLQG on a known model linearised at B's samples: on linear dynamics the Jacobians
+  are F_t, the offsets f_t, nothing is left for N_t, and the iLQG step equals the step on
+  the exact F_t, f_t."""
+  from jaxnaf import ilqg
+
+  F, f, _ = true_system(jax.random.PRNGKey(100))
+  x, u, _ = rollouts(jax.random.PRNGKey(7), true_system(jax.random.PRNGKey(100)), 6)
+  w = jnp.ones((6, T)).at[5, 3:].set(0.0)
+  mean_fn = lambda x, u, t: F[t] @ jnp.concatenate([x, u]) + f[t]  # noqa: E731
+  lin = jax.jit(lambda x, u, w: dynamics.linearise(mean_fn, x, u, w))(x, u, w)
+  np.testing.assert_allclose(lin.F, F, atol=1e-12)
+  np.testing.assert_allclose(lin.f, f, atol=1e-12)
+  np.testing.assert_allclose(lin.N, 1e-6 * np.broadcast_to(np.eye(DX), lin.N.shape), atol=1e-12)
+  exact = lin._replace(F=F, f=f)
+  C = jnp.broadcast_to(jnp.eye(DX + DU), (T, DX + DU, DX + DU))
+  c = 0.1 * jnp.ones((T, DX + DU))
+  prev = ilqg.initial_controller(T, DX, DU, 1.0, jnp.float64)
+  step = jax.jit(lambda m: ilqg.step(m, C, c, prev, jnp.asarray(1.0), 0.2))  # one compile
+  a, b = step(lin), step(exact)
+  jax.tree.map(lambda p, q: np.testing.assert_allclose(p, q, rtol=1e-9, atol=1e-12), a, b)
+
+
+def test_linearise_matches_finite_differences_on_a_nonlinear_system():
+  """A pendulum-like nonlinear step: F_t is the average of the Jacobians at step t's
+  samples (central differences, x64), f_t the matching offset, N_t their scatter."""
+  dt = 0.1
+
+  def mean_fn(x, u, t, np=jnp):  # jnp for linearise, numpy for the differences
+    th, om = x[0], x[1]
+    return np.stack([th + dt * om, om + dt * (-9.8 * np.sin(th) + (1 + 0.1 * t) * u[0])])
+
+  n, T_ = 5, 4
+  k1, k2 = jax.random.split(jax.random.PRNGKey(8))
+  x = jax.random.normal(k1, (n, T_, 2), jnp.float64)
+  u = jax.random.normal(k2, (n, T_, 1), jnp.float64)
+  w = jnp.ones((n, T_))
+  lin = jax.jit(lambda x, u, w: dynamics.linearise(mean_fn, x, u, w))(x, u, w)
+  x, u = np.asarray(x), np.asarray(u)
+  eps = 1e-6
+  for t in range(T_):
+    J = []
+    for i in range(n):
+      z = np.concatenate([x[i, t], u[i, t]])
+      cols = []
+      for j in range(3):
+        e = np.zeros(3)
+        e[j] = eps
+        hi, lo = (mean_fn(z[:2] + s * e[:2], z[2:] + s * e[2:], t, np) for s in (1, -1))
+        cols.append((hi - lo) / (2 * eps))
+      J.append(np.stack(cols, 1))
+    np.testing.assert_allclose(lin.F[t], np.mean(J, 0), atol=1e-8)
+    xu = np.concatenate([x[:, t], u[:, t]], -1)
+    y = np.stack([mean_fn(xu[i, :2], xu[i, 2:], t, np) for i in range(n)])
+    f_t = np.mean([y[i] - J[i] @ xu[i] for i in range(n)], 0)
+    np.testing.assert_allclose(lin.f[t], f_t, atol=1e-8)
+    resid = y - xu @ np.asarray(lin.F[t]).T - f_t
+    # theta' is linear in (theta, omega): its residual is 0 and the floor (1e-6) holds it up.
+    np.testing.assert_allclose(lin.N[t], dynamics.floor_eigenvalues(resid.T @ resid / n, 1e-6),
+                               rtol=1e-6, atol=1e-10)

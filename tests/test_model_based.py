@@ -30,7 +30,7 @@ def config(model):
                      hidden=(16, 16), updates_per_step=I, eval_episodes=1, model=model,
                      rollout_length=L, rollout_every=M, refit_episodes=N_EP,
                      imagination_episodes=OFF, fictional_capacity=400, model_hidden=(16, 16),
-                     model_buffer=500, ilqg_mix=0.5 if model == "fitted" else 0.0)
+                     model_buffer=500, ilqg_mix=0.0 if model == "nn" else 0.5)
 
 
 class Compiled:
@@ -116,8 +116,10 @@ def test_fictional_transitions_are_consistent(run):
 
 
 def test_ilqg_episodes_mix_in(run):
+  """iLQG plans on the fitted F_t, f_t, or (true model) on the simulator linearised at B's
+  samples; the nn run has it off."""
   model, c, starts, state, ms = run
-  if model != "fitted":
+  if model == "nn":
     assert "ilqg_episodes" not in ms[-1]
     return
   mb = jax.device_get(state.mb)
@@ -133,9 +135,32 @@ def test_ilqg_episodes_mix_in(run):
   assert ms[-1]["ilqg_iterations"] >= 1
 
 
+def test_true_model_linearisation_matches_finite_differences(run):
+  """What iLQG plans on with the true model: the simulator's Jacobians at B's samples,
+  averaged per t, against central differences of the simulator (float32, eps 1e-3)."""
+  model, c, _, state, _ = run
+  if model != "true":
+    return
+  task = c.tr.task
+  b = jax.tree.map(lambda a: np.asarray(a)[:2, :3], jax.device_get(state.mb.B_old))
+  assert np.all(b.w == 1)  # 3 steps of 2 episodes, none past a termination
+  lin = jax.jit(model_based.true_model(c.tr.cfg, task).linear)((), b)
+  xu = np.concatenate([b.x, b.u], -1).reshape(-1, b.x.shape[-1] + b.u.shape[-1])  # [6, dxu]
+  dx, eps = b.x.shape[-1], 1e-3
+  steps = np.eye(xu.shape[-1]) * eps
+  pts = np.concatenate([xu[:, None] + steps[None], xu[:, None] - steps[None]], 1)  # [6, 2d, d]
+  sim = jax.jit(jax.vmap(jax.vmap(lambda z: task.model.simulate(z[:dx], task.to_env(z[dx:])))))
+  y = np.asarray(sim(pts.astype(np.float32)), np.float64)
+  d = xu.shape[-1]
+  J = np.swapaxes((y[:, :d] - y[:, d:]) / (2 * eps), 1, 2)  # [6, dx, d]
+  J = J.reshape(2, 3, dx, d).mean(0)  # per t, over the 2 episodes
+  np.testing.assert_allclose(lin.F, J, atol=2e-3 * max(1.0, np.abs(J).max()))
+
+
 # The `run` fixture's final state per model, from the code as it was before Algorithm 2
-# became a component of the step: the learner's parameters (sum |w| per leaf), the model
-# (fitted: F, f, N; nn: its parameters), the iLQG controller, and the counters.
+# became a component of the step (true: see its note): the learner's parameters (sum |w|
+# per leaf), the model (fitted: F, f, N; nn: its parameters), the iLQG controller, and the
+# counters.
 PINNED = {
     "fitted": [0.07864962518, 1.02862343, 0.01644554175, 0.3419857391, 16.17962426, 50.91160005,
         8.741388717, 107.5806967, 0.09544109553, 1.628127651, 174.2693455, 0.02733726345,
@@ -144,8 +169,12 @@ PINNED = {
     "nn": [0.07891582698, 0.9923180693, 0.01893047802, 0.2563925444, 16.08526714, 50.59085078,
         8.735675127, 106.9398155, 0.09470927715, 1.483621854, 3.149423495, 20.54743368,
         2.353280611, 36.1105719, 0.4765611812, 10.24955497, 262, 22, 11, 71, 69, 0],
-    "true": [0.0768500641, 0.9782416055, 0.01696765795, 0.3402435654, 16.10006513, 50.87390072,
-        8.71528404, 107.7777183, 0.09530823678, 1.6556825, 292, 18, 9, 109, 99, 0],
+    # Re-pinned when the true model's run took iLQG (planned on the simulator's Jacobians):
+    # the pendulum's reward is constant, so the plan keeps the linearised policy, as the
+    # fitted run's does.
+    "true": [0.07865029573, 1.028633235, 0.01644418761, 0.3417082371, 16.18079079, 50.93074725,
+        8.741403327, 107.5880256, 0.0954400897, 1.628206708, 0.3752923205, 0.5575824957,
+        0.2399999835, 2.190890163, 1666.66687, 286, 17, 8, 87, 93, 7],
 }
 
 

@@ -20,6 +20,7 @@ ALGOS = ("naf", "ddpg")
 EXPLORATIONS = ("gaussian", "ou", "pinv")
 BACKENDS = ("mjx", "generalized", "positional", "spring")
 MODELS = ("none", "fitted", "true", "nn")
+PRIORS = ("pooled", "gmm")
 # A run's test episodes draw from PRNGKey(seed + EVAL_KEY_OFFSET), a stream its training
 # never touches. Seeds are int32 (x64 off): a larger one would alias a smaller seed's run.
 EVAL_KEY_OFFSET = 1_000_003
@@ -65,12 +66,14 @@ class TrainConfig:
   refit_episodes: int = 5
   imagination_episodes: int = 0  # switch imagination off after this many episodes; 0 = never
   fictional_capacity: int = 100_000  # R_f capacity (transitions)
-  prior_strength: float = 1.0  # weight of the pooled NIW prior, in samples
+  prior_strength: float = 1.0  # weight of the NIW prior, in samples
+  prior: str = "pooled"  # pooled (one global linear model) | gmm (GPS's mixture, gmm.py)
+  prior_clusters: int = 0  # gmm: K clusters; 0 = GPS's rule from the samples B, B_old hold
   model_hidden: tuple[int, ...] = (200, 200)  # nn model's widths
   model_buffer: int = 100_000  # nn model: real state transitions it trains on
   imagine: bool = True  # imagination rollouts; off: the fitted model serves iLQG only
-  # iLQG-guided exploration (needs model = fitted): after each refit one KL-constrained
-  # iLQG step; an episode acts with that controller with probability ilqg_mix (= 1 - p).
+  # iLQG-guided exploration (needs a model): after each refit one KL-constrained iLQG
+  # step; an episode acts with that controller with probability ilqg_mix (= 1 - p).
   ilqg_mix: float = 0.0
   kl_step: float = 0.2  # the trust region: sum_t KL(new || old) = kl_step * T
   eval_every: int = 5  # episodes between test episodes with the deterministic mu(x)
@@ -153,13 +156,17 @@ class TrainConfig:
         bad("fictional_capacity", f"{self.fictional_capacity} is below batch_size")
       if not (self.prior_strength >= 0 and math.isfinite(self.prior_strength)):
         bad("prior_strength", f"must be finite and >= 0, got {self.prior_strength}")
+      if self.prior not in PRIORS:
+        bad("prior", f"unknown prior {self.prior!r}; valid: {', '.join(PRIORS)}")
+      if self.prior_clusters < 0:
+        bad("prior_clusters", f"must be >= 0 (0 = GPS's rule), got {self.prior_clusters}")
       if not self.model_hidden or any(h < 1 for h in self.model_hidden):
         bad("model_hidden", f"needs positive layer widths, got {self.model_hidden}")
     if not (0.0 <= self.ilqg_mix <= 1.0):
       bad("ilqg_mix", f"is a probability, in [0, 1]; got {self.ilqg_mix}")
-    if self.ilqg_mix > 0 and self.model != "fitted":
-      bad("ilqg_mix", "iLQG plans on the fitted time-varying linear models: needs "
-          "--model fitted")
+    if self.ilqg_mix > 0 and self.model == "none":
+      bad("ilqg_mix", "iLQG plans on a model of the dynamics: needs --model fitted, true "
+          "or nn")
     if not (self.kl_step > 0 and math.isfinite(self.kl_step)):
       bad("kl_step", f"must be finite and > 0, got {self.kl_step}")
     if self.shared_trunk and self.algo != "naf":

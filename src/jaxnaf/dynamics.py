@@ -12,20 +12,24 @@ function of one time step, `vmap`ped over t; samples carry 0/1 weights, so episo
 terminated early simply contribute nothing at later t (a step with no samples falls back
 to the prior).
 
-The prior: GPS fits a GMM over the (x, u, x') tuples of recent iterations and takes the
-cluster-weighted moments at each t. Here it is the one-cluster case, the moments of all
-samples pooled over t (the current and the previous batch of episodes): a global linear
-model that the per-t fits shrink towards. With n = 5 episodes a step has 5 samples in
-D = 2 dx + du (28 on reacher) dimensions, so S has rank <= 4 and the prior is what makes
-Sigma full rank; one cluster needs no EM iterations inside the compiled step, is
-deterministic, and costs one [D, D] covariance per refit. Its weight follows GPS: m = 1
-and n0 = max(N_pool - 2 - D, 1) / N_pool, both times `strength` (1 = one sample's worth).
+The prior: with n = 5 episodes a step has 5 samples in D = 2 dx + du (28 on reacher)
+dimensions, so S has rank <= 4 and the prior is what makes Sigma full rank. GPS fits a GMM
+over the (x, u, x') tuples of recent iterations and takes the cluster-weighted moments at
+each t (`gmm.py`, `--prior gmm`: one prior per t). The default (`pooled_prior`) is its
+one-cluster case, the moments of all samples pooled over t (the current and the previous
+batch of episodes): a global linear model that the per-t fits shrink towards, with no EM
+inside the compiled step and one [D, D] covariance per refit. The weights follow GPS:
+m = 1 and n0 = max(N_pool - 2 - D, 1) / N_pool, both times `strength` (1 = one sample).
+
+`linearise` gives the same model form for dynamics known as a function (the simulator,
+an NN): their Jacobians at the buffer's samples, for iLQG on any model.
 
 All functions are pure and follow their inputs' dtype (x64-safe).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -116,16 +120,21 @@ def floor_eigenvalues(N: jax.Array, reg: float) -> jax.Array:
 
 def fit(x: jax.Array, u: jax.Array, x_next: jax.Array, w: jax.Array, prior: Prior,
         reg: float = 1e-6) -> LinearGaussian:
-  """Fits every t at once. x, x_next: [N, T, dx]; u: [N, T, du]; w: [N, T] in {0, 1}."""
+  """Fits every t at once. x, x_next: [N, T, dx]; u: [N, T, du]; w: [N, T] in {0, 1};
+  prior: one for every t (mu0 [D]) or one per t (leading [T] leaves: gmm.priors)."""
   dx, du = x.shape[-1], u.shape[-1]
   y = jnp.concatenate([x, u, x_next], -1)  # [N, T, D]
-  F, f, N = jax.vmap(lambda yt, wt: fit_step(yt, wt, prior, dx, du, reg),
-                     in_axes=(1, 1))(y, w)
+  per_t = 0 if prior.mu0.ndim == 2 else None
+  F, f, N = jax.vmap(lambda yt, wt, p: fit_step(yt, wt, p, dx, du, reg),
+                     in_axes=(1, 1, per_t))(y, w, prior)
   N = floor_eigenvalues(N, reg)
-  chol_N = jnp.linalg.cholesky(N)
+  return LinearGaussian(F, f, N, jnp.linalg.cholesky(N), *initial_state(x, w))
+
+
+def initial_state(x: jax.Array, w: jax.Array):
+  """x_0's sample mean [dx] and diagonal covariance [dx, dx], floored at 1e-6."""
   _, x0_mu, x0_cov = moments(x[:, 0], w[:, 0])
-  x0_sigma = jnp.diag(jnp.maximum(jnp.diag(x0_cov), 1e-6))
-  return LinearGaussian(F, f, N, chol_N, x0_mu, x0_sigma)
+  return x0_mu, jnp.diag(jnp.maximum(jnp.diag(x0_cov), 1e-6))
 
 
 def predict(model: LinearGaussian, x: jax.Array, u: jax.Array, t: jax.Array) -> jax.Array:
@@ -138,3 +147,30 @@ def sample(model: LinearGaussian, key: jax.Array, x: jax.Array, u: jax.Array,
   """x_{t+1} ~ N(F_t [x; u] + f_t, N_t). x: [dx], u: [du], t: [] int."""
   eps = jax.random.normal(key, x.shape, x.dtype)
   return predict(model, x, u, t) + model.chol_N[t] @ eps
+
+
+def linearise(mean_fn: Callable, x: jax.Array, u: jax.Array, w: jax.Array,
+              reg: float = 1e-6) -> LinearGaussian:
+  """A time-varying linear-Gaussian model of a known mean dynamics x' = mean_fn(x, u, t)
+  (the simulator, an NN), for iLQG on models that are not linear. At each t: the
+  Jacobian J_i = d mean_fn / d[x; u] at every sample i of the buffer, averaged over the
+  samples as the cost expansion averages its Hessians, F_t = mean_i J_i and
+  f_t = mean_i (x'_i - J_i [x_i; u_i]) with x'_i = mean_fn(x_i, u_i, t), so the model is
+  exact wherever mean_fn is linear; N_t is the scatter of the x'_i around F_t, f_t (what
+  the linearisation misses), floored as the fit's is.
+  x: [N, T, dx]; u: [N, T, du]; w: [N, T] in {0, 1}."""
+  T, dx = x.shape[1], x.shape[-1]
+  xu = jnp.concatenate([x, u], -1)  # [N, T, dx + du]
+
+  def at(xu_i, t):
+    fn = lambda z: mean_fn(z[:dx], z[dx:], t)  # noqa: E731
+    return fn(xu_i), jax.jacfwd(fn)(xu_i)
+
+  ts = jnp.broadcast_to(jnp.arange(T)[None], w.shape)
+  y, J = jax.vmap(jax.vmap(at))(xu, ts)  # [N, T, dx], [N, T, dx, dx + du]
+  count = jnp.maximum(jnp.sum(w, 0), 1.0)  # [T]
+  F = jnp.einsum("nt,ntij->tij", w, J) / count[:, None, None]
+  f = jnp.einsum("nt,nti->ti", w, y - jnp.einsum("ntij,ntj->nti", J, xu)) / count[:, None]
+  resid = (y - jnp.einsum("tij,ntj->nti", F, xu) - f[None]) * w[..., None]
+  N = floor_eigenvalues(jnp.einsum("nti,ntj->tij", resid, resid) / count[:, None, None], reg)
+  return LinearGaussian(F, f, N, jnp.linalg.cholesky(N), *initial_state(x, w))

@@ -47,7 +47,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxnaf import dynamics, ilqg, imagination, nn_dynamics, replay
+from jaxnaf import dynamics, gmm, ilqg, imagination, nn_dynamics, replay
 from jaxnaf.learner import minibatch_updates
 
 
@@ -207,12 +207,12 @@ def _make_imagination(cfg, task, learner, model: Model):
 def _make_end_episode(cfg, model: Model, guide: Guide) -> Callable:
   """end_episode: Algorithm 2's work where an episode ends."""
 
-  def refit(mb: ModelBasedState, learner_state, hp) -> ModelBasedState:
+  def refit(mb: ModelBasedState, learner_state, hp, key) -> ModelBasedState:
     """B holds n episodes: M <- fit(B); pi_iLQG <- iLQG_OneStep(B, M); B_old <- B;
     B <- empty."""
     b = mb.B
-    dyn = model.refit(mb.dynamics, b, mb.B_old)
-    mb = guide.plan(mb, dyn, b, learner_state, hp)
+    dyn = model.refit(mb.dynamics, key, b, mb.B_old)
+    mb = guide.plan(mb, model.linear(dyn, b), b, learner_state, hp)
     return mb._replace(B=imagination.buffer_clear(b), B_old=b, dynamics=dyn,
                        ready=jnp.ones((), bool), refits=mb.refits + 1)
 
@@ -221,7 +221,9 @@ def _make_end_episode(cfg, model: Model, guide: Guide) -> Callable:
     all end together; `episodes` counts them): every n-th refits; then the next
     episode's behaviour is drawn from `key`."""
     full = jnp.any(end) & (episodes % cfg.refit_episodes == 0)
-    mb = jax.lax.cond(full, refit, lambda mb, *_: mb, mb, learner_state, hp)
+    # The fit's key (the GMM's initial clusters) folds off `key`, which draws as before.
+    mb = jax.lax.cond(full, refit, lambda mb, *_: mb, mb, learner_state, hp,
+                      jax.random.fold_in(key, 1))
     return guide.draw(mb, key, end)
 
   return end_episode
@@ -246,7 +248,8 @@ class Model(NamedTuple):
   # (M, key, x, u, x_next, hp) -> M, after each real transition (x, u, x_next with a
   # leading [K] axis where num_envs K > 1: the vector step's K transitions)
   observe: Callable
-  refit: Callable  # (M, B, B_old) -> M, when B holds n episodes
+  refit: Callable  # (M, key, B, B_old) -> M, when B holds n episodes
+  linear: Callable  # (M, B) -> dynamics.LinearGaussian: what iLQG plans on after a refit
   bounded: bool  # imagined branches stop where they leave B_old's data (`data_box`)
   metrics: Callable  # M -> {name: []}
 
@@ -265,24 +268,42 @@ def fitted_model(cfg, task) -> Model:
   N(F_t [x_t; u_t] + f_t, N_t), refitted on B every n episodes (section 5.3)."""
   dx, du = task.model.state_size, task.action_size
 
-  def refit(dyn, b, b_old):
-    # The prior pools B and B_old over t: a global linear model the per-t fits shrink to.
-    y = jnp.concatenate([jnp.concatenate([e.x, e.u, e.x_next], -1).reshape(-1, 2 * dx + du)
+  D = 2 * dx + du
+  # GPS's rule for K, from the samples B and B_old can hold (static: part of the shape).
+  n_clusters = cfg.prior_clusters or gmm.clusters(2 * cfg.refit_episodes * task.horizon)
+
+  def refit(dyn, key, b, b_old):
+    # The prior's samples: B and B_old pooled over t.
+    y = jnp.concatenate([jnp.concatenate([e.x, e.u, e.x_next], -1).reshape(-1, D)
                          for e in (b, b_old)])
     w = jnp.concatenate([b.w.reshape(-1), b_old.w.reshape(-1)])
-    prior = dynamics.pooled_prior(y, w, cfg.prior_strength)
+    if cfg.prior == "pooled":  # one global linear model the per-t fits shrink to
+      prior = dynamics.pooled_prior(y, w, cfg.prior_strength)
+    else:  # a mixture, weighted at each t by the clusters of step t's samples in B
+      mixture = gmm.fit(key, y, w, n_clusters)
+      y_b = jnp.concatenate([b.x, b.u, b.x_next], -1)  # [n, T, D]
+      prior = gmm.priors(mixture, y_b, b.w, jnp.sum(w), cfg.prior_strength)
     return dynamics.fit(b.x, b.u, b.x_next, b.w, prior)
 
   return Model(init=lambda key: dynamics.empty(task.horizon, dx, du), step=dynamics.sample,
-               observe=_keep, refit=refit, bounded=True, metrics=_no_metrics)
+               observe=_keep, refit=refit, linear=lambda dyn, b: dyn, bounded=True,
+               metrics=_no_metrics)
+
+
+def _linearised(mean_fn: Callable) -> Callable:
+  """Model.linear for a model with a known mean step (M, x, u, t) -> x': its Jacobians at
+  B's samples, averaged per t (`dynamics.linearise`)."""
+  return lambda dyn, b: dynamics.linearise(lambda x, u, t: mean_fn(dyn, x, u, t), b.x, b.u,
+                                           b.w)
 
 
 def true_model(cfg, task) -> Model:
   """The best case (Table 2): the simulator restarted from x. Exact, so unbounded."""
   spec = task.model
-  return Model(init=lambda key: (),
-               step=lambda dyn, key, x, u, t: spec.simulate(x, task.to_env(u)),
-               observe=_keep, refit=_keep, bounded=False, metrics=_no_metrics)
+  mean = lambda dyn, x, u, t: spec.simulate(x, task.to_env(u))  # noqa: E731
+  return Model(init=lambda key: (), step=lambda dyn, key, x, u, t: mean(dyn, x, u, t),
+               observe=_keep, refit=_keep, linear=_linearised(mean), bounded=False,
+               metrics=_no_metrics)
 
 
 def nn_model(cfg, task) -> Model:
@@ -303,7 +324,9 @@ def nn_model(cfg, task) -> Model:
   return Model(init=lambda key: nn_dynamics.init(key, dx, du, cfg.model_hidden,
                                                  cfg.model_buffer),
                step=lambda dyn, key, x, u, t: nn_dynamics.predict(dyn, x, u),
-               observe=observe, refit=_keep, bounded=True,
+               observe=observe, refit=_keep,
+               linear=_linearised(lambda dyn, x, u, t: nn_dynamics.predict(dyn, x, u)),
+               bounded=True,
                metrics=lambda dyn: {"model_loss": dyn.loss})
 
 
@@ -318,7 +341,7 @@ class Guide(NamedTuple):
 
   init: Callable  # () -> pi_iLQG before any plan (ilqg.Controller, or ())
   act: Callable  # (mb, use_ilqg [], key, env_state, t, u [du]) -> u [du], for one env
-  plan: Callable  # (mb, M, B, learner_state, hp) -> mb, after M <- fit(B)
+  plan: Callable  # (mb, LinearGaussian, B, learner_state, hp) -> mb, after M <- fit(B)
   draw: Callable  # (mb, key, end) -> mb: where an episode ends, the next one's behaviour
   metrics: Callable  # mb -> {name: []}
 
@@ -331,7 +354,9 @@ def policy_guide(cfg, task, learner) -> Guide:
 
 def ilqg_guide(cfg, task, learner) -> Guide:
   """iLQG-guided exploration (paper 5.2): after each refit one KL-constrained iLQG step on
-  the new model (`ilqg.py`); an episode acts with it with probability ilqg_mix (= 1 - p)."""
+  the model's time-varying linear form (`ilqg.py`): the fitted F_t, f_t themselves, or
+  the simulator's / NN's Jacobians at B's samples (`Model.linear`); an episode acts with
+  it with probability ilqg_mix (= 1 - p)."""
   spec, T, du = task.model, task.horizon, task.action_size
   dx = spec.state_size
   low, high = -jnp.ones(du), jnp.ones(du)

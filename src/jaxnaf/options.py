@@ -14,7 +14,7 @@ import argparse
 import dataclasses
 from typing import NamedTuple
 
-from jaxnaf.config import ALGOS, BACKENDS, EXPLORATIONS, MODELS, HParams, TrainConfig
+from jaxnaf.config import ALGOS, BACKENDS, EXPLORATIONS, MODELS, PRIORS, HParams, TrainConfig
 
 
 class Option(NamedTuple):
@@ -61,13 +61,21 @@ OPTIONS: dict[str, Option] = {
     "imagination_episodes": Option("switch imagination (and the fictional updates) off after "
                                    "this many episodes (0 = never)"),
     "fictional_capacity": Option("fictional buffer R_f capacity (transitions)"),
-    "prior_strength": Option("fitted model: weight of the pooled normal-inverse-Wishart "
-                             "prior, in samples (0 = no prior)"),
+    "prior_strength": Option("fitted model: weight of the normal-inverse-Wishart prior, in "
+                             "samples (0 = no prior)"),
+    "prior": Option("fitted model: the prior each step's fit shrinks to: the moments of B and "
+                    "B_old pooled over t (one global linear model), or GPS's Gaussian mixture "
+                    "over them, weighted per t by the clusters step t's samples belong to",
+                    PRIORS),
+    "prior_clusters": Option("fitted model, --prior gmm: clusters (0 = GPS's rule: "
+                             "max(2, min(50, samples / 20)))"),
     "model_hidden": Option("nn model: hidden layer widths"),
     "model_buffer": Option("nn model: capacity of its buffer of real state transitions"),
     "imagine": Option("imagination rollouts with the model (--no-imagine: the fitted model "
                       "serves iLQG only)"),
-    "ilqg_mix": Option("iLQG-guided exploration (needs --model fitted): the fraction of "
+    "ilqg_mix": Option("iLQG-guided exploration (needs a --model; iLQG plans on the fitted "
+                       "F_t, f_t, or on the true / nn model linearised at B's samples): the "
+                       "fraction of "
                        "episodes that act with the iLQG controller, 1 - p in Algorithm 2 "
                        "(0 = off)"),
     "kl_step": Option("iLQG trust region: sum_t KL(new || previous controller) = kl_step * T"),
