@@ -4,10 +4,15 @@ Fits on n episodes (actions: OU noise at the training noise scale around u = 0, 
 policy explores early on) and scores on n fresh ones from the same start distribution:
 the one-step error of the mean prediction against "x' = x" (no change), and the error of
 l-step open-loop predictions from real states with the real actions, each as RMSE over
-the state coordinates normalised by their spread in the data. Writes --out (JSON).
+the state coordinates normalised by their spread in the data. The fit is the training
+step's own refit (`model_based.fitted_model`, B = the n episodes, B_old = `--old-episodes`
+more: 0 as at the first refit, n as at every later one), with `--prior pooled` or
+`--prior gmm`. Writes --out (JSON).
 
     python experiments/model_accuracy.py --env reacher_single \
         --out experiments/results/model_accuracy_reacher_single.json
+    python experiments/model_accuracy.py --env reacher_single --prior gmm \
+        --out experiments/results/model_accuracy_reacher_single_gmm.json
 """
 
 from __future__ import annotations
@@ -25,6 +30,10 @@ def main(argv=None) -> int:
   p.add_argument("--episodes", type=int, default=5, help="n: episodes to fit on")
   p.add_argument("--rollout-length", type=int, default=10)
   p.add_argument("--noise-scale", type=float, default=0.3)
+  p.add_argument("--old-episodes", type=int, default=0,
+                 help="episodes in B_old (0 = empty, or n); the prior pools B and B_old")
+  p.add_argument("--prior", default="pooled", choices=("pooled", "gmm"))
+  p.add_argument("--prior-clusters", type=int, default=0, help="--prior gmm: K (0 = GPS's rule)")
   p.add_argument("--out", required=True)
   args = p.parse_args(argv)
 
@@ -32,8 +41,8 @@ def main(argv=None) -> int:
   import jax.numpy as jnp
   import numpy as np
 
-  from jaxnaf import dynamics, envs, exploration
-  from jaxnaf.config import HParams
+  from jaxnaf import dynamics, envs, exploration, imagination, model_based
+  from jaxnaf.config import HParams, TrainConfig
 
   task = envs.make(args.env)
   spec = task.model
@@ -56,10 +65,18 @@ def main(argv=None) -> int:
     x, u, xn = collect(jax.random.split(jax.random.PRNGKey(0), args.episodes))
     xt, ut, xnt = collect(jax.random.split(jax.random.PRNGKey(1), args.episodes))
   n = args.episodes
-  w = jnp.ones((n, T))
-  D = 2 * spec.state_size + du
-  y = jnp.concatenate([x, u, xn], -1).reshape(-1, D)
-  model = dynamics.fit(x, u, xn, w, dynamics.pooled_prior(y, w.reshape(-1)))
+  cfg = TrainConfig(env=args.env, model="fitted", refit_episodes=n, prior=args.prior,
+                    prior_clusters=args.prior_clusters).validate()
+  refit = jax.jit(model_based.fitted_model(cfg, task).refit)
+  b = imagination.EpisodeBuffer(x, u, xn, jnp.ones((n, T)))
+  if args.old_episodes not in (0, n):
+    raise SystemExit(f"--old-episodes: 0 or --episodes ({n}), got {args.old_episodes}")
+  b_old = imagination.buffer_init(n, T, spec.state_size, du)
+  if args.old_episodes:
+    with jax.numpy_rank_promotion("allow"):
+      b_old = imagination.EpisodeBuffer(*collect(jax.random.split(jax.random.PRNGKey(3), n)),
+                                        jnp.ones((n, T)))
+  model = refit(dynamics.empty(T, spec.state_size, du), jax.random.PRNGKey(2), b, b_old)
   scale = np.maximum(np.asarray(jnp.concatenate([xt, xnt], 1)).reshape(-1, spec.state_size)
                      .std(0), 1e-6)
   moving = scale > 1e-4  # coordinates that never move (a fixed target) are left out
@@ -72,6 +89,7 @@ def main(argv=None) -> int:
   pred = jax.vmap(jax.vmap(lambda a, b, t: dynamics.predict(model, a, b, t),
                            in_axes=(0, 0, 0)), in_axes=(0, 0, None))(xt, ut, ts)
   out = {"env": args.env, "fit_episodes": n, "state_size": spec.state_size,
+         "prior": args.prior, "old_episodes": args.old_episodes,
          "one_step_rmse": rmse(pred, xnt), "no_change_rmse": rmse(xt, xnt)}
   L = args.rollout_length
 

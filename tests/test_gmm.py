@@ -51,7 +51,7 @@ def rollouts(key, n):
   return jnp.asarray(np.stack(ys, 1)), np.stack([true_F(t) for t in range(T)])
 
 
-def conditional_F(mu, sigma):
+def conditional_F(sigma):
   """The linear map of a joint Gaussian over [x; u; x']: Sigma_out,in Sigma_in^-1."""
   it = DX + DU
   return np.linalg.solve(sigma[:it, :it], sigma[:it, it:]).T
@@ -69,9 +69,10 @@ def test_em_recovers_the_two_regimes():
     wts = np.asarray(weights(g, y[:, t], jnp.ones(40)))
     assert wts[a if t < SWITCH else 1 - a] > 0.99, (t, wts)
   # Each cluster's conditional is its regime's linear map; the masses are the regimes'.
+  scale = np.asarray(g.scale)  # the mixture lives in standardised units
   for k, F in ((a, F1), (1 - a, F2)):
-    np.testing.assert_allclose(conditional_F(np.asarray(g.mu[k]), np.asarray(g.sigma[k])), F,
-                               atol=0.05)
+    sigma = np.asarray(g.sigma[k]) * np.outer(scale, scale)
+    np.testing.assert_allclose(conditional_F(sigma), F, atol=0.05)
   mass = np.exp(np.asarray(g.logmass))
   np.testing.assert_allclose(mass[a], SWITCH / T, atol=0.1)
 
@@ -83,8 +84,7 @@ def test_one_cluster_is_the_pooled_prior():
   pooled = pooled_prior(flat, w, strength=2.0)
   p = prior_at(g, y[:, 7], jnp.ones(6), jnp.sum(w), strength=2.0)
   np.testing.assert_allclose(p.mu0, pooled.mu0, rtol=1e-10, atol=1e-10)
-  # EM adds 1e-6 I to the cluster's covariance; the pooled moments have none.
-  np.testing.assert_allclose(p.Phi, pooled.Phi + 2e-6 * np.eye(D), rtol=1e-8, atol=1e-10)
+  np.testing.assert_allclose(p.Phi, pooled.Phi, rtol=1e-8, atol=1e-10)
   np.testing.assert_allclose([p.m, p.n0], [pooled.m, pooled.n0], rtol=1e-12)
 
 

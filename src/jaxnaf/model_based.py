@@ -277,12 +277,15 @@ def fitted_model(cfg, task) -> Model:
     y = jnp.concatenate([jnp.concatenate([e.x, e.u, e.x_next], -1).reshape(-1, D)
                          for e in (b, b_old)])
     w = jnp.concatenate([b.w.reshape(-1), b_old.w.reshape(-1)])
-    if cfg.prior == "pooled":  # one global linear model the per-t fits shrink to
-      prior = dynamics.pooled_prior(y, w, cfg.prior_strength)
-    else:  # a mixture, weighted at each t by the clusters of step t's samples in B
+    prior = dynamics.pooled_prior(y, w, cfg.prior_strength)  # one global linear model
+    if cfg.prior == "gmm":  # a mixture, weighted at each t by the clusters of B's samples
       mixture = gmm.fit(key, y, w, n_clusters)
       y_b = jnp.concatenate([b.x, b.u, b.x_next], -1)  # [n, T, D]
-      prior = gmm.priors(mixture, y_b, b.w, jnp.sum(w), cfg.prior_strength)
+      per_t = gmm.priors(mixture, y_b, b.w, jnp.sum(w), cfg.prior_strength)
+      # A mixture that came out non-finite falls back to the pooled prior at every t.
+      ok = jax.tree.reduce(lambda a, v: a & jnp.all(jnp.isfinite(v)), per_t, jnp.ones((), bool))
+      prior = jax.tree.map(lambda g, p: jnp.where(ok, g, jnp.broadcast_to(p, g.shape)),
+                           per_t, prior)
     return dynamics.fit(b.x, b.u, b.x_next, b.w, prior)
 
   return Model(init=lambda key: dynamics.empty(task.horizon, dx, du), step=dynamics.sample,
