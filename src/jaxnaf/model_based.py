@@ -212,7 +212,8 @@ def _make_end_episode(cfg, model: Model, guide: Guide) -> Callable:
     B <- empty."""
     b = mb.B
     dyn = model.refit(mb.dynamics, key, b, mb.B_old)
-    mb = guide.plan(mb, model.linear(dyn, b), b, learner_state, hp)
+    if cfg.ilqg_mix > 0:  # static: only then trace the model's linearisation (MJX jacfwd)
+      mb = guide.plan(mb, model.linear(dyn, b), b, learner_state, hp)
     return mb._replace(B=imagination.buffer_clear(b), B_old=b, dynamics=dyn,
                        ready=jnp.ones((), bool), refits=mb.refits + 1)
 
