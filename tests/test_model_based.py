@@ -30,7 +30,7 @@ def config(model):
                      hidden=(16, 16), updates_per_step=I, eval_episodes=1, model=model,
                      rollout_length=L, rollout_every=M, refit_episodes=N_EP,
                      imagination_episodes=OFF, fictional_capacity=400, model_hidden=(16, 16),
-                     model_buffer=500, ilqg_mix=0.0 if model == "nn" else 0.5)
+                     model_buffer=500, ilqg_mix=0.5 if model in ("fitted", "true") else 0.0)
 
 
 class Compiled:
@@ -230,8 +230,10 @@ def test_model_on_a_task_without_a_spec_is_refused():
     TrainConfig(env="reacher", model="gp").validate()
   with pytest.raises(ValueError, match=r"^fictional_capacity:"):
     TrainConfig(env="reacher", model="true", fictional_capacity=100).validate()
-  with pytest.raises(ValueError, match=r"^ilqg_mix: iLQG plans on the fitted"):
-    TrainConfig(env="reacher", model="nn", ilqg_mix=0.5).validate()
+  with pytest.raises(ValueError, match=r"^ilqg_mix: iLQG plans on a model of the dynamics"):
+    TrainConfig(env="reacher", model="none", ilqg_mix=0.5).validate()
+  for model in ("fitted", "true", "nn"):  # iLQG plans on any of them
+    TrainConfig(env="reacher", model=model, ilqg_mix=0.5).validate()
   with pytest.raises(ValueError, match=r"^ilqg_mix: is a probability"):
     TrainConfig(env="reacher", model="fitted", ilqg_mix=1.5).validate()
   with pytest.raises(ValueError, match=r"^kl_step:"):
