@@ -212,8 +212,8 @@ def _make_end_episode(cfg, model: Model, guide: Guide) -> Callable:
     B <- empty."""
     b = mb.B
     dyn = model.refit(mb.dynamics, key, b, mb.B_old)
-    if cfg.ilqg_mix > 0:  # static: only then trace the model's linearisation (MJX jacfwd)
-      mb = guide.plan(mb, model.linear(dyn, b), b, learner_state, hp)
+    # A thunk: only a guide that plans traces the model's linearisation (an MJX jacfwd).
+    mb = guide.plan(mb, lambda: model.linear(dyn, b), b, learner_state, hp)
     return mb._replace(B=imagination.buffer_clear(b), B_old=b, dynamics=dyn,
                        ready=jnp.ones((), bool), refits=mb.refits + 1)
 
@@ -345,7 +345,8 @@ class Guide(NamedTuple):
 
   init: Callable  # () -> pi_iLQG before any plan (ilqg.Controller, or ())
   act: Callable  # (mb, use_ilqg [], key, env_state, t, u [du]) -> u [du], for one env
-  plan: Callable  # (mb, LinearGaussian, B, learner_state, hp) -> mb, after M <- fit(B)
+  # (mb, () -> LinearGaussian, B, learner_state, hp) -> mb, after M <- fit(B)
+  plan: Callable
   draw: Callable  # (mb, key, end) -> mb: where an episode ends, the next one's behaviour
   metrics: Callable  # mb -> {name: []}
 
@@ -369,9 +370,11 @@ def ilqg_guide(cfg, task, learner) -> Guide:
     u_ilqg = ilqg.act(mb.controller, jax.random.fold_in(key, 3), spec.state(env_state), t)
     return jnp.where(use_ilqg, jnp.clip(u_ilqg, low, high), u)
 
-  def plan(mb: ModelBasedState, dyn, b, learner_state, hp) -> ModelBasedState:
-    """One iLQG step on M: cost = -reward through the mean dynamics, in a trust region
-    around the last controller (the first time: mu linearised on B)."""
+  def plan(mb: ModelBasedState, linear, b, learner_state, hp) -> ModelBasedState:
+    """One iLQG step on M's linear form (`linear()`): cost = -reward through the mean
+    dynamics, in a trust region around the last controller (the first time: mu
+    linearised on B)."""
+    dyn = linear()
     def cost_t(xu, t):
       x_next = dyn.F[t] @ xu + dyn.f[t]
       return -spec.reward(xu[:dx], task.to_env(xu[dx:]), x_next)
