@@ -426,6 +426,15 @@ def test_mismatches_are_named(tmp_path):
   assert "episodes" not in msg and "algo" not in msg  # episodes may grow on resume
 
 
+def test_a_field_added_since_the_checkpoint_must_hold_its_default():
+  run = checkpoint._jsonable(TrainConfig())
+  older = {"config": {k: v for k, v in run.items() if k not in ("prior", "prior_clusters")}}
+  checkpoint.check_config(older, run)  # written before the field existed: its default holds
+  with pytest.raises(checkpoint.CheckpointError,
+                     match=r"another configuration: prior=None \(run: 'gmm'\)$"):
+    checkpoint.check_config(older, dict(run, prior="gmm"))
+
+
 def test_corrupt_meta_is_a_checkpoint_error(tmp_path):
   checkpoint.save(checkpoint.manager(str(tmp_path)), 1, _fake(1), {}, {}, {})
   for f in (tmp_path / "checkpoints" / "1" / "meta").iterdir():

@@ -160,13 +160,22 @@ def check_config(meta: dict, config: dict | None = None, hparams: dict | None = 
                  where: str = "") -> None:
   """Raises CheckpointError naming the static fields (EXTENDABLE aside) and
   hyperparameters that differ between `meta` and the run's config / hparams."""
+  from jaxnaf.config import TrainConfig
+
+  # A field added to TrainConfig after a checkpoint was written is absent from its meta;
+  # new fields default to the behaviour that came before them, so the default matches.
+  added = {f.name: _jsonable(f.default) for f in dataclasses.fields(TrainConfig)
+           if f.default is not dataclasses.MISSING}
   diff = []
-  for name, now, skip in (("config", config, EXTENDABLE), ("hparams", hparams, ())):
+  for name, now, skip, defaults in (("config", config, EXTENDABLE, added),
+                                    ("hparams", hparams, (), {})):
     if now is None:
       continue
     saved, now = meta.get(name, {}), _jsonable(now)
     diff += [f"{k}={_show(saved.get(k))} (run: {_show(now.get(k))})"
-             for k in sorted(set(saved) | set(now)) if k not in skip and saved.get(k) != now.get(k)]
+             for k in sorted(set(saved) | set(now))
+             if k not in skip and saved.get(k) != now.get(k)
+             and not (k not in saved and k in defaults and now.get(k) == defaults[k])]
   if diff:
     raise CheckpointError(f"checkpoint {where or meta.get('step')} was written for another "
                           f"configuration: {', '.join(diff)}")
