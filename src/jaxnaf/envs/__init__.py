@@ -133,11 +133,13 @@ def make(name: str, backend: str = "mjx", horizon: int = 0) -> Task:
     if backend != "mjx":
       raise ValueError(f"backend: env {name!r} runs on mjx, not {backend!r}")
     env = suite.make_suite(name)
-    template = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    reset, step = _jitted(env)
+    template = jax.eval_shape(reset, jax.random.PRNGKey(0))
     default_t, terminates, spec = env.task.horizon, False, suite.make_suite_spec(env)
   else:
     env, backend, default_t, terminates = make_brax(name, backend)
-    template = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    reset, step = _jitted(env)
+    template = jax.eval_shape(reset, jax.random.PRNGKey(0))
     spec = make_spec(name, env, template)
   ctrl = np.asarray(env.sys.mj_model.actuator_ctrlrange, np.float32)
   limited = np.asarray(env.sys.mj_model.actuator_ctrllimited, bool)
@@ -155,14 +157,28 @@ def make(name: str, backend: str = "mjx", horizon: int = 0) -> Task:
       action_high=high,
       terminates=terminates,
       dt=float(env.dt),
-      reset=lambda key: _canonical(env.reset(key)),
-      step=lambda state, u: _canonical(env.step(state, u)),
+      reset=reset,
+      step=step,
       model=spec,
       mj_model=env.sys.mj_model,
       tracked=name in TRACKED,
       target=_of_state(env, "target"),
       success=_of_state(env, "success"),
   )
+
+
+def _jitted(env):
+  """The env's reset and step, each under its own `jax.jit`, and so are its physics
+  (`pipeline_init`: a forward pass from (q, qd); `pipeline_step`): JAX traces a jitted
+  function once per argument shape and reuses the trace wherever it is called (the shape
+  template here, the first reset, the restart after a termination, the true model's
+  restart from x, under vmap, scan and cond alike), so each MJX pass is traced once per
+  process instead of at every call site. XLA inlines the calls: the same program."""
+  env.pipeline_init = jax.jit(env.pipeline_init)
+  env.pipeline_step = jax.jit(env.pipeline_step)
+  reset = jax.jit(lambda key: _canonical(env.reset(key)))
+  step = jax.jit(lambda state, u: _canonical(env.step(state, u)))
+  return reset, step
 
 
 def _of_state(env, field: str):
