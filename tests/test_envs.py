@@ -37,7 +37,7 @@ def test_task_resets_and_steps_under_jit_and_vmap(name):
     assert not np.allclose(obs0[0], obs0[1])
 
 
-FIXED_START = {"reacher_single", "reacher3_single"}
+FIXED_START = {"reacher_single", "reacher3_single", "gripper_single"}
 
 
 def test_catalog_lists_every_task():

@@ -220,6 +220,7 @@ def distance(name):
   return {
       "canada2d": lambda x: jnp.linalg.norm(x[2:4] - x[8:10]),
       "gripper": lambda x: jnp.linalg.norm(x[4:6] - jnp.asarray(gripper.TARGET)),
+      "gripper_single": lambda x: jnp.linalg.norm(x[4:6] - jnp.asarray(gripper.TARGET)),
       "gripper_mobile": lambda x: jnp.linalg.norm(x[5:7] - jnp.asarray(gripper_mobile.TARGET)),
       "cartpole_swingup": lambda x: jnp.linalg.norm(cartpole.tip(x) - jnp.array([0.0, 1.0])),
       "reacher3": reacher,
@@ -232,6 +233,7 @@ def distance(name):
 POLICIES = {
     "canada2d": (lambda: canada_policy, 150, canada2d.SUCCESS),  # puck to target at T
     "gripper": (lambda: gripper_policy, 150, gripper.SUCCESS),  # block to target at T
+    "gripper_single": (lambda: gripper_policy, 150, gripper.SUCCESS),
     "gripper_mobile": (lambda: gripper_mobile_policy, 200, gripper_mobile.SUCCESS),
     "cartpole_swingup": (cartpole_policy, 250, 0.1),  # tip within 10 cm, last 50 steps
     "reacher3": (lambda: reach_policy(reacher3.tip, lambda x, t: x[6:8]), 100, reacher3.RADIUS),
@@ -247,7 +249,7 @@ REACH = {"swimmer6"}  # success: the distance falls below the threshold at some 
 # and over qd. Restarting MJX from (q, qd) drops the solver's warm start; under the grippers'
 # stiff squeeze that moves qd by up to ~2.5e-2 (float32), q stays within ~3e-4.
 CONTACT_SPEC = {"canada2d": (1e-3, 2e-3), "gripper": (1e-3, 5e-2),
-                "gripper_mobile": (1e-3, 5e-2)}
+                "gripper_single": (1e-3, 5e-2), "gripper_mobile": (1e-3, 5e-2)}
 
 
 @pytest.mark.parametrize("name", NAMES)

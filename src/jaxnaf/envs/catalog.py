@@ -13,6 +13,7 @@ CATALOG = {
     "cartpole_swingup": (5, 1, 250, False),
     "gripper": (19, 4, 150, False),
     "gripper_mobile": (21, 5, 200, False),
+    "gripper_single": (19, 4, 150, False),
     "halfcheetah": (17, 6, 1000, False),
     "hopper": (11, 3, 1000, True),
     "humanoid": (244, 17, 1000, True),

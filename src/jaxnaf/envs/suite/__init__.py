@@ -15,6 +15,7 @@ TASKS: dict[str, TaskDef] = {
     "reacher3": reacher3.TASK,
     "reacher3_single": reacher3.TASK_SINGLE,
     "gripper": gripper.TASK,
+    "gripper_single": gripper.TASK_SINGLE,
     "gripper_mobile": gripper_mobile.TASK,
     "peg": peg.TASK,
     "swimmer6": swimmer6.TASK,

@@ -1,4 +1,5 @@
-"""gripper: a planar two-finger gripper picks a block off the floor and holds it at a target.
+"""gripper / gripper_single: a planar two-finger gripper picks a block off the floor and holds
+it at a target.
 
 In the x-z plane under gravity: a hand on two slide joints (x, z; gear {gear_hand} N, damped,
 gravity-compensated, |x| <= 0.3, 0.03 <= z <= 0.4) carries two capsule fingers (radius
@@ -18,6 +19,8 @@ Initial state: block at rest on the floor at x ~ U(-0.05, 0.05); hand at (U(-0.1
 above its rest height). Reward:
     r = -sqrt(||b' - g||^2 + eps) - 0.1 sqrt(||grasp' - b'||^2 + eps) - 0.01 ||u||^2,
 with eps = 1e-4. Success: the block's centre ends within SUCCESS = 0.01 m of g.
+gripper_single (the model-based, single-target setting of the paper's Figure 2c): the same
+task from one fixed initial state, block at x = 0 and hand above it (x = 0, 15 cm up).
 """
 
 import jax
@@ -125,6 +128,13 @@ def init(key):
   return q, jnp.zeros(7), jnp.zeros((0,))
 
 
-TASK = TaskDef(xml=XML, n_frames=2, horizon=150, init=init, obs=obs, reward=reward,
+def init_single(key):
+  del key
+  return jnp.asarray([0.0, HAND_Z0, 0.0, 0.0, 0.0, HALF, 0.0]), jnp.zeros(7), jnp.zeros((0,))
+
+
+_COMMON = dict(xml=XML, n_frames=2, horizon=150, obs=obs, reward=reward,
                target=lambda x: in_plane(jnp.asarray(TARGET, x.dtype), "xz"),
                success=lambda x: jnp.linalg.norm(x[4:6] - jnp.asarray(TARGET)) < SUCCESS)
+TASK = TaskDef(init=init, **_COMMON)
+TASK_SINGLE = TaskDef(init=init_single, fixed_start=True, **_COMMON)
