@@ -3,7 +3,7 @@
 # on the true dynamics (the MJX simulator: iLQG plans on its Jacobians at B's samples,
 # imagination rolls out on it), on reacher3_single; 5 seeds, 100 episodes, imagination off
 # after 50, as the fitted-model table in experiments/results/ilqg_reacher3_single.
-#   bash experiments/table2_true.sh                       # all six variants, one after another
+#   bash experiments/table2_true.sh                       # all six variants
 #   VARIANTS=imr,imr+ilqg-1 bash experiments/table2_true.sh   # some of them (same --out)
 # then the table over whatever runs are there:
 #   SUMMARISE=1 bash experiments/table2_true.sh
@@ -17,11 +17,10 @@ D=(--define 'ilqg-0.5={"model":"true","ilqg_mix":0.5,"imagine":false}'
    --define 'imr+ilqg-0.5={"model":"true","ilqg_mix":0.5}'
    --define 'imr+ilqg-1={"model":"true","ilqg_mix":1.0}')
 COMMON=(--env reacher3_single --seeds 0,1,2,3,4 --episodes 100 --out "$OUT")
-if [[ -n "${SUMMARISE:-}" ]]; then
-  exec "${PYTHON:-python}" experiments/imagination.py --summarise-only --variants "$ALL" "${D[@]}" "${COMMON[@]}"
+if [[ -n "${SUMMARISE:-}" ]]; then  # the table over the runs in $OUT
+  exec "${PYTHON:-python}" experiments/imagination.py --summarise-only --variants "${VARIANTS:-$ALL}" \
+      "${D[@]}" "${COMMON[@]}"
 fi
-LIST=${VARIANTS:-$ALL}
-for V in ${LIST//,/ }; do
-  "${PYTHON:-python}" experiments/imagination.py --variants "$V" "${D[@]}" "${COMMON[@]}" \
-      --config '{"imagination_episodes": 50}' "$@"
-done
+# One process; each variant's runs and the table so far are written as it ends.
+exec "${PYTHON:-python}" experiments/imagination.py --variants "${VARIANTS:-$ALL}" "${D[@]}" \
+    "${COMMON[@]}" --config '{"imagination_episodes": 50}' "$@"
