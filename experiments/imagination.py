@@ -101,9 +101,9 @@ def load_runs(out, variants) -> dict:
     for path in sorted(glob.glob(os.path.join(out, "runs", f"{variant}-seed*.csv"))):
       seed = int(path.rsplit("seed", 1)[1][:-4])
       for r in csv.DictReader(open(path)):
-        rows.append((seed, int(r["episode"]), float(r["env_steps"]), float(r["train_return"]),
-                     float(r["test_return"]), float(r.get("imagined", "nan")),
-                     float(r.get("fictional_updates", "nan"))))
+        rows.append((seed, int(float(r["episode"])), float(r["env_steps"]),
+                     float(r["train_return"]), float(r["test_return"]),
+                     float(r.get("imagined", "nan")), float(r.get("fictional_updates", "nan"))))
     result[variant] = (rows, json.load(open(os.path.join(out, "runs", f"{variant}.json"))))
   return result
 
