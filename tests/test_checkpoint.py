@@ -228,7 +228,7 @@ def _edit_config(run_dir, **config):
     ("empty", "has no config.json (not a jaxnaf-train run directory)"),
     ("no_checkpoint", "resume: no checkpoint in"),
     ("garbled_config", "config.json is unreadable (JSONDecodeError"),
-    ("other_env", "was written for another configuration: env='inverted_pendulum' "
+    ("other_env", "was written for another configuration: env='lqr' "
                   "(run: 'hopper')"),
     ("other_algo", "was written for another configuration: algo='naf' (run: 'ddpg')"),
     ("static_option", "resume: batch_size 16 (the run's is 8): a resumed run keeps"),

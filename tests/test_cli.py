@@ -74,12 +74,12 @@ def test_tiny_run_writes_run_directory(tmp_path):
   assert cfg["config"]["horizon"] == 20 and cfg["versions"]["jax"]
   summary = json.loads((run_dir / "summary.json").read_text())
   assert summary["env_steps"] == 60
-  assert 1 <= summary["best_test_return"] <= 20
+  assert -1e3 < summary["first_test_return"] <= summary["best_test_return"] < 0  # lqr: cost
   rows = (run_dir / "metrics.csv").read_text().splitlines()
   assert len(rows) == 1 + 3
-  assert "done: inverted_pendulum naf" in p.stdout
+  assert "done: lqr naf" in p.stdout
   assert os.path.getsize(run_dir / "curve.png") > 1000
-  assert summary["first_test_return"] >= 1 and isinstance(summary["best_at_first_test"], bool)
+  assert isinstance(summary["best_at_first_test"], bool)
   # TensorBoard's event files hold what metrics.csv holds (float32), step = env steps.
   events = scalars(run_dir / runlog.TB_DIR)
   with open(run_dir / "metrics.csv", newline="") as f:

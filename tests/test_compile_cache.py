@@ -14,7 +14,7 @@ import pytest
 
 from jaxnaf import checkpoint, cli, compile_cache
 
-RUN = ["--env", "inverted_pendulum", "--horizon", "20", "--hidden", "16,16",
+RUN = ["--env", "lqr", "--horizon", "20", "--hidden", "16,16",
        "--buffer-capacity", "1000", "--batch-size", "8", "--updates-per-step", "1",
        "--eval-every", "2", "--eval-episodes", "2", "--episodes", "6", "--seed", "3",
        "--quiet"]

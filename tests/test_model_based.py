@@ -244,7 +244,7 @@ def test_episode_scan_equals_the_flat_step_also_vmapped():
   """On a fixed-length task the chunk scans episodes and does the refit, the iLQG step
   and the reset once per episode: the same computation as the flat per-step scan (which
   under vmap would run them, as selects, on every step)."""
-  cfg = TrainConfig(env="reacher_single", horizon=10, buffer_capacity=500, batch_size=8,
+  cfg = TrainConfig(env="lqr", horizon=10, buffer_capacity=500, batch_size=8,
                     hidden=(16, 16), updates_per_step=1, eval_episodes=1, model="fitted",
                     rollout_length=2, rollout_every=5, refit_episodes=2, episodes_per_chunk=2,
                     fictional_capacity=100, ilqg_mix=0.5)
@@ -287,7 +287,7 @@ TK, K, NK, MK, LK = 10, 4, 8, 3, 2  # T, envs, n (a multiple of K), m (< K: 1 or
 def config_k():
   """K = 4 envs on a fixed-length task: B takes 4 episodes per vector episode, a refit every
   n / K = 2 of them (= 2 chunks); m = 3 < K, so a vector step runs 1 or 2 rounds."""
-  return TrainConfig(env="reacher_single", horizon=TK, buffer_capacity=500, batch_size=8,
+  return TrainConfig(env="lqr", horizon=TK, buffer_capacity=500, batch_size=8,
                      hidden=(16, 16), updates_per_step=I, eval_episodes=1, model="fitted",
                      rollout_length=LK, rollout_every=MK, refit_episodes=NK, num_envs=K,
                      fictional_capacity=400, ilqg_mix=0.5)

@@ -6,7 +6,7 @@ the option parser are one line.
 
 Process-level cases run the real command in subprocesses (two processes, signals, a
 full or read-only tmpfs where this machine can mount one). They use the tiny
-inverted-pendulum configuration of tests/tiny.py, whose program the run's shared
+lqr configuration of tests/tiny.py, whose program the run's shared
 compile cache holds after its first compile.
 """
 

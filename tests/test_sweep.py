@@ -30,7 +30,7 @@ def _allow_brax_broadcasting():
     yield
 
 
-CFG_KW = dict(env="inverted_pendulum", horizon=20, buffer_capacity=300, batch_size=16,
+CFG_KW = dict(env="lqr", horizon=20, buffer_capacity=300, batch_size=16,
               hidden=(16, 16), updates_per_step=1, eval_episodes=2, eval_every=1)
 CFG = TrainConfig(**CFG_KW)
 SETTINGS = [HParams(lr=1e-3), HParams(lr=1e-2)]
@@ -48,7 +48,7 @@ def _env(**extra):
   return env
 
 
-CLI_ARGS = ["--env", "inverted_pendulum", "--horizon", "20", "--buffer-capacity", "300",
+CLI_ARGS = ["--env", "lqr", "--horizon", "20", "--buffer-capacity", "300",
             "--batch-size", "16", "--hidden", "16,16", "--updates-per-step", "1",
             "--eval-episodes", "2", "--eval-every", "1", "--episodes", str(CHUNKS),
             "--lr", "1e-3,1e-2,3e-3", "--seed", "5", "--seeds", "1", "--quiet"]
@@ -174,8 +174,8 @@ def test_cli_sharded_padded_run_matches_unsharded(background, swept):
   assert means == sorted(means, reverse=True), "results table is not best first"
   members = list(csv.DictReader(open(os.path.join(run_dir, "summary.csv"))))
   assert len(members) == 3 and {int(m["seed"]) for m in members} == {5}
-  # inverted_pendulum pays 1 per step alive: a best test return is in [1, T].
-  assert all(1 <= float(m["best_test_return"]) <= 20 for m in members)
+  # lqr pays a quadratic cost: every test return is negative, and finite.
+  assert all(-1e4 < float(m["best_test_return"]) < 0 for m in members)
   assert len(list(csv.DictReader(open(os.path.join(run_dir, "members.csv"))))) == 3 * CHUNKS
   assert "best first" in text and "| 0.01 |" in text, text[-2000:]
   # jaxnaf-eval --member: a member's saved policy replays the sweep's last test of it.

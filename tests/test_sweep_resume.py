@@ -23,7 +23,7 @@ from jaxnaf import sweep_cli
 
 SRC = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "src")
 CHUNKS = 24
-ARGS = ["--env", "inverted_pendulum", "--horizon", "20", "--buffer-capacity", "300",
+ARGS = ["--env", "lqr", "--horizon", "20", "--buffer-capacity", "300",
         "--batch-size", "16", "--hidden", "16,16", "--updates-per-step", "1",
         "--eval-episodes", "2", "--eval-every", "3", "--episodes", str(CHUNKS),
         "--seed", "5", "--seeds", "1", "--quiet", "--devices", "1"]
@@ -112,7 +112,8 @@ def test_a_diverging_member_is_flagged_and_the_others_kept(runs):
   rows = {r["lr"]: r for r in _rows(d / "full", "summary.csv")}
   assert rows["3e+38"]["diverged_at_chunk"] != ""
   for lr in ("0.001", "0.003"):
-    assert rows[lr]["diverged_at_chunk"] == "" and float(rows[lr]["best_test_return"]) > 0
+    best = float(rows[lr]["best_test_return"])  # lqr: a finite, negative cost
+    assert rows[lr]["diverged_at_chunk"] == "" and -1e4 < best < 0
   assert len(_rows(d / "full", "members.csv")) == 3 * CHUNKS
   results = {r["lr"]: r for r in _rows(d / "full", "results.csv")}
   assert results["3e+38"]["diverged"] == "1" and results["0.001"]["diverged"] == "0"

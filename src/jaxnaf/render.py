@@ -40,7 +40,8 @@ def _camera(task, mujoco):
     cam.distance, cam.elevation, cam.azimuth = TRACK_DISTANCE, -20.0, 90.0
     return cam
   hinges = model.jnt_axis[model.jnt_type == mujoco.mjtJoint.mjJNT_HINGE]
-  about_z = len(hinges) and np.abs(hinges[:, 2]).mean() > np.abs(hinges[:, 1]).mean()
+  # No hinges: lqr's point mass, sliding in the x-y plane (top view).
+  about_z = not len(hinges) or np.abs(hinges[:, 2]).mean() > np.abs(hinges[:, 1]).mean()
   cam.type = mujoco.mjtCamera.mjCAMERA_FREE
   cam.lookat[:] = model.stat.center
   cam.distance = 1.8 * float(model.stat.extent)

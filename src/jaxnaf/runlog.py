@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import os
 import platform
 from importlib import metadata
@@ -166,10 +167,12 @@ class SweepBoard:
     """m: {metric: [N]} of one chunk; test: [N] test returns or None."""
     for i, w in enumerate(self.writers):
       step = int(m["env_steps"][i])
+      # A diverged member's non-finite values are in summary.csv; TensorBoard can't plot
+      # them (tensorboardX warns at each).
       for k, v in m.items():
-        if v[i] == v[i]:
+        if math.isfinite(v[i]):
           w.add_scalar(tb_tag(k), float(v[i]), step)
-      if test is not None:
+      if test is not None and math.isfinite(test[i]):
         w.add_scalar("test/return", float(test[i]), step)
 
   def finish(self, members: list[dict], summaries: list[dict]) -> None:
@@ -178,7 +181,8 @@ class SweepBoard:
     for w, ident, summ in zip(self.writers, members, summaries):
       hp = {k: v for k, v in ident.items() if isinstance(v, int | float | str | bool)}
       w.add_hparams(hp, {f"hparam/{k}": float(summ[k]) for k in
-                         ("best_test_return", "final_test_return")}, name="hparams")
+                         ("best_test_return", "final_test_return")
+                         if math.isfinite(float(summ[k]))}, name="hparams")
       w.close()
 
 

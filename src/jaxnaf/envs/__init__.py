@@ -9,7 +9,8 @@ functions of it, and the simulator restarted from x.
 
 Two families: Brax's environments (`brax_envs.py`) and the paper's task suite written for
 MJX (`suite/`: cart-pole swing-up, 3-link reachers, peg insertion, swimmer, puck hitting,
-a planar gripper, fixed or on a mobile base).
+a planar gripper, fixed or on a mobile base); and `lqr` (`lqr.py`), a linear-quadratic
+point mass in pure JAX whose optimum is known.
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ _import_mjx_quietly()
 warnings.filterwarnings("ignore", message="Brax System, piplines and environments",
                         category=UserWarning)
 
+from jaxnaf.envs import lqr  # noqa: E402
 from jaxnaf.envs.brax_envs import BRAX_TASKS, UNIT_ACTION, make_brax  # noqa: E402
 from jaxnaf.envs.models import ModelSpec, make_spec  # noqa: E402
 
@@ -67,13 +69,16 @@ TRACKED = frozenset({"ant", "halfcheetah", "hopper", "walker2d", "humanoid", "sw
 def names() -> list[str]:
   from jaxnaf.envs.suite import TASKS
 
-  return sorted([*BRAX_TASKS, *TASKS])
+  return sorted([*BRAX_TASKS, *TASKS, lqr.NAME])
 
 
 def backends(name: str) -> tuple[str, ...]:
-  """The physics backends task `name` runs on (the suite's tasks: MJX only)."""
+  """The physics backends task `name` runs on (the suite's tasks: MJX only; lqr: none,
+  pure JAX, listed as "jax")."""
   from jaxnaf.envs.suite import TASKS
 
+  if name == lqr.NAME:
+    return (lqr.BACKEND,)
   return ("mjx",) if name in TASKS else BRAX_TASKS[name][1]
 
 
@@ -117,7 +122,7 @@ def model_names() -> list[str]:
   from jaxnaf.envs.models import SPECS
   from jaxnaf.envs.suite import TASKS
 
-  return sorted([*SPECS, *TASKS])
+  return sorted([*SPECS, *TASKS, lqr.NAME])
 
 
 @functools.cache
@@ -125,6 +130,11 @@ def make(name: str, backend: str = "mjx", horizon: int = 0) -> Task:
   """Builds the task `name`; `horizon` 0 keeps its default T."""
   from jaxnaf.envs import suite
 
+  if name == lqr.NAME:  # no physics engine: the default backend name means "as it is"
+    if backend not in ("mjx", lqr.BACKEND):
+      raise ValueError(f"backend: env {name!r} is pure JAX (no physics backend), not "
+                       f"{backend!r}")
+    return lqr.make(horizon)
   if name not in BRAX_TASKS and name not in suite.TASKS:
     raise ValueError(f"env: unknown environment {name!r}; valid: {', '.join(names())}")
   # Brax's `observation_size` runs reset op by op (hundreds of small compiles, ~30 s for

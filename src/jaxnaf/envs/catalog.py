@@ -19,6 +19,7 @@ CATALOG = {
     "humanoid": (244, 17, 1000, True),
     "inverted_double_pendulum": (8, 1, 1000, True),
     "inverted_pendulum": (4, 1, 1000, True),
+    "lqr": (4, 2, 50, False),
     "peg": (11, 3, 100, False),
     "pusher": (23, 7, 100, False),
     "reacher": (11, 2, 50, False),
@@ -33,7 +34,7 @@ CATALOG = {
 # Training length (episodes of T steps) where --episodes is not given: enough for the
 # short tasks to learn, DEFAULT_EPISODES_OTHER for the rest.
 DEFAULT_EPISODES = {"inverted_pendulum": 60, "inverted_double_pendulum": 100, "reacher": 400,
-                    "reacher_single": 200, "pusher": 300}
+                    "reacher_single": 200, "pusher": 300, "lqr": 100}
 DEFAULT_EPISODES_OTHER = 200
 
 
