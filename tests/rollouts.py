@@ -11,6 +11,7 @@ import functools
 import os
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxnaf import envs
@@ -52,33 +53,61 @@ def compute(name: str) -> dict:
   Rows [KEYS, STEPS, ...]: obs, r, done; with a spec also obs_fn = obs(x'), r_fn =
   reward(x, u, x'), done_fn = terminal(x'), x_next = state(s'), x_sim = simulate(x, u).
   Per key: obs0, and with a spec x0 = state(s0), obs0_fn = obs(x0).
+
+  A suite task's scripted-controller check (`scripted.POLICIES`: T steps) rides in the same
+  vmapped program as 6 more rows, 3 reset keys under the controller and the same 3 under
+  random actions: one MJX step compiled per task, not one per check. Its rows
+  [6, T]: scripted_d (the task's goal distance after each step) and scripted_err [6, T, 2]
+  (max |simulate(x, u) - x'| over q and over qd).
   """
+  import scripted
+
   task = envs.make(name)
   spec = task.model
+  plan = scripted.POLICIES.get(name)
+  policy, T = (plan[0](), plan[1]) if plan else (None, STEPS)
+  n = max(STEPS, T)
+  nq = task.mj_model.nq
 
-  def rollout(key):
+  def rollout(key, use_policy):
     k_reset, k_u = jax.random.split(key)
     s0 = task.reset(k_reset)
 
-    def f(s, k):
+    def f(s, inp):
+      t, k = inp
       k_a, k_restart = jax.random.split(k)
       u = random_action(task, k_a)
+      if plan:
+        u = jnp.where(use_policy, policy(spec.state(s), t), u)
       nxt = task.step(s, u)
       row = dict(obs=nxt.obs, r=nxt.reward, done=nxt.done)
       if spec is not None:
         x, x_next = spec.state(s), spec.state(nxt)
         row.update(obs_fn=spec.obs(x_next), r_fn=spec.reward(x, u, x_next),
                    done_fn=spec.terminal(x_next), x_next=x_next, x_sim=spec.simulate(x, u))
+      if plan:
+        err = jnp.abs(row["x_sim"] - x_next)
+        row.update(scripted_d=scripted.distance(name)(x_next),
+                   scripted_err=jnp.stack([err[:nq].max(), err[nq:].max()]))
       if task.terminates:
         nxt = jax.lax.cond(nxt.done > 0, lambda: task.reset(k_restart), lambda: nxt)
       return nxt, row
 
-    _, rows = jax.lax.scan(f, s0, jax.random.split(k_u, STEPS))
+    _, rows = jax.lax.scan(f, s0, (jnp.arange(n), jax.random.split(k_u, n)))
     first = dict(obs0=s0.obs)
     if spec is not None:
       first.update(x0=spec.state(s0), obs0_fn=spec.obs(spec.state(s0)))
     return dict(first, **rows)
 
   keys = jax.random.split(jax.random.PRNGKey(0), KEYS)
+  use_policy = jnp.zeros(KEYS, bool)
+  if plan:
+    keys = jnp.concatenate([keys, jnp.tile(jax.random.split(jax.random.PRNGKey(3), 3), (2, 1))])
+    use_policy = jnp.concatenate([use_policy, jnp.repeat(jnp.array([True, False]), 3)])
   with jax.numpy_rank_promotion("allow"):  # brax broadcasts implicitly
-    return jax.device_get(jax.jit(jax.vmap(rollout))(keys))
+    out = jax.device_get(jax.jit(jax.vmap(rollout))(keys, use_policy))
+  rows = {k: v[:KEYS] if k in ("obs0", "x0", "obs0_fn") else v[:KEYS, :STEPS]
+          for k, v in out.items() if not k.startswith("scripted_")}
+  if plan:
+    rows.update({k: out[k][KEYS:, :T] for k in ("scripted_d", "scripted_err")})
+  return rows
