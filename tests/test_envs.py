@@ -53,6 +53,8 @@ def test_unknown_env_lists_valid_names():
 def test_unsupported_backend_is_named():
   with pytest.raises(ValueError, match="backend"):
     envs.make("ant", backend="warp")
+  with pytest.raises(ValueError, match=r"^backend: env 'lqr' is pure JAX .*not 'positional'"):
+    envs.make("lqr", backend="positional")
 
 
 def test_lqr_riccati_optimum_is_the_tasks_return_and_beats_other_policies():
