@@ -81,7 +81,8 @@ def run_variant(env, label, seeds, episodes, eval_every, extra,
                    float(m["train_return"][i]), float(test[i]),
                    float(m.get("imagined", zeros)[i]), float(m.get("fictional_updates", zeros)[i])))
     if (chunk + 1) % (5 * eval_every) == 0:
-      print(f"{label}: episode {m['episodes'][0]:.0f}, test {np.nanmean(test):.2f}, "
+      tested = f"{np.nanmean(test):.2f}" if np.isfinite(test).any() else "- (not a test chunk)"
+      print(f"{label}: episode {m['episodes'][0]:.0f}, test {tested}, "
             f"{time.perf_counter() - t0[0]:.0f} s", flush=True)
 
   with jax.numpy_rank_promotion("allow"):
