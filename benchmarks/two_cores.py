@@ -166,14 +166,6 @@ def collectives(mesh, n: int) -> dict:
   return out
 
 
-def cpu_model() -> str:
-  try:
-    with open("/proc/cpuinfo") as f:
-      return next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "")
-  except OSError:
-    return ""
-
-
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   p.add_argument("--updates", type=int, default=500, help="updates per timed scan")
@@ -201,7 +193,7 @@ def main(argv=None) -> int:
       best[name] = min(best[name], time.perf_counter() - t)
   check = keys[:50]
   for name, (_, carry, as_one) in runs.items():
-    params[name] = as_one(jax.device_get(jax.jit(runs[name][0])(carry(st), check)))
+    params[name] = as_one(jax.device_get(fns[name](carry(st), check)))
   diff = {name: max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
                     for a, b in zip(jax.tree.leaves(params["one_device"]),
                                     jax.tree.leaves(params[name])))
@@ -217,7 +209,7 @@ def main(argv=None) -> int:
     print(f"{name}: {us[name]:.0f} us/update ({us['one_device'] / us[name]:.2f}x one device)")
   print("collectives (us):", {k: round(v) for k, v in results["collectives"].items()})
   bench.write_report(args.out, {
-      "machine": bench.machine(cpu=cpu_model()), "command": "python benchmarks/two_cores.py",
+      "machine": bench.machine(), "command": "python benchmarks/two_cores.py",
       "updates": args.updates, "repeats": args.repeats, "results": results})
   return 0
 

@@ -33,13 +33,22 @@ import sys
 import time
 
 
+def cpu_model() -> str:
+  """The CPU's model name (Linux; platform.processor() is empty there), or ""."""
+  try:
+    with open("/proc/cpuinfo") as f:
+      return next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "")
+  except OSError:
+    return ""
+
+
 def machine(**extra) -> dict:
   """The machine a benchmark ran on, for its JSON."""
   import jax
 
   return {"platform": platform.platform(), "processor": platform.processor(),
-          "cpus": os.cpu_count(), "python": platform.python_version(), "jax": jax.__version__,
-          **extra}
+          "cpu": cpu_model(), "cpus": os.cpu_count(), "python": platform.python_version(),
+          "jax": jax.__version__, **extra}
 
 
 def write_report(path: str, report: dict) -> None:
