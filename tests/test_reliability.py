@@ -13,6 +13,7 @@ compile cache holds after its first compile.
 import errno
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -247,9 +248,10 @@ def test_unwritable_run_dir_parent_is_an_os_error(mounted, capsys, monkeypatch, 
 
 
 def test_full_disk_mid_save_is_one_line_exit_3_and_keeps_the_last_checkpoint(mounted):
-  """A tmpfs sized to 1.5x what a run with one checkpoint uses: checkpoint 1 fits, 2 does
-  not. (The size is measured: tensorstore writes a checkpoint in a number of files that
-  varies with timing, and tmpfs counts whole pages, so a fixed size was flaky.)"""
+  """A tmpfs sized to 1.5x what a run with one checkpoint uses, all checkpoints kept: the
+  disk fills at some checkpoint k >= 2. (tensorstore writes a checkpoint in a number of files
+  that varies with timing, and tmpfs counts whole pages, so which k fails varies too: CI saw
+  both 2 and 3. The invariants do not vary: one line, exit 3, k-1 named and intact.)"""
   probe = mounted("size=8m")
   if probe is None:
     pytest.skip("this machine cannot mount a tmpfs: "
@@ -260,16 +262,21 @@ def test_full_disk_mid_save_is_one_line_exit_3_and_keeps_the_last_checkpoint(mou
   used = (st.f_blocks - st.f_bfree) * st.f_frsize
   disk = mounted(f"size={int(1.5 * used) // 1024}k")
   run_dir = disk / "run"
-  p = _cli(*TINY, "--episodes", "5", "--checkpoint-every", "1", "--run-dir", str(run_dir))
+  p = _cli(*TINY, "--episodes", "8", "--checkpoint-every", "1", "--keep-checkpoints", "0",
+           "--run-dir", str(run_dir))
   assert p.returncode == 3, p.stderr[-3000:]
   assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
   (line,) = _lines(p.stderr)
-  assert "checkpoints/2 could not be written (No space left on device); the latest " \
-         "checkpoint is" in line and line.endswith("checkpoints/1, intact")
-  assert checkpoint.steps(str(run_dir)) == [1]
-  assert os.listdir(run_dir / "checkpoints") == ["1"]  # the half-written one is removed
+  m = re.search(r"checkpoints/(\d+) could not be written \(No space left on device\); the "
+                r"latest checkpoint is \S+/checkpoints/(\d+), intact$", line)
+  assert m, line
+  k, last = int(m[1]), int(m[2])
+  assert k >= 2 and last == k - 1, line
+  assert checkpoint.steps(str(run_dir)) == list(range(1, k))
+  # the half-written one is removed
+  assert sorted(os.listdir(run_dir / "checkpoints")) == sorted(map(str, range(1, k)))
   _, meta = checkpoint.read(str(run_dir))
-  assert meta["progress"]["chunk"] == 1
+  assert meta["progress"]["chunk"] == k - 1
 
 
 def test_checkpoint_write_errors_are_os_errors(tmp_path):
