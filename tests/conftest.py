@@ -7,6 +7,7 @@ files that step its environments allow it for their module (`_allow_brax_broadca
 
 from __future__ import annotations
 
+import functools
 import os
 import types
 
@@ -20,6 +21,10 @@ import types
 TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
 if TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+# The exception: a program that runs far longer than it compiles (thousands of updates in
+# one scan) asks for optimised code for itself, `jax.jit(..., compiler_options=RUN_HEAVY)`
+# (test_naf.py's probe: 60 -> 31 s).
+RUN_HEAVY = {"xla_backend_optimization_level": 3, "xla_cpu_use_fusion_emitters": True}
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -193,7 +198,7 @@ def train_on_dataset(learner, state, data: Transition, hp, key, n_updates: int,
   """
   n = data.r.shape[0]
 
-  @jax.jit
+  @functools.partial(jax.jit, compiler_options=RUN_HEAVY if n_updates >= 1000 else None)
   def run(state, key):
     def one(s, k):
       idx = jax.random.randint(k, (batch_size,), 0, n)

@@ -1,6 +1,8 @@
 """The compiled training step on a real (small) task: compiles once, counts right, is
 deterministic, stores consistent transitions, and evaluates."""
 
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -52,9 +54,16 @@ class Compiled:
     self.evaluate = jax.jit(self.tr.evaluate)
 
 
+@functools.cache
+def compiled_for(name):
+  """One Compiled per config for the whole file: the fixture's tests and the vmapped test
+  run the same single-run programs, compiled once."""
+  return Compiled(CONFIGS[name])
+
+
 @pytest.fixture(scope="module", params=sorted(CONFIGS))
 def compiled(request):
-  return request.param, Compiled(CONFIGS[request.param])
+  return request.param, compiled_for(request.param)
 
 
 def _run(c, seed, chunks, hp=HParams()):
@@ -168,7 +177,7 @@ def test_evaluate_deterministic_policy(compiled):
 def test_vmapped_step_matches_single(name):
   """Two sweep members under vmap equal two single runs (same seeds, hparams), one env
   per member or K."""
-  c = Compiled(CONFIGS[name])
+  c = compiled_for(name)
   hps = [HParams(lr=1e-3), HParams(lr=1e-2, noise_scale=0.1)]
   keys = [jax.random.PRNGKey(11), jax.random.PRNGKey(12)]
   batched = jax.jit(jax.vmap(c.tr.init))(jnp.stack(keys),
