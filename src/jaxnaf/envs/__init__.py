@@ -26,16 +26,11 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def _import_mjx_quietly() -> None:
-  """Imports mujoco.mjx (which brax imports) without its 'Failed to import warp' lines:
-  it prints them to stdout whenever the optional GPU package `warp` is absent, as on
-  every CPU install, into every command's output. Any other line it prints goes through.
-
-  mujoco picks its OpenGL backend at import: unless MUJOCO_GL says otherwise, headless
+def _default_gl() -> None:
+  """mujoco picks its OpenGL backend at import: unless MUJOCO_GL says otherwise, headless
   EGL, or OSMesa where only it is installed, so that rendering (jaxnaf.render) needs no
-  display; with neither, rendering fails with one line naming both."""
-  import contextlib
-  import io
+  display; with neither, rendering fails with one line naming both. Set before anything
+  imports mujoco (lqr's render model, MJX, brax)."""
   import os
 
   if "MUJOCO_GL" not in os.environ:  # EGL, else OSMesa (both headless)
@@ -43,19 +38,31 @@ def _import_mjx_quietly() -> None:
 
     have = lambda lib: ctypes.util.find_library(lib) is not None  # noqa: E731
     os.environ["MUJOCO_GL"] = "osmesa" if not have("EGL") and have("OSMesa") else "egl"
+
+
+@functools.cache
+def _import_mjx_quietly() -> None:
+  """Imports mujoco.mjx (which brax imports) without its 'Failed to import warp' lines:
+  it prints them to stdout whenever the optional GPU package `warp` is absent, as on
+  every CPU install, into every command's output. Any other line it prints goes through.
+  Called before a physics task is built, not at import: lqr (pure JAX) starts without
+  MJX and brax (~2 s of every `jaxnaf-train --env lqr`)."""
+  import contextlib
+  import io
+
   buf = io.StringIO()
   with contextlib.redirect_stdout(buf):
     import mujoco.mjx  # noqa: F401
   for line in buf.getvalue().splitlines():
     if not line.startswith(("Failed to import warp", "Failed to import mujoco_warp")):
       print(line)
+  # Brax warns at every model load that it is "not actively being maintained": a note for
+  # its own users, not a problem of any run here.
+  warnings.filterwarnings("ignore", message="Brax System, piplines and environments",
+                          category=UserWarning)
 
 
-_import_mjx_quietly()
-# Brax warns at every model load that it is "not actively being maintained": a note for
-# its own users, not a problem of any run here.
-warnings.filterwarnings("ignore", message="Brax System, piplines and environments",
-                        category=UserWarning)
+_default_gl()
 
 from jaxnaf.envs import lqr  # noqa: E402
 from jaxnaf.envs.brax_envs import BRAX_TASKS, UNIT_ACTION, make_brax  # noqa: E402
@@ -137,6 +144,7 @@ def make(name: str, backend: str = "mjx", horizon: int = 0) -> Task:
     return lqr.make(horizon)
   if name not in BRAX_TASKS and name not in suite.TASKS:
     raise ValueError(f"env: unknown environment {name!r}; valid: {', '.join(names())}")
+  _import_mjx_quietly()
   # Brax's `observation_size` runs reset op by op (hundreds of small compiles, ~30 s for
   # the MJX pendulum); the shapes alone come from tracing it, once (seconds for MJX).
   if name in suite.TASKS:

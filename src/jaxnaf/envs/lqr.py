@@ -18,10 +18,11 @@ joints (`MJCF`).
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax.envs.base import State
 from flax import struct
 
 NAME = "lqr"
@@ -31,6 +32,20 @@ HORIZON = 50
 Q_DIAG = (1.0, 1.0, 0.1, 0.1)
 R_DIAG = (1.0, 1.0)
 BACKEND = "jax"
+
+
+
+@struct.dataclass
+class State:
+  """brax's env `State`, field for field (what the trainer reads: obs, reward, done, info),
+  defined here so that a pure-JAX task starts without importing brax and MJX (~2 s)."""
+  pipeline_state: Any
+  obs: jax.Array
+  reward: jax.Array
+  done: jax.Array
+  metrics: dict = struct.field(default_factory=dict)
+  info: dict = struct.field(default_factory=dict)
+
 
 MJCF = """
 <mujoco model="lqr">

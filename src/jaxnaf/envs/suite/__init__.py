@@ -7,7 +7,7 @@ distribution and horizon T.
 from __future__ import annotations
 
 from jaxnaf.envs.suite import canada2d, cartpole, gripper, gripper_mobile, peg, reacher3, swimmer6
-from jaxnaf.envs.suite.base import SuiteEnv, TaskDef, make_suite_spec
+from jaxnaf.envs.suite.base import TaskDef
 
 TASKS: dict[str, TaskDef] = {
     "canada2d": canada2d.TASK,
@@ -22,8 +22,20 @@ TASKS: dict[str, TaskDef] = {
 }
 
 
-def make_suite(name: str) -> SuiteEnv:
+def make_suite(name: str):
+  """The task as a `SuiteEnv` (imports brax and MJX: `jaxnaf.envs.make` has them quiet)."""
+  from jaxnaf.envs import _import_mjx_quietly
+
+  _import_mjx_quietly()
+  from jaxnaf.envs.suite.env import SuiteEnv
+
   return SuiteEnv(TASKS[name])
 
 
-__all__ = ["TASKS", "SuiteEnv", "TaskDef", "make_suite", "make_suite_spec"]
+def make_suite_spec(env):
+  from jaxnaf.envs.suite.env import make_suite_spec
+
+  return make_suite_spec(env)
+
+
+__all__ = ["TASKS", "TaskDef", "make_suite", "make_suite_spec"]

@@ -1,4 +1,4 @@
-"""One MJX `PipelineEnv` for the task suite, driven by a `TaskDef`.
+"""What a suite task is (`TaskDef`) and the geometry its rewards share; `env.py` runs it.
 
 A task is an MJCF plus pure functions of the state vector x = [q, qd, c], where c holds
 the episode's constants (a random target; empty where the task has none). The env computes
@@ -14,10 +14,6 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import PipelineEnv, State
-from brax.io import mjcf
-
-from jaxnaf.envs.models import ModelSpec
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -54,49 +50,6 @@ def planar_chain(q, lengths):
   phi = jnp.cumsum(q)
   steps = jnp.asarray(lengths)[:, None] * jnp.stack([jnp.cos(phi), jnp.sin(phi)], -1)
   return jnp.concatenate([jnp.zeros((1, 2), q.dtype), jnp.cumsum(steps, 0)], 0)
-
-
-class SuiteEnv(PipelineEnv):
-  """A `TaskDef` as a Brax env on the MJX backend."""
-
-  def __init__(self, task: TaskDef):
-    sys = mjcf.loads(task.xml)
-    super().__init__(sys=sys, backend="mjx", n_frames=task.n_frames)
-    self.task = task
-
-  def state_vector(self, state: State):
-    """x [dx] = [q, qd, c] of a Brax state."""
-    ps = state.pipeline_state
-    return jnp.concatenate([ps.q, ps.qd, state.info["c"]])
-
-  def reset(self, rng) -> State:
-    q, qd, c = self.task.init(rng)
-    ps = self.pipeline_init(q, qd)
-    x = jnp.concatenate([q, qd, c])
-    zero = jnp.zeros(())
-    return State(ps, self.task.obs(x), zero, zero, {}, {"c": c})
-
-  def step(self, state: State, action) -> State:
-    ps = self.pipeline_step(state.pipeline_state, action)
-    x = self.state_vector(state)
-    x_next = jnp.concatenate([ps.q, ps.qd, state.info["c"]])
-    return state.replace(pipeline_state=ps, obs=self.task.obs(x_next),
-                         reward=self.task.reward(x, action, x_next))
-
-
-def make_suite_spec(env: SuiteEnv) -> ModelSpec:
-  """The suite task's `ModelSpec`; `simulate` restarts MJX at (q, qd) and keeps c."""
-  nq, nqd = env.sys.q_size(), env.sys.qd_size()
-
-  def simulate(x, u):
-    ps = env.pipeline_step(env.pipeline_init(x[:nq], x[nq:nq + nqd]), u)
-    return jnp.concatenate([ps.q, ps.qd, x[nq + nqd:]])
-
-  return ModelSpec(
-      state_size=nq + nqd + env.task.nc,
-      state=env.state_vector,
-      obs=env.task.obs, reward=env.task.reward,
-      terminal=lambda x: jnp.zeros((), x.dtype), simulate=simulate)
 
 
 def uniform(key, shape, scale):

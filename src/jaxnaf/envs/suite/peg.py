@@ -13,6 +13,8 @@ at (0.16, 0.06), 7 cm above the slot. Reward (smooth in the tip distance):
 Success: ||tip - g|| < 0.01 (the end is inside the slot, below its opening).
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -36,7 +38,12 @@ def ik(p, phi, lengths=LENGTHS, elbow: float = 1.0):
   return jnp.stack([q1, q2, phi - q1 - q2])
 
 
-Q0 = np.asarray(ik(START_TIP, -np.pi / 2), np.float32)
+@functools.cache
+def q0() -> np.ndarray:
+  """Q0 [3]: computed at the first reset's trace, not at import (every command imports the
+  suite's names; the eager ops cost ~0.6 s)."""
+  with jax.ensure_compile_time_eval():  # eager (op by op, as at import) inside the trace
+    return np.asarray(ik(START_TIP, -np.pi / 2), np.float32)
 
 _hx, _hy = HOLE
 XML = arm3_xml("peg", LENGTHS, last_attrs='contype="1" conaffinity="1"', world=f"""
@@ -62,7 +69,7 @@ def reward(x, u, x_next):
 
 
 def init(key):
-  q = jnp.asarray(Q0) + jax.random.uniform(key, (3,), minval=-0.1, maxval=0.1)
+  q = jnp.asarray(q0()) + jax.random.uniform(key, (3,), minval=-0.1, maxval=0.1)
   return q, jnp.zeros(3), jnp.zeros((0,))
 
 
