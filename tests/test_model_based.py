@@ -198,10 +198,12 @@ def test_true_model_rollout_reproduces_real_steps():
   def real_and_imagined(key):
     s = task.reset(key)
     x0 = spec.state(s)
-    real = []
-    for _ in range(3):
+
+    def step(s, _):  # a scan: one MJX step in the program, not three
       s = task.step(s, task.to_env(u))
-      real.append((s.obs, s.reward))
+      return s, (s.obs, s.reward)
+
+    _, real = jax.lax.scan(step, s, None, length=3)
     out, valid = imagination.rollout(
         lambda k, x, a, t: spec.simulate(x, task.to_env(a)),
         lambda obs: jnp.broadcast_to(u, (1, 2)), task, x0[None], jnp.zeros(1, jnp.int32), key,
@@ -210,8 +212,8 @@ def test_true_model_rollout_reproduces_real_steps():
 
   real, out, valid = jax.jit(real_and_imagined)(jax.random.PRNGKey(3))
   assert bool(jnp.all(valid))
-  np.testing.assert_allclose(out.x_next, jnp.stack([o for o, _ in real]), atol=1e-5)
-  np.testing.assert_allclose(out.r, jnp.stack([r for _, r in real]), atol=1e-5)
+  np.testing.assert_allclose(out.x_next, real[0], atol=1e-5)
+  np.testing.assert_allclose(out.r, real[1], atol=1e-5)
   np.testing.assert_array_equal(out.t, [0, 1, 2])
 
 
