@@ -3,7 +3,9 @@
 Measures side by side, on the current machine:
 - train: env-steps/s of the full compiled training step (acting, storing, I updates);
 - env: raw env steps/s of the same task in a `lax.scan` (random actions, no learning);
-- update: learner updates/s alone (a scan of updates on a filled replay buffer);
+- update: learner updates/s alone (a scan of updates on a filled replay buffer), and where
+  one update's time goes (sampling, forward, backward, optimiser: `update_profile`) with
+  XLA's FLOP and byte counts of it;
 - compile: seconds to lower and compile the training step.
 With `--model fitted|true|nn` the training step runs Algorithm 2 (imagination rollouts);
 the timed chunks come after the first refit, so every one of them imagines and does the
@@ -181,6 +183,8 @@ def _measure(args) -> dict:
   out["updates_per_s"] = n_upd / timed(update_scan, ls, jax.random.PRNGKey(3))
   out["update_bound_env_steps_per_s"] = out["updates_per_s"] / cfg.updates_per_step
 
+  out["update_profile"] = update_profile(tr, state, cfg, hp, timed, n_upd)
+
   # The FLOP ceiling: matmul FLOPs of one update (forward, backward, target V) against
   # this process's measured matmul rate at the same sizes.
   flops = update_matmul_flops(cfg, task)
@@ -196,6 +200,81 @@ def _measure(args) -> dict:
   out["matmul_gflop_per_s"] = 2 * cfg.batch_size * h * h * 2000 / timed(mm_chain, a) / 1e9
   out["flop_ceiling_env_steps_per_s"] = (out["matmul_gflop_per_s"] * 1e9 / flops
                                          / cfg.updates_per_step)
+  return out
+
+
+def update_profile(tr, state, cfg, hp, timed, n: int) -> dict:
+  """Where one update's time goes, by ablation: scans of n steps of each part alone, on the
+  training state's replay buffer and learner (us per update, medians like the rest).
+
+  sample_us: drawing the minibatch from R; forward_us: Q(x, u) of the online nets on it
+  (V, mu and L for NAF; the critic for DDPG) and the target's value of x' (NAF: V'; DDPG:
+  Q'(x', mu'(x'))); optimiser_us: the fused guarded Adam and soft target update over every
+  parameter (gradients = params); update_us: the whole update (sample included);
+  backward_us: what is left: the gradients, the loss and the finiteness guard
+  (update - sample - forward - optimiser). xla_flop_per_update, xla_bytes_accessed_per_update:
+  XLA's cost analysis of one compiled update (all ops, not only matmuls).
+  """
+  import jax
+  import jax.numpy as jnp
+
+  from jaxnaf import learner as learner_lib
+  from jaxnaf import networks, replay
+
+  buffer, ls, lr = state.replay, state.learner, tr.learner
+
+  def scan(part):
+    @jax.jit
+    def run(ls, key):
+      def f(acc, k):
+        return acc + part(ls, k), ()
+      return jax.lax.scan(f, jnp.zeros(()), jax.random.split(key, n))[0]
+    return run
+
+  def sample(ls, k):
+    return jnp.sum(replay.sample(buffer, k, cfg.batch_size).r)
+
+  def forward(ls, k):
+    b = replay.sample(buffer, k, cfg.batch_size)
+    if cfg.algo == "naf":  # the target is V'(x') alone
+      target = networks.naf_value(ls.target_params, ls.target_stats, b.x_next)
+    else:  # Q'(x', mu'(x'))
+      t = ls._replace(params=ls.target_params, stats=ls.target_stats)
+      target = lr.q(t, b.x_next, lr.policy(t, b.x_next))
+    return jnp.sum(lr.q(ls, b.x, b.u)) + jnp.sum(target)
+
+  def optimiser(ls, k):
+    opts = ls.opt_state if isinstance(ls.opt_state, dict) else {"": ls.opt_state}
+    params = ls.params if isinstance(ls.opt_state, dict) else {"": ls.params}
+    targets = ls.target_params if isinstance(ls.opt_state, dict) else {"": ls.target_params}
+    total = jnp.zeros(())
+    for name, opt in opts.items():
+      p, _, t = learner_lib.guarded_adam(params[name], opt, params[name], targets[name],
+                                         hp.lr, hp.tau, jnp.bool_(True))
+      total = total + sum(jnp.sum(a) for a in jax.tree.leaves((p, t)))
+    return total
+
+  @jax.jit
+  def update(ls, key):
+    def f(ls, k):
+      return lr.update(ls, replay.sample(buffer, k, cfg.batch_size), hp)[0], ()
+    return jax.lax.scan(f, ls, jax.random.split(key, n))[0].updates
+
+  key = jax.random.PRNGKey(4)
+  out = {}
+  for name, fn in (("sample", scan(sample)), ("forward", scan(forward)),
+                   ("optimiser", scan(optimiser)), ("update", update)):
+    jax.block_until_ready(fn(ls, key))
+    out[f"{name}_us"] = 1e6 * timed(fn, ls, key) / n
+  out["backward_us"] = (out["update_us"] - out["sample_us"] - out["forward_us"]
+                        - out["optimiser_us"])
+  # XLA's cost analysis counts a loop's body once, whatever its trip count: one update,
+  # compiled on its own, is what it can count.
+  one = jax.jit(lr.update).lower(ls, replay.sample(buffer, key, cfg.batch_size), hp)
+  cost = one.compile().cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  out["xla_flop_per_update"] = float(cost.get("flops", float("nan")))
+  out["xla_bytes_accessed_per_update"] = float(cost.get("bytes accessed", float("nan")))
   return out
 
 
@@ -440,6 +519,12 @@ def main(argv=None) -> int:
           f"{res['compile_s']:.1f} s; FLOP ceiling {res['flop_ceiling_env_steps_per_s']:.0f} "
           f"env-steps/s ({res['update_matmul_mflop']:.0f} MFLOP/update at "
           f"{res['matmul_gflop_per_s']:.0f} GFLOP/s)", flush=True)
+    prof = res["update_profile"]
+    print("  one update, us: " + ", ".join(
+        f"{k[:-3]} {prof[k]:.0f}" for k in ("sample_us", "forward_us", "backward_us",
+                                            "optimiser_us", "update_us"))
+        + f"; XLA counts {prof['xla_flop_per_update'] / 1e6:.2f} MFLOP, "
+          f"{prof['xla_bytes_accessed_per_update'] / 1e6:.1f} MB accessed", flush=True)
 
   import jax
   report = {
