@@ -74,7 +74,7 @@ FILE_SECONDS = {
     "test_eval.py": 95, "test_compile_cache.py": 91, "test_trainer.py": 110,
     "test_checkpoint.py": 57, "test_naf.py": 44, "test_cli.py": 90, "test_dynamics.py": 20,
     "test_ddpg.py": 16, "test_ilqg.py": 9, "test_exploration.py": 6, "test_replay.py": 4,
-    "test_driver.py": 7, "test_report.py": 5, "test_gmm.py": 15,
+    "test_driver.py": 7, "test_report.py": 5, "test_gmm.py": 15, "test_bench.py": 17,
 }
 
 
