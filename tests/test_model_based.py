@@ -5,6 +5,8 @@ off on schedule, and the true model reproduces real transitions; iLQG-guided epi
 per vector episode into the right slots, refits every n / K of them, imagines at the
 paper's rate, and draws iLQG episodes per env."""
 
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -106,8 +108,8 @@ def test_fictional_transitions_are_consistent(run):
   assert np.all(np.isfinite(d.x)) and np.all(np.isfinite(d.x_next)) and np.all(d.r == 1.0)
   np.testing.assert_array_equal(d.terminal, (np.abs(d.x_next[:, 1]) > 0.2).astype(np.float32))
   if model == "true":
-    sim = jax.jit(jax.vmap(lambda x, u: task.model.simulate(x, task.to_env(u))))
-    np.testing.assert_allclose(sim(d.x[:64], d.u[:64]), d.x_next[:64], atol=1e-5)
+    np.testing.assert_allclose(simulate_rows(task, d.x[:64], d.u[:64]), d.x_next[:64],
+                               atol=1e-5)
   if model == "fitted":
     dyn = jax.device_get(state.mb.dynamics)
     assert np.all(np.isfinite(dyn.F)) and np.linalg.eigvalsh(dyn.N).min() > 0
@@ -135,6 +137,22 @@ def test_ilqg_episodes_mix_in(run):
   assert ms[-1]["ilqg_iterations"] >= 1
 
 
+ROWS = 64
+
+
+@functools.cache
+def _simulate_rows(task):
+  return jax.jit(jax.vmap(lambda x, u: task.model.simulate(x, task.to_env(u))))
+
+
+def simulate_rows(task, x, u):
+  """The simulator restarted at each row (x [n, dx], u [n, du], n <= ROWS): one program of
+  ROWS rows for both tests that need it (rows padded with zeros, dropped after)."""
+  n = x.shape[0]
+  pad = lambda a: np.concatenate([a, np.zeros((ROWS - n, a.shape[1]), a.dtype)])  # noqa: E731
+  return np.asarray(_simulate_rows(task)(pad(np.asarray(x)), pad(np.asarray(u))))[:n]
+
+
 def test_true_model_linearisation_matches_finite_differences(run):
   """What iLQG plans on with the true model: the simulator's Jacobians at B's samples,
   averaged per t, against central differences of the simulator (float32, eps 1e-3)."""
@@ -149,9 +167,9 @@ def test_true_model_linearisation_matches_finite_differences(run):
   dx, eps = b.x.shape[-1], 1e-3
   steps = np.eye(xu.shape[-1]) * eps
   pts = np.concatenate([xu[:, None] + steps[None], xu[:, None] - steps[None]], 1)  # [6, 2d, d]
-  sim = jax.jit(jax.vmap(jax.vmap(lambda z: task.model.simulate(z[:dx], task.to_env(z[dx:])))))
-  y = np.asarray(sim(pts.astype(np.float32)), np.float64)
   d = xu.shape[-1]
+  flat = pts.reshape(-1, d).astype(np.float32)
+  y = simulate_rows(task, flat[:, :dx], flat[:, dx:]).reshape(6, 2 * d, dx).astype(np.float64)
   J = np.swapaxes((y[:, :d] - y[:, d:]) / (2 * eps), 1, 2)  # [6, dx, d]
   J = J.reshape(2, 3, dx, d).mean(0)  # per t, over the 2 episodes
   np.testing.assert_allclose(lin.F, J, atol=2e-3 * max(1.0, np.abs(J).max()))
