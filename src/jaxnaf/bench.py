@@ -243,16 +243,22 @@ def update_profile(tr, state, cfg, hp, timed, n: int) -> dict:
       target = lr.q(t, b.x_next, lr.policy(t, b.x_next))
     return jnp.sum(lr.q(ls, b.x, b.u)) + jnp.sum(target)
 
-  def optimiser(ls, k):
-    opts = ls.opt_state if isinstance(ls.opt_state, dict) else {"": ls.opt_state}
-    params = ls.params if isinstance(ls.opt_state, dict) else {"": ls.params}
-    targets = ls.target_params if isinstance(ls.opt_state, dict) else {"": ls.target_params}
-    total = jnp.zeros(())
-    for name, opt in opts.items():
-      p, _, t = learner_lib.guarded_adam(params[name], opt, params[name], targets[name],
-                                         hp.lr, hp.tau, jnp.bool_(True))
-      total = total + sum(jnp.sum(a) for a in jax.tree.leaves((p, t)))
-    return total
+  @jax.jit
+  def optimiser(ls, key):
+    """n Adam + target steps carried through the scan (a step that did not depend on the
+    carry would be hoisted out of the loop), gradients = the current parameters."""
+    names = ls.opt_state.keys() if isinstance(ls.opt_state, dict) else None
+    pick = (lambda t, n: t[n]) if names else (lambda t, n: t)  # noqa: E731
+
+    def f(c, _):
+      p, o, t = c
+      out = [learner_lib.guarded_adam(pick(p, n), pick(o, n), pick(p, n), pick(t, n), hp.lr,
+                                      hp.tau, jnp.bool_(True)) for n in (names or [None])]
+      if names:
+        return tuple({n: v[i] for n, v in zip(names, out)} for i in range(3)), ()
+      return out[0], ()
+    p, _, t = jax.lax.scan(f, (ls.params, ls.opt_state, ls.target_params), None, length=n)[0]
+    return sum(jnp.sum(a) for a in jax.tree.leaves((p, t)))
 
   @jax.jit
   def update(ls, key):
@@ -263,7 +269,7 @@ def update_profile(tr, state, cfg, hp, timed, n: int) -> dict:
   key = jax.random.PRNGKey(4)
   out = {}
   for name, fn in (("sample", scan(sample)), ("forward", scan(forward)),
-                   ("optimiser", scan(optimiser)), ("update", update)):
+                   ("optimiser", optimiser), ("update", update)):
     jax.block_until_ready(fn(ls, key))
     out[f"{name}_us"] = 1e6 * timed(fn, ls, key) / n
   out["backward_us"] = (out["update_us"] - out["sample_us"] - out["forward_us"]
