@@ -23,7 +23,7 @@ if TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
 # The exception: a program that runs far longer than it compiles (thousands of updates in
 # one scan) asks for optimised code for itself, `jax.jit(..., compiler_options=RUN_HEAVY)`
-# (test_naf.py's probe: 60 -> 31 s).
+# (test_naf.py's probe alone: 60 -> 21 s).
 RUN_HEAVY = {"xla_backend_optimization_level": 3, "xla_cpu_use_fusion_emitters": True}
 
 import jax  # noqa: E402
