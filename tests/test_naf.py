@@ -478,3 +478,59 @@ def test_mu_reg_pulls_a_saturated_policy_out_of_tanh_saturation(setup):
     moved[reg] = pre(s1)
   assert moved[0.0] > 7.5, moved  # stuck: no gradient through the saturated tanh
   assert moved[1e-3] < 8.0 - 1.0, moved  # the penalty's gradient moves it back
+
+
+# --- twin_q: clipped double Q-learning (not in the paper) --------------------------------
+
+
+@pytest.mark.parametrize("batch_norm", [False, True])
+def test_twin_q_trains_each_net_on_the_smaller_target_value(batch_norm):
+  """Net i's updates are the single-net updates of net i against y = r + gamma
+  min(V'_1, V'_2); acting uses net 0. Target net 1's V is shifted by +-5 everywhere (its
+  V-head bias), so the min is exactly one net's V'. In float64: Adam divides by sqrt(v),
+  so in f32 the rounding of the vmapped and single programs flips the steps of ~0
+  gradients."""
+  task = make_task(DX, DU, LOW, HIGH)
+  _, single = make_learner(task, batch_size=32, batch_norm=batch_norm)
+  _, twin = make_learner(task, batch_size=32, batch_norm=batch_norm, twin_q=True)
+
+  def net(tree, i):
+    return jax.tree.map(lambda a: a[i], tree)
+
+  def alone(s, i, target):
+    """Net i of a twin state, as a single-net state with `target` as its target net."""
+    return s._replace(params=net(s.params, i), stats=net(s.stats, i), target_params=target,
+                      target_stats=net(s.target_stats, i),
+                      opt_state=s.opt_state._replace(mu=net(s.opt_state.mu, i),
+                                                     nu=net(s.opt_state.nu, i)))
+
+  with jax.enable_x64(True):
+    f64 = lambda t: jax.tree.map(
+        lambda a: a.astype(jnp.float64) if jnp.issubdtype(a.dtype, jnp.floating) else a, t)
+    s_twin = f64(jax.jit(twin.init)(jax.random.key(0)))
+    assert all(a.shape[0] == 2 for a in jax.tree.leaves((s_twin.params, s_twin.stats)))
+    assert not tree_equal(s_twin.params["v"]["w"][0], s_twin.params["v"]["w"][1])
+    # tau = 0 (below the option's range) freezes the targets, so every step sees the same
+    # min; three steps, so Adam's later steps depend on the gradients' sizes, not signs.
+    hp = f64(hparams(mu_reg=1e-2)._replace(tau=jnp.zeros(())))
+    batches = [f64(random_batch(jax.random.key(k), task, 32)) for k in (1, 2, 3)]
+    twin_update, single_update = jax.jit(twin.update), jax.jit(single.update)
+    t0 = net(s_twin.target_params, 0)
+    for shift, lower in ((5.0, 0), (-5.0, 1)):
+      t1 = {**t0, "v": {**t0["v"], "b": t0["v"]["b"] + shift}}
+      s = s_twin._replace(target_params=jax.tree.map(lambda a, b: jnp.stack([a, b]), t0, t1))
+      refs = [alone(s_twin, i, (t0, t1)[lower]) for i in (0, 1)]
+      for b in batches:
+        s, m = twin_update(s, b, hp)
+        (refs[0], m0), (refs[1], m1) = (single_update(r, b, hp) for r in refs)
+        np.testing.assert_allclose(m["loss"], (m0["loss"] + m1["loss"]) / 2, rtol=1e-12)
+        np.testing.assert_allclose(m["l_diag_max"], max(m0["l_diag_max"], m1["l_diag_max"]),
+                                   rtol=1e-12)
+      for i in (0, 1):
+        for a, b in zip(jax.tree.leaves(net((s.params, s.stats), i)),
+                        jax.tree.leaves((refs[i].params, refs[i].stats))):
+          np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
+    x = batches[0].x
+    np.testing.assert_array_equal(
+        np.asarray(jax.jit(twin.policy)(s_twin, x)),
+        np.asarray(jax.jit(single.policy)(alone(s_twin, 0, t0), x)))

@@ -35,6 +35,11 @@ CONFIGS = {
     "naf_k4": TrainConfig(env="inverted_pendulum", horizon=T, buffer_capacity=500,
                           batch_size=16, hidden=(32, 32), updates_per_step=2,
                           eval_episodes=2, num_envs=4),
+    # Two Q nets (clipped double Q-learning), exploring with the first's P^-1.
+    "naf_twin": TrainConfig(env="inverted_pendulum", horizon=T, buffer_capacity=500,
+                            batch_size=16, hidden=(32, 32), updates_per_step=2,
+                            eval_episodes=2, exploration="pinv", pinv_start_step=30,
+                            twin_q=True),
 }
 
 
@@ -121,6 +126,9 @@ PINNED = {
     # recorded when K envs were added (num_envs = 4): 2 * (80 - 4 + 1) updates, 34 episodes
     "naf_k4": [0.04431102052, 1.336416027, 0.01150634287, 0.571938379, 29.44167984,
         99.20924690, 10.91080926, 284.2175844, 0.06750413775, 1.887846999, 154, 34, 16],
+    # recorded when twin_q was added (two nets: each leaf sums over both)
+    "naf_twin": [0.09450942278, 2.800454523, 0.02545460407, 0.7204093317, 49.94721745,
+        194.0117290, 20.67112100, 573.5995069, 0.1382152587, 3.777366901, 130, 7, 18],
 }
 
 

@@ -4,6 +4,7 @@ Q(x, u) = V(x) + A(x, u),   A(x, u) = -1/2 ||L(x)^T (u - mu(x))||^2   (eq. 4-5)
 so argmax_u Q = mu(x) and Q(x, mu(x)) = V(x). Targets y = r + gamma V'(x') use a target
 network with soft updates theta' <- tau theta + (1 - tau) theta'; the loss is the mean
 squared error (y - Q)^2; the optimiser is Adam with the learning rate a traced leaf.
+`twin_q` (not in the paper) trains two such nets on y = r + gamma min(V'_1, V'_2).
 """
 
 from __future__ import annotations
@@ -41,34 +42,57 @@ def make(cfg, task) -> Learner:
   bounds = (jnp.asarray(task.action_low), jnp.asarray(task.action_high))
   bn = cfg.batch_norm
 
+  def first(tree):
+    """The acting Q net's leaves: with twin_q both nets' leaves are stacked [2, ...]."""
+    return jax.tree.map(lambda a: a[0], tree) if cfg.twin_q else tree
+
   def heads(params, stats, x, train):
-    return networks.naf_apply(params, stats, x, train, bounds, cfg.l_diag_bound)
+    return networks.naf_apply(first(params), first(stats), x, train, bounds,
+                              cfg.l_diag_bound)
 
   def init(key) -> LearnerState:
-    params, stats = networks.naf_init(key, task.obs_size, task.action_size, cfg.hidden, bn,
-                                      cfg.shared_trunk)
+    def one(k):
+      return networks.naf_init(k, task.obs_size, task.action_size, cfg.hidden, bn,
+                               cfg.shared_trunk)
+    params, stats = jax.vmap(one)(jax.random.split(key)) if cfg.twin_q else one(key)
     return LearnerState(params, stats, copy(params), copy(stats), adam_init(params),
                         jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 
   def q_fn(params, stats, x, u, train=False):
-    """Q(x, u): [B], with (V, mu, L) and the new batch-norm stats."""
+    """Q(x, u): [B] of the acting net, with (V, mu, L) and the new batch-norm stats."""
     (v, mu, l_mat), stats = heads(params, stats, x, train)
     return v + advantage(mu, l_mat, u), (v, mu, l_mat), stats
 
-  def loss_fn(params, stats, target_params, target_stats, batch, hp):
-    # y_t = r_t + gamma V'(x_{t+1}); no bootstrap through a termination.
-    v_next = networks.naf_value(target_params, target_stats, batch.x_next)
-    y = batch.r + hp.gamma * (1.0 - batch.terminal) * v_next
+  def net_loss(params, stats, batch, y, hp):
+    """One Q net's objective against the targets y: [B]."""
     (v, mu, l_mat, pre), stats = networks.naf_apply(params, stats, batch.x, bn, bounds,
                                                     cfg.l_diag_bound, with_pre=True)
     q = v + advantage(mu, l_mat, batch.u)
-    td = jax.lax.stop_gradient(y) - q
-    loss = jnp.mean(td**2)  # the paper's loss, reported as 'loss'
+    loss = jnp.mean((y - q) ** 2)  # the paper's loss, reported as 'loss'
     # mu_reg keeps tanh(pre) out of saturation, where dmu/dpre ~ 0 and mu cannot return.
     objective = loss + hp.weight_decay * l2_penalty(params) + hp.mu_reg * jnp.mean(pre**2)
     diag = jnp.diagonal(l_mat, axis1=-2, axis2=-1)
     return objective, (stats, {"loss": loss, "q": jnp.mean(q), "v": jnp.mean(v),
                                "l_diag_max": jnp.max(diag)})
+
+  def loss_fn(params, stats, target_params, target_stats, batch, hp):
+    # y_t = r_t + gamma V'(x_{t+1}); no bootstrap through a termination. With twin_q the
+    # smaller of the two target nets' V' (clipped double Q-learning): V' = max_u Q' is
+    # biased up by the fit's noise, and the min of two independent fits cancels part of it.
+    if cfg.twin_q:
+      v_next = jnp.min(jax.vmap(networks.naf_value, in_axes=(0, 0, None))(
+          target_params, target_stats, batch.x_next), 0)
+    else:
+      v_next = networks.naf_value(target_params, target_stats, batch.x_next)
+    y = jax.lax.stop_gradient(batch.r + hp.gamma * (1.0 - batch.terminal) * v_next)
+    if not cfg.twin_q:
+      return net_loss(params, stats, batch, y, hp)
+    # Each net's gradient is its own single-net objective's: the objectives add.
+    objective, (stats, m) = jax.vmap(net_loss, in_axes=(0, 0, None, None, None))(
+        params, stats, batch, y, hp)
+    return jnp.sum(objective), (stats, {"loss": jnp.mean(m["loss"]), "q": jnp.mean(m["q"]),
+                                        "v": jnp.mean(m["v"]),
+                                        "l_diag_max": jnp.max(m["l_diag_max"])})
 
   def update(state: LearnerState, batch, hp) -> tuple[LearnerState, dict]:
     (objective, (stats, metrics)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
