@@ -33,6 +33,8 @@ CONFIGS = {
     "naf-k1": ("naf", ["--num-envs", "1", "--updates-per-step", "5", "--batch-size", "64"]),
     "naf-k8": ("naf", ["--num-envs", "8", "--updates-per-step", "5", "--batch-size", "64"]),
     "naf-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size", "128"]),
+    "naf-twin-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size",
+                             "128", "--twin-q"]),
     "ddpg-k8": ("ddpg", ["--num-envs", "8", "--updates-per-step", "5", "--batch-size", "64"]),
     "ddpg-k32": ("ddpg", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size", "128"]),
     # brax.training.agents.sac: K envs, batch 256, `grad_updates_per_step` per vector step
