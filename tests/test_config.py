@@ -26,6 +26,7 @@ def test_defaults_validate():
     dict(exploration="pinv", pinv_start_step=50_000),
     dict(shared_trunk=True, batch_norm=True),
     dict(twin_q=True, shared_trunk=True, exploration="pinv"),
+    dict(twin_q=True, algo="ddpg", batch_norm=True),
     dict(l_diag_bound=40.0),  # the closed end of (0, 40]
     dict(l_diag_bound=1e-3),
     dict(batch_size=64, buffer_capacity=64),
@@ -70,7 +71,6 @@ INVALID = [
     (dict(l_diag_bound=math.nan), "l_diag_bound"),
     (dict(l_diag_bound=math.inf), "l_diag_bound"),
     (dict(shared_trunk=True, algo="ddpg"), "shared_trunk"),
-    (dict(twin_q=True, algo="ddpg"), "twin_q"),
     # Algorithm 2 with K envs: B fills with K whole episodes at a time.
     (dict(env="reacher_single", model="fitted", num_envs=2), "refit_episodes"),
     (dict(env="reacher_single", model="nn", num_envs=4, refit_episodes=6), "refit_episodes"),

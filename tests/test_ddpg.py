@@ -182,3 +182,87 @@ def test_batch_norm_variant():
   q = np.asarray(jax.jit(learner.q)(s, x, mu))
   assert np.all(np.isfinite(q)) and np.all(np.asarray(mu) >= LOW)
   assert np.all(np.asarray(mu) <= HIGH)
+
+
+# --- twin_q: clipped double Q-learning (TD3's; not in the paper) --------------------------
+
+
+@pytest.mark.parametrize("batch_norm", [False, True])
+def test_twin_q_trains_each_critic_on_the_smaller_target_q(batch_norm):
+  """Critic i's updates are the single-critic updates of critic i against y = r + gamma
+  min(Q'_1, Q'_2)(x', mu'(x')); the actor ascends critic 0. Target critic 1 is target
+  critic 0 with its output shifted by +-5, so the min is exactly one target's Q'. In
+  float64, as the NAF twin test (Adam's steps of ~0 gradients flip with f32 rounding)."""
+  task = make_task(DX, DU, LOW, HIGH)
+  _, single = make_learner(task, algo="ddpg", batch_size=32, batch_norm=batch_norm)
+  _, twin = make_learner(task, algo="ddpg", batch_size=32, batch_norm=batch_norm,
+                         twin_q=True)
+
+  def net(tree, i):
+    return jax.tree.map(lambda a: a[i], tree)
+
+  def alone(s, i, target_critic):
+    """Critic i of a twin state (the actor as it is), as a single-critic state."""
+    crit = lambda t: {**t, "critic": net(t["critic"], i)} if t else t
+    return s._replace(params=crit(s.params), stats=crit(s.stats),
+                      target_params={**s.target_params, "critic": target_critic},
+                      target_stats=crit(s.target_stats),
+                      opt_state={"actor": s.opt_state["actor"], "critic": s.opt_state[
+                          "critic"]._replace(mu=net(s.opt_state["critic"].mu, i),
+                                             nu=net(s.opt_state["critic"].nu, i))})
+
+  with jax.enable_x64(True):
+    f64 = lambda t: jax.tree.map(
+        lambda a: a.astype(jnp.float64) if jnp.issubdtype(a.dtype, jnp.floating) else a, t)
+    s_twin = f64(jax.jit(twin.init)(jax.random.key(0)))
+    assert all(a.shape[0] == 2 for a in jax.tree.leaves(s_twin.params["critic"]))
+    assert not tree_equal(s_twin.params["critic"]["out"]["w"][0],
+                          s_twin.params["critic"]["out"]["w"][1])
+    hp = f64(hparams(mu_reg=1e-2)._replace(tau=jnp.zeros(())))  # frozen targets
+    batches = [f64(random_batch(jax.random.key(k), task, 32)) for k in (1, 2, 3)]
+    twin_update, single_update = jax.jit(twin.update), jax.jit(single.update)
+    c0 = net(s_twin.target_params["critic"], 0)
+    for shift, lower in ((5.0, 0), (-5.0, 1)):
+      c1 = {**c0, "out": {**c0["out"], "b": c0["out"]["b"] + shift}}
+      s = s_twin._replace(target_params={**s_twin.target_params, "critic": jax.tree.map(
+          lambda a, b: jnp.stack([a, b]), c0, c1)})
+      refs = [alone(s_twin, i, (c0, c1)[lower]) for i in (0, 1)]
+      for b in batches:
+        s, m = twin_update(s, b, hp)
+        (refs[0], m0), (refs[1], m1) = (single_update(r, b, hp) for r in refs)
+        np.testing.assert_allclose(m["loss"], (m0["loss"] + m1["loss"]) / 2, rtol=1e-12)
+        np.testing.assert_allclose(m["actor_loss"], m0["actor_loss"], rtol=1e-12)
+      for i in (0, 1):
+        got = (net(s.params["critic"], i), net(s.stats.get("critic", {}), i))
+        want = (refs[i].params["critic"], refs[i].stats.get("critic", {}))
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+          np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
+      for a, b in zip(jax.tree.leaves(s.params["actor"]), jax.tree.leaves(refs[0].params["actor"])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
+    x, u = batches[0].x, batches[0].u
+    np.testing.assert_array_equal(np.asarray(jax.jit(twin.q)(s_twin, x, u)),
+                                  np.asarray(jax.jit(single.q)(alone(s_twin, 0, c0), x, u)))
+
+
+def test_twin_q_trains_in_the_compiled_step():
+  """The twin pair through the whole training step (acting, storing, updates, tests) on
+  lqr, the pure-JAX task: counts, finite metrics, both critics moved and still distinct."""
+  from jaxnaf import trainer
+  from jaxnaf.config import HParams, TrainConfig
+
+  cfg = TrainConfig(env="lqr", horizon=20, hidden=(16, 16), buffer_capacity=1000,
+                    batch_size=8, updates_per_step=2, eval_episodes=2, algo="ddpg",
+                    twin_q=True)
+  tr = trainer.make(cfg)
+  s0 = jax.jit(tr.init)(jax.random.PRNGKey(0), HParams())
+  step = jax.jit(tr.train_step)
+  s, m = step(s0)
+  s, m = step(s)
+  assert int(s.env_steps) == 40 and int(s.learner.updates) == 2 * (40 - 8 + 1)
+  assert int(s.learner.nonfinite) == 0
+  assert all(np.isfinite(v) for k, v in jax.device_get(m).items() if k != "train_return")
+  w0, w = (x.learner.params["critic"]["out"]["w"] for x in (s0, s))
+  assert w.shape[0] == 2 and not np.allclose(w[0], w[1])
+  assert not np.allclose(w0[0], w[0]) and not np.allclose(w0[1], w[1])
+  returns = np.asarray(jax.jit(tr.evaluate)(s, jax.random.PRNGKey(5)))
+  assert returns.shape == (2,) and np.all(np.isfinite(returns))

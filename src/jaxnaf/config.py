@@ -52,7 +52,7 @@ class TrainConfig:
   hidden: tuple[int, ...] = (200, 200)
   batch_norm: bool = False
   shared_trunk: bool = False  # NAF: one trunk for V, mu, L instead of three nets
-  twin_q: bool = False  # NAF: two Q nets, target r + gamma min(V'_1, V'_2) (not the paper)
+  twin_q: bool = False  # two Q nets (DDPG: critics) on the min of their targets (not the paper)
   algo: str = "naf"
   exploration: str = "ou"
   pinv_start_step: int = 0  # locally invariant noise only after this many env steps
@@ -172,8 +172,6 @@ class TrainConfig:
       bad("kl_step", f"must be finite and > 0, got {self.kl_step}")
     if self.shared_trunk and self.algo != "naf":
       bad("shared_trunk", "applies to NAF's V, mu and L heads only")
-    if self.twin_q and self.algo != "naf":
-      bad("twin_q", "applies to NAF only (DDPG stays the paper's baseline)")
     return self
 
   @property

@@ -3,7 +3,9 @@
 Critic: y = r + gamma Q'(x', mu'(x')), loss mean (y - Q(x, u))^2 (+ weight decay).
 Actor: deterministic policy gradient, loss -mean Q(x, mu(x)). Both with Adam (learning
 rates `lr` and `actor_lr`), soft target updates, the same widths and the same number of
-updates per env step I as NAF, behind the same `Learner` interface.
+updates per env step I as NAF, behind the same `Learner` interface. `twin_q` (not in the
+paper; TD3's clipped double Q-learning) trains two critics on y = r + gamma
+min(Q'_1, Q'_2)(x', mu'(x')), and the actor ascends the first.
 """
 
 from __future__ import annotations
@@ -30,21 +32,57 @@ def make(cfg, task) -> Learner:
   bounds = (jnp.asarray(task.action_low), jnp.asarray(task.action_high))
   bn = cfg.batch_norm
 
+  def first(tree):
+    """The first critic's leaves: with twin_q both critics' leaves are stacked [2, ...]."""
+    return jax.tree.map(lambda a: a[0], tree) if cfg.twin_q else tree
+
+  def acting(params, stats):
+    """(params, stats) with the critic the actor ascends: the first of a twin pair."""
+    return ({**params, "critic": first(params["critic"])},
+            {**stats, "critic": first(stats["critic"])} if stats else stats)
+
   def init(key) -> LearnerState:
     params, stats = networks.ddpg_init(key, task.obs_size, task.action_size, cfg.hidden, bn)
+    if cfg.twin_q:  # a second critic of its own init, stacked with the first
+      def critic(k):
+        return networks.ddpg_init(k, task.obs_size, task.action_size, cfg.hidden, bn)
+      both = jax.vmap(critic)(jnp.stack([key, jax.random.fold_in(key, 1)]))
+      params = {**params, "critic": both[0]["critic"]}
+      stats = {**stats, "critic": both[1]["critic"]} if bn else stats
     opt_state = {"actor": adam_init(params["actor"]), "critic": adam_init(params["critic"])}
     return LearnerState(params, stats, copy(params), copy(stats), opt_state,
                         jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 
+  def one_critic(critic, c_stats, x, u, train):
+    """Q(x, u): [B] under one critic's params and stats, with its new stats."""
+    return networks.ddpg_critic({"critic": critic}, {"critic": c_stats} if bn else {}, x, u,
+                                train)
+
   def critic_loss(critic, params, stats, target_params, target_stats, batch, hp):
     mu_next, _ = networks.ddpg_actor(target_params, target_stats, batch.x_next, False, bounds)
-    q_next, _ = networks.ddpg_critic(target_params, target_stats, batch.x_next, mu_next, False)
-    y = batch.r + hp.gamma * (1.0 - batch.terminal) * q_next
-    q, c_stats = networks.ddpg_critic({**params, "critic": critic}, stats, batch.x, batch.u, bn)
-    loss = jnp.mean((jax.lax.stop_gradient(y) - q) ** 2) + hp.weight_decay * l2_penalty(critic)
-    return loss, (c_stats, q)
+    t_stats = target_stats.get("critic", {})
+    c_stats = stats.get("critic", {})
+    if cfg.twin_q:
+      # Clipped double Q-learning (TD3): the smaller of the two target critics.
+      q_next, _ = jax.vmap(one_critic, in_axes=(0, 0, None, None, None))(
+          target_params["critic"], t_stats, batch.x_next, mu_next, False)
+      q_next = jnp.min(q_next, 0)
+    else:
+      q_next, _ = one_critic(target_params["critic"], t_stats, batch.x_next, mu_next, False)
+    y = jax.lax.stop_gradient(batch.r + hp.gamma * (1.0 - batch.terminal) * q_next)
+
+    def loss_of(c, s):
+      q, new = one_critic(c, s, batch.x, batch.u, bn)
+      return jnp.mean((y - q) ** 2) + hp.weight_decay * l2_penalty(c), (new, q)
+
+    if not cfg.twin_q:
+      return loss_of(critic, c_stats)
+    # Each critic's gradient is its own single-critic loss's: the losses add.
+    loss, (new, q) = jax.vmap(loss_of)(critic, c_stats)
+    return jnp.sum(loss), (new, q[0])
 
   def actor_loss(actor, params, stats, x, hp):
+    params, stats = acting(params, stats)
     (mu, pre), a_stats = networks.ddpg_actor({**params, "actor": actor}, stats, x, bn, bounds,
                                              with_pre=True)
     q, _ = networks.ddpg_critic(params, stats, x, mu, False)
@@ -63,7 +101,9 @@ def make(cfg, task) -> Learner:
     actor, opt_a, t_actor = guarded_adam(g_a, state.opt_state["actor"], p["actor"],
                                          tp["actor"], hp.actor_lr, hp.tau, ok)
     stats = keep_if(ok, {"actor": a_stats, "critic": c_stats} if bn else {}, s)
-    metrics = {"loss": c_loss, "actor_loss": a_loss, "q": jnp.mean(q)}
+    # 'loss': per critic (a twin pair's objective is the sum of two).
+    metrics = {"loss": c_loss / 2 if cfg.twin_q else c_loss, "actor_loss": a_loss,
+               "q": jnp.mean(q)}
     return finish(state, ok, metrics, params={"actor": actor, "critic": critic}, stats=stats,
                   opt_state={"actor": opt_a, "critic": opt_c},
                   target_params={"actor": t_actor, "critic": t_critic},
@@ -74,6 +114,6 @@ def make(cfg, task) -> Learner:
     return networks.ddpg_actor(state.params, state.stats, x, False, bounds)[0]
 
   def q(state: LearnerState, x, u):
-    return networks.ddpg_critic(state.params, state.stats, x, u, False)[0]
+    return networks.ddpg_critic(*acting(state.params, state.stats), x, u, False)[0]
 
   return Learner(init=init, update=update, policy=policy, policy_and_l=None, q=q)

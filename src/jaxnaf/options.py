@@ -42,9 +42,11 @@ OPTIONS: dict[str, Option] = {
     "hidden": Option("hidden layer widths of every net, e.g. 200,200"),
     "batch_norm": Option("batch normalisation on the nets' inputs and hidden layers"),
     "shared_trunk": Option("NAF: one trunk for V, mu and L instead of three separate nets"),
-    "twin_q": Option("NAF: two Q-functions trained on one target r + gamma min(V'_1(x'), "
-                     "V'_2(x')) (clipped double Q-learning, as in TD3; not in the paper); "
-                     "acting and exploration use the first's mu and L"),
+    "twin_q": Option("two Q-functions trained on one target, the smaller of their target "
+                     "nets' values (clipped double Q-learning, as in TD3; not in the paper): "
+                     "NAF r + gamma min(V'_1(x'), V'_2(x')), acting and exploring with the "
+                     "first's mu and L; DDPG r + gamma min(Q'_1, Q'_2)(x', mu'(x')), the "
+                     "actor ascending the first critic"),
     "algo": Option("learner", ALGOS),
     "exploration": Option("noise on mu(x): gaussian, ou (Ornstein-Uhlenbeck), pinv (OU with "
                           "N(0, c P(x)^-1) innovations, NAF only)", EXPLORATIONS),
