@@ -37,6 +37,8 @@ CONFIGS = {
                              "128", "--twin-q"]),
     "ddpg-k8": ("ddpg", ["--num-envs", "8", "--updates-per-step", "5", "--batch-size", "64"]),
     "ddpg-k32": ("ddpg", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size", "128"]),
+    "ddpg-twin-k32": ("ddpg", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size",
+                               "128", "--twin-q"]),
     # brax.training.agents.sac: K envs, batch 256, `grad_updates_per_step` per vector step
     "sac-k8": ("sac", dict(num_envs=8, grad_updates_per_step=5, batch_size=256)),
     "sac-k32": ("sac", dict(num_envs=32, grad_updates_per_step=8, batch_size=256)),
