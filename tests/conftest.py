@@ -90,12 +90,19 @@ def fingerprint(tree) -> list[float]:
   return [float(np.sum(np.abs(np.asarray(leaf, np.float64)))) for leaf in jax.tree.leaves(tree)]
 
 
-def assert_pinned(got: list[float], pinned: list[float], what: str):
+def assert_pinned(got: list[float], pinned: list[float], what: str,
+                  loose: dict[int, float] | None = None):
   """`got` equals the pinned signature to 1e-3 (relative): another XLA build or CPU rounds
-  a few ulps apart; a moved PRNG split or reordered update changes the first digits."""
+  a few ulps apart; a moved PRNG split or reordered update changes the first digits.
+  `loose` {index: rtol} for values that amplify rounding (a covariance of near-equal
+  moments), which differ by more between CPUs (AVX2 vs AVX-512 dot orders)."""
   assert len(got) == len(pinned), f"{what}: {len(got)} values, pinned {len(pinned)}; got {got}"
-  np.testing.assert_allclose(got, pinned, rtol=1e-3, atol=1e-6,
-                             err_msg=f"{what}: results moved; got {got}")
+  rtol = np.full(len(got), 1e-3)
+  for i, r in (loose or {}).items():
+    rtol[i] = r
+  bad = ~np.isclose(got, pinned, rtol=rtol, atol=1e-6)
+  assert not bad.any(), (f"{what}: results moved at {np.flatnonzero(bad).tolist()}; "
+                         f"got {got}")
 
 
 def make_task(obs_size: int = 3, action_size: int = 2, low=None, high=None):

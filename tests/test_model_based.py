@@ -203,7 +203,13 @@ def test_results_are_pinned(run):
   got = fingerprint(state.learner.params) + fingerprint(dyn) + fingerprint(mb.controller) + [
       float(v) for v in (state.learner.updates, state.episodes, mb.refits, mb.imagined,
                          mb.fictional_updates, mb.ilqg_episodes)]
-  assert_pinned(got, PINNED.get(model, []), model)
+  # The fitted N_t and its Cholesky factor: the residual covariance of a nearly
+  # deterministic pendulum, a difference of near-equal second moments. An AMD EPYC (AVX2)
+  # gives them 0.34% and 0.16% away from the Intel machines they were pinned on, with
+  # every other value within 1e-3.
+  n_learner = len(jax.tree.leaves(state.learner.params))
+  loose = {n_learner + 2: 1e-2, n_learner + 3: 1e-2} if model == "fitted" else None
+  assert_pinned(got, PINNED.get(model, []), model, loose)
 
 
 def test_true_model_rollout_reproduces_real_steps():
