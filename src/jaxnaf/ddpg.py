@@ -21,6 +21,7 @@ from jaxnaf.learner import (
   all_finite,
   copy,
   finish,
+  first_net,
   guarded_adam,
   keep_if,
   l2_penalty,
@@ -32,23 +33,20 @@ def make(cfg, task) -> Learner:
   bounds = (jnp.asarray(task.action_low), jnp.asarray(task.action_high))
   bn = cfg.batch_norm
 
-  def first(tree):
-    """The first critic's leaves: with twin_q both critics' leaves are stacked [2, ...]."""
-    return jax.tree.map(lambda a: a[0], tree) if cfg.twin_q else tree
-
   def acting(params, stats):
     """(params, stats) with the critic the actor ascends: the first of a twin pair."""
-    return ({**params, "critic": first(params["critic"])},
-            {**stats, "critic": first(stats["critic"])} if stats else stats)
+    return ({**params, "critic": first_net(params["critic"], cfg.twin_q)},
+            {**stats, "critic": first_net(stats["critic"], cfg.twin_q)} if stats else stats)
 
   def init(key) -> LearnerState:
-    params, stats = networks.ddpg_init(key, task.obs_size, task.action_size, cfg.hidden, bn)
-    if cfg.twin_q:  # a second critic of its own init, stacked with the first
-      def critic(k):
-        return networks.ddpg_init(k, task.obs_size, task.action_size, cfg.hidden, bn)
-      both = jax.vmap(critic)(jnp.stack([key, jax.random.fold_in(key, 1)]))
-      params = {**params, "critic": both[0]["critic"]}
-      stats = {**stats, "critic": both[1]["critic"]} if bn else stats
+    def one(k):
+      return networks.ddpg_init(k, task.obs_size, task.action_size, cfg.hidden, bn)
+    if cfg.twin_q:  # two inits: the first's actor, both critics stacked
+      params, stats = jax.vmap(one)(jnp.stack([key, jax.random.fold_in(key, 1)]))
+      params = {"actor": first_net(params["actor"], True), "critic": params["critic"]}
+      stats = {"actor": first_net(stats["actor"], True), "critic": stats["critic"]} if bn else {}
+    else:
+      params, stats = one(key)
     opt_state = {"actor": adam_init(params["actor"]), "critic": adam_init(params["critic"])}
     return LearnerState(params, stats, copy(params), copy(stats), opt_state,
                         jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))

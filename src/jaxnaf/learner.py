@@ -117,6 +117,11 @@ def keep_if(ok, new, old):
   return jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
 
 
+def first_net(tree, stacked: bool):
+  """The first net's leaves where `stacked` (twin_q: two nets' leaves stacked [2, ...])."""
+  return jax.tree.map(lambda a: a[0], tree) if stacked else tree
+
+
 def copy(tree):
   """Fresh buffers (targets start equal to, but never aliased with, the online params)."""
   return jax.tree.map(jnp.copy, tree)

@@ -20,6 +20,7 @@ from jaxnaf.learner import (
   all_finite,
   copy,
   finish,
+  first_net,
   guarded_adam,
   keep_if,
   l2_penalty,
@@ -42,13 +43,10 @@ def make(cfg, task) -> Learner:
   bounds = (jnp.asarray(task.action_low), jnp.asarray(task.action_high))
   bn = cfg.batch_norm
 
-  def first(tree):
-    """The acting Q net's leaves: with twin_q both nets' leaves are stacked [2, ...]."""
-    return jax.tree.map(lambda a: a[0], tree) if cfg.twin_q else tree
-
   def heads(params, stats, x, train):
-    return networks.naf_apply(first(params), first(stats), x, train, bounds,
-                              cfg.l_diag_bound)
+    # The acting net: the first of a twin pair.
+    return networks.naf_apply(first_net(params, cfg.twin_q), first_net(stats, cfg.twin_q), x,
+                              train, bounds, cfg.l_diag_bound)
 
   def init(key) -> LearnerState:
     def one(k):
