@@ -28,6 +28,7 @@ def test_defaults_validate():
     dict(twin_q=True, shared_trunk=True, exploration="pinv"),
     dict(twin_q=True, algo="ddpg", batch_norm=True),
     dict(l_diag_bound=40.0),  # the closed end of (0, 40]
+    dict(num_envs=8, noise_spread=1.0),
     dict(l_diag_bound=1e-3),
     dict(batch_size=64, buffer_capacity=64),
     dict(min_replay=64, batch_size=64, buffer_capacity=64),
@@ -71,6 +72,10 @@ INVALID = [
     (dict(l_diag_bound=math.nan), "l_diag_bound"),
     (dict(l_diag_bound=math.inf), "l_diag_bound"),
     (dict(shared_trunk=True, algo="ddpg"), "shared_trunk"),
+    (dict(noise_spread=-0.1, num_envs=4), "noise_spread"),
+    (dict(noise_spread=1.5, num_envs=4), "noise_spread"),
+    (dict(noise_spread=math.nan, num_envs=4), "noise_spread"),
+    (dict(noise_spread=0.5), "noise_spread"),  # one env: nothing to spread over
     # Algorithm 2 with K envs: B fills with K whole episodes at a time.
     (dict(env="reacher_single", model="fitted", num_envs=2), "refit_episodes"),
     (dict(env="reacher_single", model="nn", num_envs=4, refit_episodes=6), "refit_episodes"),

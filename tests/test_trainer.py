@@ -1,6 +1,7 @@
 """The compiled training step on a real (small) task: compiles once, counts right, is
 deterministic, stores consistent transitions, and evaluates."""
 
+import dataclasses
 import functools
 
 import chex
@@ -207,3 +208,27 @@ def test_paper_metric(returns, episodes, best, at):
   b, a = report.paper_metric(episodes, returns)
   assert b == pytest.approx(best)
   assert a == at
+
+
+def test_noise_spread_scales_each_envs_noise():
+  """--noise-spread s: env k's first action deviates from mu(x) by (1 - s k / (K - 1))
+  times what it does with every env at noise_scale (the same draws): at s = 1 the last
+  env acts greedily. s = 0 is the program without the option."""
+  base = TrainConfig(env="lqr", horizon=10, hidden=(16, 16), buffer_capacity=200,
+                     batch_size=8, num_envs=4, exploration="gaussian", eval_episodes=1)
+  hp, key, K = HParams(noise_scale=0.05), jax.random.PRNGKey(4), 4
+  dev = {}
+  for spread in (0.0, 1.0, 0.5):
+    tr = trainer.make(dataclasses.replace(base, noise_spread=spread))
+    init = tr.init(key, hp)
+    state, _ = jax.jit(tr.train_step)(init)
+    x, u = state.replay.data.x[:K], state.replay.data.u[:K]  # the first vector step
+    assert np.all(np.abs(np.asarray(u)) < 1.0)  # nothing clipped
+    dev[spread] = np.asarray(u - tr.learner.policy(init.learner, x))
+    assert np.all(np.isfinite(jax.device_get(state.replay.data.u)))
+  assert np.all(np.abs(dev[0.0]) > 0)
+  for spread in (1.0, 0.5):
+    factor = 1.0 - spread * np.arange(K) / (K - 1)
+    np.testing.assert_allclose(dev[spread], dev[0.0] * factor[:, None], rtol=1e-4,
+                               atol=1e-6)
+  np.testing.assert_array_equal(dev[1.0][-1], 0.0)

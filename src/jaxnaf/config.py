@@ -55,6 +55,10 @@ class TrainConfig:
   twin_q: bool = False  # two Q nets (DDPG: critics) on the min of their targets (not the paper)
   algo: str = "naf"
   exploration: str = "ou"
+  # With K envs: env k's noise scale is noise_scale * (1 - noise_spread * k / (K - 1)), so
+  # the envs span [(1 - spread) noise_scale, noise_scale] evenly (PQL's mixed exploration;
+  # not in the paper). 0 = every env explores alike.
+  noise_spread: float = 0.0
   pinv_start_step: int = 0  # locally invariant noise only after this many env steps
   l_diag_bound: float = 5.0  # |pre-activation| of L's diagonal before exp (overflow guard)
   # Model-based acceleration (Algorithm 2): imagination rollouts under a model.
@@ -99,6 +103,10 @@ class TrainConfig:
           f"unknown exploration {self.exploration!r}; valid: {', '.join(EXPLORATIONS)}")
     if self.exploration == "pinv" and self.algo != "naf":
       bad("exploration", "'pinv' draws noise from NAF's P(x)^-1; it needs --algo naf")
+    if not (0.0 <= self.noise_spread <= 1.0):
+      bad("noise_spread", f"is a fraction of noise_scale, in [0, 1]; got {self.noise_spread}")
+    if self.noise_spread > 0 and self.num_envs < 2:
+      bad("noise_spread", "spreads the noise scale over K envs: needs --num-envs >= 2")
     for f in ("horizon", "episodes", "min_replay", "pinv_start_step"):
       if getattr(self, f) < 0:
         bad(f, f"must be >= 0, got {getattr(self, f)}")

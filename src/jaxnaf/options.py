@@ -50,6 +50,9 @@ OPTIONS: dict[str, Option] = {
     "algo": Option("learner", ALGOS),
     "exploration": Option("noise on mu(x): gaussian, ou (Ornstein-Uhlenbeck), pinv (OU with "
                           "N(0, c P(x)^-1) innovations, NAF only)", EXPLORATIONS),
+    "noise_spread": Option("K envs: env k explores with noise_scale * (1 - spread * k / "
+                           "(K - 1)), spanning [(1 - spread) noise_scale, noise_scale] "
+                           "(PQL's mixed exploration; 0 = all alike)"),
     "pinv_start_step": Option("pinv: env steps of plain OU noise before P^-1 innovations "
                               "start"),
     "l_diag_bound": Option("NAF: bound on L's diagonal pre-activation before exp"),

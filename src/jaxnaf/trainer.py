@@ -162,14 +162,16 @@ def make_init(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: ModelBa
 
 
 def make_behaviour(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: ModelBased):
-  """behaviour(state, env_state, noise, t, use_ilqg, key) -> (u_t [du] normalised, noise
-  state), for one env (`env_state`, `noise`, `t`, `use_ilqg` that env's)."""
+  """behaviour(state, env_state, noise, t, use_ilqg, key, scale=None) -> (u_t [du]
+  normalised, noise state), for one env (`env_state`, `noise`, `t`, `use_ilqg`, `scale`
+  that env's)."""
   low, high = -jnp.ones(task.action_size), jnp.ones(task.action_size)
 
   def behaviour(state: TrainState, env_state, noise: exploration.NoiseState, t, use_ilqg,
-                key):
-    """u_t = mu(x_t) + noise (the exploration rule), clipped to the action bounds; in an
-    iLQG episode of Algorithm 2, the controller's action instead. -> (u [du], noise)."""
+                key, scale=None):
+    """u_t = mu(x_t) + scale * n_t (the exploration rule; scale: this env's noise scale,
+    None = hp.noise_scale), clipped to the action bounds; in an iLQG episode of
+    Algorithm 2, the controller's action instead. -> (u [du], noise)."""
     x = env_state.obs[None]
     if cfg.exploration == "pinv":
       mu, l_mat = learner.policy_and_l(state.learner, x)
@@ -178,10 +180,21 @@ def make_behaviour(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mo
     else:
       mu = learner.policy(state.learner, x)
       n, noise = exploration.step(cfg.exploration, noise, key, state.hp)
-    u = exploration.act(mu[0], n, state.hp.noise_scale, low, high)
+    u = exploration.act(mu[0], n, state.hp.noise_scale if scale is None else scale, low,
+                        high)
     return alg2.act(state.mb, use_ilqg, key, env_state, t, u), noise
 
   return behaviour
+
+
+def noise_scales(cfg: TrainConfig, noise_scale) -> jax.Array | None:
+  """[K] per-env noise scales, evenly from noise_scale (env 0) down to (1 - noise_spread)
+  noise_scale (env K - 1): PQL's mixed exploration, a few envs near-greedy and a few wide.
+  None where every env explores at noise_scale (noise_spread 0: the program as before)."""
+  if cfg.noise_spread == 0:
+    return None
+  k = jnp.arange(cfg.num_envs, dtype=jnp.float32) / (cfg.num_envs - 1)
+  return noise_scale * (1.0 - cfg.noise_spread * k)
 
 
 def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: ModelBased):
@@ -190,12 +203,12 @@ def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mod
   envs_ = PerEnv(cfg.num_envs)
   behaviour = make_behaviour(cfg, task, learner, alg2)
 
-  def act(state: TrainState, env_state, noise, t, use_ilqg, key):
+  def act(state: TrainState, env_state, noise, t, use_ilqg, key, scale):
     """One env's action and step: (u [du], noise, next env state)."""
-    u, noise = behaviour(state, env_state, noise, t, use_ilqg, key)
+    u, noise = behaviour(state, env_state, noise, t, use_ilqg, key, scale)
     return u, noise, task.step(env_state, task.to_env(u))
 
-  act_all = envs_.map(act, in_axes=(None, 0, 0, 0, 0, 0))
+  act_all = envs_.map(act, in_axes=(None, 0, 0, 0, 0, 0, 0))
   store = replay.add if envs_.k == 1 else replay.add_batch
   # Where an episode ends its env's noise restarts from zero.
   restart = envs_.map(lambda end, noise: jax.tree.map(
@@ -216,7 +229,7 @@ def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mod
     # Each env's episode kind (Algorithm 2's iLQG episodes; None without a model).
     use_ilqg = None if state.mb is None else state.mb.use_ilqg
     u, noise, nxt = act_all(state, state.env_state, state.noise, state.t, use_ilqg,
-                            envs_.keys(k_noise))
+                            envs_.keys(k_noise), noise_scales(cfg, state.hp.noise_scale))
     terminal = nxt.done if task.terminates else jnp.zeros(envs_.lead)
     t_next = state.t + 1
     end = (terminal > 0) | (t_next >= T)
