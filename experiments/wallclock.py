@@ -35,6 +35,12 @@ CONFIGS = {
     "naf-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size", "128"]),
     "naf-twin-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size",
                              "128", "--twin-q"]),
+    # PQL's mixed exploration: env k's noise scale falls evenly from 0.3 to 0 over the 32
+    "naf-spread-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size",
+                               "128", "--noise-spread", "1"]),
+    # the paper's other searched option: batch norm on the nets' inputs and hidden layers
+    "naf-bn-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size",
+                           "128", "--batch-norm"]),
     "ddpg-k8": ("ddpg", ["--num-envs", "8", "--updates-per-step", "5", "--batch-size", "64"]),
     "ddpg-k32": ("ddpg", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size", "128"]),
     "ddpg-twin-k32": ("ddpg", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size",
