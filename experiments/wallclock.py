@@ -35,9 +35,13 @@ CONFIGS = {
     "naf-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size", "128"]),
     "naf-twin-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size",
                              "128", "--twin-q"]),
-    # PQL's mixed exploration: env k's noise scale falls evenly from 0.3 to 0 over the 32
+    # the paper's widest searched noise (scale 1.0: OU action std ~0.37 instead of ~0.11)
+    "naf-wide-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size",
+                             "128", "--noise", "1.0"]),
+    # PQL/FastTD3's mixed exploration: env k's noise scale falls evenly from 1.0 to 0 over
+    # the 32 envs (action std ~0.37 .. 0, as FastTD3's 0.4 .. 0.001)
     "naf-spread-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size",
-                               "128", "--noise-spread", "1"]),
+                               "128", "--noise", "1.0", "--noise-spread", "1"]),
     # the paper's other searched option: batch norm on the nets' inputs and hidden layers
     "naf-bn-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size",
                            "128", "--batch-norm"]),
