@@ -42,6 +42,9 @@ CONFIGS = {
     # the 32 envs (action std ~0.37 .. 0, as FastTD3's 0.4 .. 0.001)
     "naf-spread-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size",
                                "128", "--noise", "1.0", "--noise-spread", "1"]),
+    # one update per env step (SAC-k8 runs 0.625), at 4x the updates per vector step
+    "naf-i32-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "32", "--batch-size",
+                            "128"]),
     # the paper's other searched option: batch norm on the nets' inputs and hidden layers
     "naf-bn-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size",
                            "128", "--batch-norm"]),
