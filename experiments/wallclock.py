@@ -28,30 +28,26 @@ import subprocess
 import sys
 import time
 
+K32 = ["--num-envs", "32", "--updates-per-step", "8", "--batch-size", "128"]  # I = 8, batch 128
 # name -> (learner, flags). The jaxnaf ones are jaxnaf-train options; "sac" is the peer.
 CONFIGS = {
     "naf-k1": ("naf", ["--num-envs", "1", "--updates-per-step", "5", "--batch-size", "64"]),
     "naf-k8": ("naf", ["--num-envs", "8", "--updates-per-step", "5", "--batch-size", "64"]),
-    "naf-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size", "128"]),
-    "naf-twin-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size",
-                             "128", "--twin-q"]),
+    "naf-k32": ("naf", K32),
+    "naf-twin-k32": ("naf", K32 + ["--twin-q"]),
     # the paper's widest searched noise (scale 1.0: OU action std ~0.37 instead of ~0.11)
-    "naf-wide-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size",
-                             "128", "--noise", "1.0"]),
+    "naf-wide-k32": ("naf", K32 + ["--noise", "1.0"]),
     # PQL/FastTD3's mixed exploration: env k's noise scale falls evenly from 1.0 to 0 over
     # the 32 envs (action std ~0.37 .. 0, as FastTD3's 0.4 .. 0.001)
-    "naf-spread-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size",
-                               "128", "--noise", "1.0", "--noise-spread", "1"]),
+    "naf-spread-k32": ("naf", K32 + ["--noise", "1.0", "--noise-spread", "1"]),
     # one update per env step (SAC-k8 runs 0.625), at 4x the updates per vector step
     "naf-i32-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "32", "--batch-size",
                             "128"]),
     # the paper's other searched option: batch norm on the nets' inputs and hidden layers
-    "naf-bn-k32": ("naf", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size",
-                           "128", "--batch-norm"]),
+    "naf-bn-k32": ("naf", K32 + ["--batch-norm"]),
     "ddpg-k8": ("ddpg", ["--num-envs", "8", "--updates-per-step", "5", "--batch-size", "64"]),
-    "ddpg-k32": ("ddpg", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size", "128"]),
-    "ddpg-twin-k32": ("ddpg", ["--num-envs", "32", "--updates-per-step", "8", "--batch-size",
-                               "128", "--twin-q"]),
+    "ddpg-k32": ("ddpg", K32),
+    "ddpg-twin-k32": ("ddpg", K32 + ["--twin-q"]),
     # brax.training.agents.sac: K envs, batch 256, `grad_updates_per_step` per vector step
     "sac-k8": ("sac", dict(num_envs=8, grad_updates_per_step=5, batch_size=256)),
     "sac-k32": ("sac", dict(num_envs=32, grad_updates_per_step=8, batch_size=256)),

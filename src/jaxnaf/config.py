@@ -55,10 +55,7 @@ class TrainConfig:
   twin_q: bool = False  # two Q nets (DDPG: critics) on the min of their targets (not the paper)
   algo: str = "naf"
   exploration: str = "ou"
-  # With K envs: env k's noise scale is noise_scale * (1 - noise_spread * k / (K - 1)), so
-  # the envs span [(1 - spread) noise_scale, noise_scale] evenly (PQL's mixed exploration;
-  # not in the paper). 0 = every env explores alike.
-  noise_spread: float = 0.0
+  noise_spread: float = 0.0  # K envs' noise scales spread (trainer.noise_scales; not the paper)
   pinv_start_step: int = 0  # locally invariant noise only after this many env steps
   l_diag_bound: float = 5.0  # |pre-activation| of L's diagonal before exp (overflow guard)
   # Model-based acceleration (Algorithm 2): imagination rollouts under a model.
