@@ -45,6 +45,10 @@ CONFIGS = {
                             "128"]),
     # the paper's other searched option: batch norm on the nets' inputs and hidden layers
     "naf-bn-k32": ("naf", K32 + ["--batch-norm"]),
+    # running observation normalisation, as the peer's normalize_observations
+    "naf-on-k32": ("naf", K32 + ["--obs-norm"]),
+    # ... with the peer's Adam rate and target rate too (3e-4, 5e-3 for 1e-3, 1e-3)
+    "naf-on-sac-k32": ("naf", K32 + ["--obs-norm", "--lr", "3e-4", "--tau", "5e-3"]),
     "ddpg-k8": ("ddpg", ["--num-envs", "8", "--updates-per-step", "5", "--batch-size", "64"]),
     "ddpg-k32": ("ddpg", K32),
     "ddpg-twin-k32": ("ddpg", K32 + ["--twin-q"]),

@@ -30,8 +30,10 @@ def _allow_brax_broadcasting():
     yield
 
 
+# --obs-norm on: the members' observation moments are sharded, saved and replayed too.
 CFG_KW = dict(env="lqr", horizon=20, buffer_capacity=300, batch_size=16,
-              hidden=(16, 16), updates_per_step=1, eval_episodes=2, eval_every=1)
+              hidden=(16, 16), updates_per_step=1, eval_episodes=2, eval_every=1,
+              obs_norm=True)
 CFG = TrainConfig(**CFG_KW)
 SETTINGS = [HParams(lr=1e-3), HParams(lr=1e-2)]
 SEEDS = [5, 6]
@@ -51,7 +53,7 @@ def _env(**extra):
 CLI_ARGS = ["--env", "lqr", "--horizon", "20", "--buffer-capacity", "300",
             "--batch-size", "16", "--hidden", "16,16", "--updates-per-step", "1",
             "--eval-episodes", "2", "--eval-every", "1", "--episodes", str(CHUNKS),
-            "--lr", "1e-3,1e-2,3e-3", "--seed", "5", "--seeds", "1", "--quiet"]
+            "--lr", "1e-3,1e-2,3e-3", "--seed", "5", "--seeds", "1", "--obs-norm", "--quiet"]
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -52,6 +52,7 @@ class TrainConfig:
   hidden: tuple[int, ...] = (200, 200)
   batch_norm: bool = False
   shared_trunk: bool = False  # NAF: one trunk for V, mu, L instead of three nets
+  obs_norm: bool = False  # running observation normalisation (obs_norm.py; not the paper)
   twin_q: bool = False  # two Q nets (DDPG: critics) on the min of their targets (not the paper)
   algo: str = "naf"
   exploration: str = "ou"

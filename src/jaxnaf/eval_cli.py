@@ -137,7 +137,8 @@ def _member_state(args):
       return treedef.unflatten([jax.numpy.asarray(z[f"{prefix}{j}"][args.member])
                                 for j in range(len(leaves))])
     learner = state.learner._replace(params=load(state.learner.params, "leaf"),
-                                     stats=load(state.learner.stats, "stats"))
+                                     stats=load(state.learner.stats, "stats"),
+                                     obs=load(state.learner.obs, "obs"))
   state = state._replace(learner=learner)
   if not args.last_test:
     return tr, state, jax.random.PRNGKey(args.seed), args.episodes, f"PRNGKey({args.seed})", None

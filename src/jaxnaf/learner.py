@@ -24,6 +24,7 @@ class LearnerState(NamedTuple):
   opt_state: Any  # AdamState (DDPG: a dict of two)
   updates: jax.Array  # shape=(), int32: applied updates
   nonfinite: jax.Array  # shape=(), int32: updates skipped for a non-finite loss or gradient
+  obs: Any = None  # observation moments (obs_norm.Moments) with --obs-norm, else None
 
 
 class Learner(NamedTuple):
@@ -32,6 +33,9 @@ class Learner(NamedTuple):
   policy: Callable  # (LearnerState, x [B, dx]) -> mu [B, du]
   policy_and_l: Callable | None  # NAF: (LearnerState, x) -> (mu, L [B, du, du])
   q: Callable  # (LearnerState, x [B, dx], u [B, du]) -> Q [B]
+  # (LearnerState, x [K, dx] or [dx]) -> LearnerState: what each vector step's x_t tells
+  # the learner before its updates (obs_norm's moments); None: nothing.
+  observe: Callable | None = None
 
 
 def minibatch_updates(learner: Learner, state: LearnerState, buffer: replay.ReplayState,

@@ -42,6 +42,9 @@ OPTIONS: dict[str, Option] = {
     "hidden": Option("hidden layer widths of every net, e.g. 200,200"),
     "batch_norm": Option("batch normalisation on the nets' inputs and hidden layers"),
     "shared_trunk": Option("NAF: one trunk for V, mu and L instead of three separate nets"),
+    "obs_norm": Option("normalise every net's input observation by the running mean and "
+                       "variance of all observations so far, updated inside the compiled "
+                       "step, clipped to +-10 (as brax's SAC; not in the paper)"),
     "twin_q": Option("two Q-functions trained on one target, the smaller of their target "
                      "nets' values (clipped double Q-learning, as in TD3; not in the paper): "
                      "NAF r + gamma min(V'_1(x'), V'_2(x')), acting and exploring with the "

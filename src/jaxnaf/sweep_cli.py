@@ -418,16 +418,18 @@ def _progress_bar(ctx: Context, tag: str, board):
 
 
 def _save_params(run_dir: str, p_i: int, state, n: int) -> None:
-  """params-P.npz: mu(x)'s parameters and batch-norm moments, leaves [members, ...]
-  (leaf order: jax.tree.leaves), for jaxnaf-eval --member."""
+  """params-P.npz: mu(x)'s parameters, batch-norm moments and --obs-norm's observation
+  moments, leaves [members, ...] (leaf order: jax.tree.leaves), for jaxnaf-eval --member."""
   import jax
   import numpy as np
 
-  params, stats = jax.device_get((jax.tree.leaves(state.learner.params),
-                                  jax.tree.leaves(state.learner.stats)))
+  ls = state.learner
+  params, stats, obs = jax.device_get((jax.tree.leaves(ls.params), jax.tree.leaves(ls.stats),
+                                       jax.tree.leaves(ls.obs)))
   np.savez(os.path.join(run_dir, f"params-{p_i}.npz"),
            **{f"leaf{j}": np.asarray(v)[:n] for j, v in enumerate(params)},
-           **{f"stats{j}": np.asarray(v)[:n] for j, v in enumerate(stats)})
+           **{f"stats{j}": np.asarray(v)[:n] for j, v in enumerate(stats)},
+           **{f"obs{j}": np.asarray(v)[:n] for j, v in enumerate(obs)})
 
 
 def _add_rows(ctx: Context, p_i: int, static_label: dict, hist, record: dict, rows: dict,

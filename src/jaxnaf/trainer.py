@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnaf import ddpg, envs, exploration, model_based, naf, replay
+from jaxnaf import ddpg, envs, exploration, model_based, naf, obs_norm, replay
 from jaxnaf.config import HParams, TrainConfig
 from jaxnaf.learner import Learner, LearnerState, minibatch_updates
 from jaxnaf.model_based import ModelBased, ModelBasedState
@@ -107,7 +107,8 @@ def make_learner(cfg: TrainConfig, task: envs.Task) -> Learner:
   """The learner works in normalised actions u in [-1, 1]^du (see `Task.to_env`)."""
   unit = dataclasses.replace(task, action_low=-np.ones(task.action_size, np.float32),
                              action_high=np.ones(task.action_size, np.float32))
-  return {"naf": naf.make, "ddpg": ddpg.make}[cfg.algo](cfg, unit)
+  learner = {"naf": naf.make, "ddpg": ddpg.make}[cfg.algo](cfg, unit)
+  return obs_norm.wrap(learner, task.obs_size) if cfg.obs_norm else learner
 
 
 def make(cfg: TrainConfig, episode_scan: bool | None = None) -> Trainer:
@@ -240,7 +241,9 @@ def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mod
     mb = alg2.observe(state.mb, k_mb, state.env_state, u, nxt, state.learner, state.hp,
                       t=state.t, episodes=state.episodes, env_steps=state.env_steps)
     ready = buffer.size >= cfg.warmup
-    learner_state, m = jax.lax.cond(ready, updates, no_updates, state.learner, buffer,
+    learner_state = state.learner if learner.observe is None else learner.observe(
+        state.learner, x)
+    learner_state, m = jax.lax.cond(ready, updates, no_updates, learner_state, buffer,
                                     k_update, state.hp)
     learner_state, mb = alg2.fictional_updates(mb, k_fictional, learner_state, state.hp,
                                                state.episodes)
