@@ -95,10 +95,11 @@ def test_tiny_run_writes_run_directory(tmp_path):
 def test_num_envs_and_time_limit_runs_resume_bit_for_bit(tmp_path, capsys):
   """--num-envs 2: a chunk is one 20-step episode in each env (40 env steps). A run that
   --time-limit stops after its first chunk (tested there, said so), resumed without the
-  limit, ends where the uninterrupted run ends, bit for bit, with the same metrics.csv."""
+  limit, ends where the uninterrupted run ends, bit for bit, with the same metrics.csv.
+  With --obs-norm on, so its observation moments resume exactly too."""
   from jaxnaf import checkpoint
 
-  args = [*TINY, "--num-envs", "2", "--episodes", "8", "--threads", "auto"]
+  args = [*TINY, "--num-envs", "2", "--episodes", "8", "--threads", "auto", "--obs-norm"]
   ref, part = tmp_path / "ref", tmp_path / "part"
   # Brax broadcasts implicitly (conftest sets "raise"); process-wide, since an in-process
   # run traces its test episodes on a background thread.
@@ -121,7 +122,7 @@ def test_num_envs_and_time_limit_runs_resume_bit_for_bit(tmp_path, capsys):
   assert not json.loads((part / "summary.json").read_text())["stopped_at_time_limit"]
   a, _ = checkpoint.read(str(ref))
   b, _ = checkpoint.read(str(part))
-  assert a.keys() == b.keys() and a[".env_steps"] == 160
+  assert a.keys() == b.keys() and a[".env_steps"] == 160 and a[".learner.obs.count"] == 160
   for k in a:
     assert np.array_equal(a[k], b[k], equal_nan=True), k
   wall = ("wall_s", "env_steps_per_s")
