@@ -29,6 +29,9 @@ import sys
 import time
 
 K32 = ["--num-envs", "32", "--updates-per-step", "8", "--batch-size", "128"]  # I = 8, batch 128
+SAC_RECIPE = ["--num-envs", "8", "--updates-per-step", "5", "--batch-size", "256",
+              "--min-replay", "8192", "--hidden", "256,256", "--twin-q", "--obs-norm",
+              "--lr", "3e-4", "--tau", "5e-3"]
 # name -> (learner, flags). The jaxnaf ones are jaxnaf-train options; "sac" is the peer.
 CONFIGS = {
     "naf-k1": ("naf", ["--num-envs", "1", "--updates-per-step", "5", "--batch-size", "64"]),
@@ -49,6 +52,11 @@ CONFIGS = {
     "naf-on-k32": ("naf", K32 + ["--obs-norm"]),
     # ... with the peer's Adam rate and target rate too (3e-4, 5e-3 for 1e-3, 1e-3)
     "naf-on-sac-k32": ("naf", K32 + ["--obs-norm", "--lr", "3e-4", "--tau", "5e-3"]),
+    # the peer's whole recipe but its policy: K = 8, 5 updates of batch 256 per vector step
+    # after 8,192 transitions, 256x256 nets, two critics, observation normalisation, Adam
+    # 3e-4, tau 5e-3 (sac-k8 below); NAF's quadratic Q and DDPG's actor with OU noise
+    "naf-sac-k8": ("naf", SAC_RECIPE),
+    "ddpg-sac-k8": ("ddpg", SAC_RECIPE + ["--actor-lr", "3e-4"]),
     "ddpg-k8": ("ddpg", ["--num-envs", "8", "--updates-per-step", "5", "--batch-size", "64"]),
     "ddpg-k32": ("ddpg", K32),
     "ddpg-twin-k32": ("ddpg", K32 + ["--twin-q"]),
