@@ -4,7 +4,8 @@ With `--obs-norm` every net sees z = clip((x - mean) / sqrt(var + EPS), -CLIP, C
 moments those of every observation x_t the envs have acted on so far, updated inside the
 compiled step (Chan et al.'s parallel merge of batch moments: exact for any split of the
 stream, and stable in f32). R keeps raw observations and each update normalises its
-minibatch with the moments of that moment, as brax does: nothing stored goes stale.
+minibatch with the moments as they stand at that update, as brax does: nothing stored
+goes stale.
 
 `wrap(learner, dx)` is a `Learner` with the same interface that carries the `Moments` in
 LearnerState.obs (None when off, so the program without it is unchanged) and adds
