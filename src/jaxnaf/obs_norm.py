@@ -65,20 +65,18 @@ def apply(m: Moments, x: jax.Array) -> jax.Array:
 def wrap(learner: Learner, dx: int) -> Learner:
   """`learner` on normalised observations, its LearnerState carrying the moments."""
 
-  def init_(key) -> LearnerState:
-    return learner.init(key)._replace(obs=init(dx))
+  def z(state: LearnerState, x: jax.Array) -> jax.Array:
+    return apply(state.obs, x)
 
   def update_(state: LearnerState, batch, hp):
     # The target V'(x') / Q'(x', mu'(x')) sees x' under the same moments as Q(x, u) sees x.
-    z = lambda x: apply(state.obs, x)  # noqa: E731
-    return learner.update(state, batch._replace(x=z(batch.x), x_next=z(batch.x_next)), hp)
-
-  def policy_and_l(state, x):
-    return learner.policy_and_l(state, apply(state.obs, x))
+    return learner.update(
+        state, batch._replace(x=z(state, batch.x), x_next=z(state, batch.x_next)), hp)
 
   return Learner(
-      init=init_, update=update_,
-      policy=lambda state, x: learner.policy(state, apply(state.obs, x)),
-      policy_and_l=None if learner.policy_and_l is None else policy_and_l,
-      q=lambda state, x, u: learner.q(state, apply(state.obs, x), u),
+      init=lambda key: learner.init(key)._replace(obs=init(dx)), update=update_,
+      policy=lambda state, x: learner.policy(state, z(state, x)),
+      policy_and_l=None if learner.policy_and_l is None else (
+          lambda state, x: learner.policy_and_l(state, z(state, x))),
+      q=lambda state, x, u: learner.q(state, z(state, x), u),
       observe=lambda state, x: state._replace(obs=update(state.obs, x)))
