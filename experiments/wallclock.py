@@ -32,6 +32,23 @@ K32 = ["--num-envs", "32", "--updates-per-step", "8", "--batch-size", "128"]  # 
 SAC_RECIPE = ["--num-envs", "8", "--updates-per-step", "5", "--batch-size", "256",
               "--min-replay", "8192", "--hidden", "256,256", "--twin-q", "--obs-norm",
               "--lr", "3e-4", "--tau", "5e-3"]
+
+
+def recipe_but(flags: list[str], changes: dict) -> list[str]:
+  """flags with each option in `changes` given a new value (None: the option dropped)."""
+  out, i = [], 0
+  while i < len(flags):
+    name = flags[i]
+    takes = i + 1 < len(flags) and not flags[i + 1].startswith("--")
+    if name in changes:
+      if changes[name] is not None:
+        out += [name, changes[name]]
+    else:
+      out += flags[i:i + 1 + takes]
+    i += 1 + takes
+  return out
+
+
 # name -> (learner, flags). The jaxnaf ones are jaxnaf-train options; "sac" is the peer.
 CONFIGS = {
     "naf-k1": ("naf", ["--num-envs", "1", "--updates-per-step", "5", "--batch-size", "64"]),
@@ -50,6 +67,15 @@ CONFIGS = {
     "naf-bn-k32": ("naf", K32 + ["--batch-norm"]),
     # running observation normalisation, as the peer's normalize_observations
     "naf-on-k32": ("naf", K32 + ["--obs-norm"]),
+    # the paper's "locally invariant" exploration: OU with N(0, c P(x)^-1) innovations, the
+    # Boltzmann policy exp Q / Z of NAF's quadratic Q (c rescaled to the noise scale)
+    "naf-pinv-k32": ("naf", K32 + ["--obs-norm", "--exploration", "pinv"]),
+    # soft (maximum-entropy) NAF: targets with the soft value at temperature alpha, acting
+    # with its Boltzmann policy N(mu, alpha P^-1) (not in the paper; SAC's entropy, NAF's Q)
+    "naf-soft-k32": ("naf", K32 + ["--obs-norm", "--alpha", "0.1", "--exploration",
+                                   "boltzmann"]),
+    "naf-soft3-k32": ("naf", K32 + ["--obs-norm", "--alpha", "0.3", "--exploration",
+                                    "boltzmann"]),
     # ... with the peer's Adam rate and target rate too (3e-4, 5e-3 for 1e-3, 1e-3)
     "naf-on-sac-k32": ("naf", K32 + ["--obs-norm", "--lr", "3e-4", "--tau", "5e-3"]),
     # the peer's whole recipe but its policy: K = 8, 5 updates of batch 256 per vector step
@@ -57,6 +83,16 @@ CONFIGS = {
     # 3e-4, tau 5e-3 (sac-k8 below); NAF's quadratic Q and DDPG's actor with OU noise
     "naf-sac-k8": ("naf", SAC_RECIPE),
     "ddpg-sac-k8": ("ddpg", SAC_RECIPE + ["--actor-lr", "3e-4"]),
+    # naf-sac-k8 with one part of the recipe undone or changed (which part breaks NAF?)
+    "naf-sac-k8-1q": ("naf", recipe_but(SAC_RECIPE, {"--twin-q": None})),
+    "naf-sac-k8-raw": ("naf", recipe_but(SAC_RECIPE, {"--obs-norm": None})),
+    "naf-sac-k8-paper-lr": ("naf", recipe_but(SAC_RECIPE, {"--lr": "1e-3", "--tau": "1e-3"})),
+    "naf-sac-k8-200": ("naf", recipe_but(SAC_RECIPE, {"--hidden": "200,200"})),
+    "naf-sac-k8-b64": ("naf", recipe_but(SAC_RECIPE, {"--batch-size": "64"})),
+    "naf-sac-k8-k32": ("naf", recipe_but(SAC_RECIPE, {"--num-envs": "32",
+                                                      "--updates-per-step": "8"})),
+    # P = L L^T held to exp(2)^2 on the diagonal (default bound 5: exp(5)^2)
+    "naf-sac-k8-p2": ("naf", SAC_RECIPE + ["--l-diag-bound", "2"]),
     "ddpg-k8": ("ddpg", ["--num-envs", "8", "--updates-per-step", "5", "--batch-size", "64"]),
     "ddpg-k32": ("ddpg", K32),
     "ddpg-twin-k32": ("ddpg", K32 + ["--twin-q"]),

@@ -29,6 +29,8 @@ def test_defaults_validate():
     dict(twin_q=True, algo="ddpg", batch_norm=True),
     dict(l_diag_bound=40.0),  # the closed end of (0, 40]
     dict(num_envs=8, noise_spread=1.0),
+    dict(alpha=0.1),  # soft targets, OU behaviour
+    dict(alpha=0.05, exploration="boltzmann", twin_q=True, num_envs=4),
     dict(l_diag_bound=1e-3),
     dict(batch_size=64, buffer_capacity=64),
     dict(min_replay=64, batch_size=64, buffer_capacity=64),
@@ -50,6 +52,13 @@ INVALID = [
     (dict(algo="sac"), "algo"),
     (dict(exploration="epsilon"), "exploration"),
     (dict(exploration="pinv", algo="ddpg"), "exploration"),
+    (dict(alpha=-0.1), "alpha"),
+    (dict(alpha=float("nan")), "alpha"),
+    (dict(alpha=0.1, algo="ddpg"), "alpha"),
+    (dict(exploration="boltzmann"), "exploration"),  # alpha 0: no temperature
+    (dict(exploration="boltzmann", alpha=0.1, num_envs=4, noise_spread=0.5), "exploration"),
+    (dict(exploration="boltzmann", alpha=0.1, env="reacher_single", model="fitted"),
+     "exploration"),
     (dict(horizon=-1), "horizon"),
     (dict(episodes=-1), "episodes"),
     (dict(min_replay=-1), "min_replay"),

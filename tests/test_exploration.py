@@ -17,7 +17,8 @@ def _hp(**kw):
   return HParams(**kw).validate().as_arrays()
 
 
-def _run_chains(kind, hp, du, steps, l_mat=None, use_pinv=True, seed=0, chains=N_CHAINS):
+def _run_chains(kind, hp, du, steps, l_mat=None, use_pinv=True, seed=0, chains=N_CHAINS,
+                alpha=0.0):
   """`chains` independent noise processes for `steps` steps: [steps, chains, du]."""
 
   @jax.jit
@@ -26,8 +27,8 @@ def _run_chains(kind, hp, du, steps, l_mat=None, use_pinv=True, seed=0, chains=N
 
     def one(states, k):
       keys = jax.random.split(k, chains)
-      n, states = jax.vmap(lambda s, kk: exploration.step(kind, s, kk, hp, l_mat, use_pinv))(
-          states, keys)
+      n, states = jax.vmap(lambda s, kk: exploration.step(kind, s, kk, hp, l_mat, use_pinv,
+                                                          alpha))(states, keys)
       return states, n
     return jax.lax.scan(one, states, jax.random.split(key, steps))[1]
 
@@ -170,3 +171,16 @@ def test_act_clips_to_bounds():
   # Inside the bounds it is mu + noise_scale * n, unclipped.
   np.testing.assert_allclose(np.asarray(exploration.act(mu, jnp.zeros(3), 0.3, low, high)),
                              np.asarray(mu))
+
+
+def test_boltzmann_draws_are_alpha_p_inverse_and_independent_over_t():
+  """'boltzmann': n_t ~ N(0, alpha P^-1) afresh every step (no OU memory), the soft
+  policy's deviation from mu."""
+  alpha, du, steps = 0.3, L_FIXED.shape[0], 2
+  n = _run_chains("boltzmann", _hp(), du, steps, l_mat=jnp.asarray(L_FIXED), alpha=alpha,
+                  chains=50_000)
+  for t in range(steps):
+    cov = n[t].T @ n[t] / n.shape[1]
+    assert _rel_err(cov, alpha * P_INV) < 0.03, (cov, alpha * P_INV)
+  lag1 = n[0].T @ n[1] / n.shape[1]
+  assert np.abs(lag1).max() < 0.03 * alpha * np.abs(P_INV).max()

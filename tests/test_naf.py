@@ -534,3 +534,72 @@ def test_twin_q_trains_each_net_on_the_smaller_target_value(batch_norm):
     np.testing.assert_array_equal(
         np.asarray(jax.jit(twin.policy)(s_twin, x)),
         np.asarray(jax.jit(single.policy)(alone(s_twin, 0, t0), x)))
+
+
+# --- soft NAF (alpha > 0): the soft value of the quadratic Q ------------------------------
+
+@pytest.mark.parametrize("alpha", [0.05, 0.3, 2.0])
+def test_soft_value_is_alpha_log_integral_of_exp_q_over_alpha(alpha):
+  """soft_value = alpha log int exp(Q(x, u) / alpha) du, by quadrature on a 2-D grid wide
+  enough that the integrand's tails are below float64 rounding, for a random L per x."""
+  with jax.enable_x64(True):
+    rng = np.random.default_rng(int(alpha * 100))
+    l_mat = np.tril(rng.normal(size=(3, 2, 2)))
+    idx = np.arange(2)
+    l_mat[:, idx, idx] = np.exp(rng.uniform(-1, 1, size=(3, 2)))
+    v, mu = rng.normal(size=3), rng.uniform(-1, 1, size=(3, 2))
+    grid = np.linspace(-40, 40, 4001) * np.sqrt(alpha)
+    u = np.stack(np.meshgrid(grid, grid, indexing="ij"), -1).reshape(-1, 2)
+    got = np.asarray(naf.soft_value(jnp.asarray(v), jnp.asarray(l_mat), alpha))
+    for b in range(3):
+      q = v[b] + np.asarray(naf.advantage(jnp.asarray(mu[b:b + 1]), jnp.asarray(l_mat[b:b + 1]),
+                                          jnp.asarray(u)))
+      m = q.max()
+      want = m + alpha * np.log(np.sum(np.exp((q - m) / alpha)) * (grid[1] - grid[0]) ** 2)
+      np.testing.assert_allclose(got[b], want, rtol=1e-9, atol=1e-9)
+      # ... = E_pi[Q - alpha log pi] under pi = N(mu, alpha P^-1): V - alpha du / 2 + alpha H.
+      cov = alpha * np.linalg.inv(l_mat[b] @ l_mat[b].T)
+      entropy = 0.5 * np.log(np.linalg.det(2 * np.pi * np.e * cov))
+      np.testing.assert_allclose(got[b], v[b] - alpha + alpha * entropy, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("twin", [False, True])
+def test_soft_naf_update_is_the_hard_update_with_the_soft_values_in_the_targets(twin):
+  """With alpha > 0 an update equals the paper's update (alpha = 0) on rewards shifted by
+  gamma (1 - terminal) (V'_soft(x') - V'(x')): the targets r + gamma V'_soft(x') and nothing
+  else changed. With two nets the shift is to the smaller soft value, min_i V'_soft,i (the
+  second target net's V-head bias moved so the two differ). In float64."""
+  task = make_task(DX, DU, LOW, HIGH)
+  alpha = 0.2
+  _, hard = make_learner(task, batch_size=32, twin_q=twin)
+  _, soft = make_learner(task, batch_size=32, twin_q=twin, alpha=alpha)
+  with jax.enable_x64(True):
+    f64 = lambda t: jax.tree.map(
+        lambda a: a.astype(jnp.float64) if jnp.issubdtype(a.dtype, jnp.floating) else a, t)
+    s = f64(jax.jit(soft.init)(jax.random.key(0)))
+    if twin:
+      tv = s.target_params["v"]
+      s = s._replace(target_params={**s.target_params,
+                                    "v": {**tv, "b": tv["b"] + jnp.array([[0.0], [0.3]])}})
+    hp = f64(hparams())
+    h = s
+    for k in (1, 2, 3):
+      b = f64(random_batch(jax.random.key(k), task, 32, terminal=0.0))
+      b = b._replace(terminal=(jnp.arange(32) % 4 == 0).astype(jnp.float64))
+
+      def v_and_soft(tp, ts, x_next=b.x_next):
+        (v, _, l_mat), _ = naf_apply(tp, ts, x_next, False, (LOW, HIGH), 5.0)
+        return v, naf.soft_value(v, l_mat, alpha)
+      if twin:
+        vs, softs = jax.vmap(v_and_soft)(h.target_params, h.target_stats)
+        v_hard, v_soft = jnp.min(vs, 0), jnp.min(softs, 0)
+      else:
+        v_hard, v_soft = v_and_soft(h.target_params, h.target_stats)
+      shifted = b._replace(r=b.r + hp.gamma * (1.0 - b.terminal) * (v_soft - v_hard))
+      s, m = jax.jit(soft.update)(s, b, hp)
+      h, mh = jax.jit(hard.update)(h, shifted, hp)
+      np.testing.assert_allclose(m["loss"], mh["loss"], rtol=1e-10)
+      for a, c in zip(jax.tree.leaves((s.params, s.target_params)),
+                      jax.tree.leaves((h.params, h.target_params))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-9, atol=1e-12)
+    assert float(jnp.max(jnp.abs(v_soft - v_hard))) > 1e-2  # the shift is not nothing

@@ -232,3 +232,25 @@ def test_noise_spread_scales_each_envs_noise():
     np.testing.assert_allclose(dev[spread], dev[0.0] * factor[:, None], rtol=1e-4,
                                atol=1e-6)
   np.testing.assert_array_equal(dev[1.0][-1], 0.0)
+
+
+def test_boltzmann_behaviour_is_mu_plus_alpha_p_inverse_noise():
+  """--exploration boltzmann --alpha a: every behaviour action is mu(x) + n with n ~
+  N(0, a P(x)^-1) at scale 1 (the noise scale plays no part), drawn afresh each step: the
+  whitened deviations L(x)^T (u - mu(x)) / sqrt(a) of a chunk's K x T actions, with the
+  learner not yet updated (min_replay above the chunk), are N(0, I) and uncorrelated in t."""
+  alpha, K, T_ = 1e-3, 32, 10
+  cfg = TrainConfig(env="lqr", horizon=T_, hidden=(16, 16), buffer_capacity=1000,
+                    min_replay=1000, batch_size=8, num_envs=K, exploration="boltzmann",
+                    alpha=alpha, eval_episodes=1)
+  tr = trainer.make(cfg)
+  init = tr.init(jax.random.PRNGKey(5), HParams(noise_scale=0.9))
+  state, _ = jax.jit(tr.train_step)(init)
+  d = state.replay.data
+  x, u = d.x[:K * T_], d.u[:K * T_]
+  mu, l_mat = tr.learner.policy_and_l(init.learner, x)
+  assert np.all(np.abs(np.asarray(u)) < 1.0)  # nothing clipped
+  z = np.asarray(jnp.einsum("bij,bi->bj", l_mat, u - mu)) / np.sqrt(alpha)  # [K T, du]
+  assert abs(z.mean()) < 0.15 and abs(z.var() - 1.0) < 0.15, (z.mean(), z.var())
+  z_t = z.reshape(T_, K, -1)  # vector step t's K envs
+  assert abs(np.mean(z_t[1:] * z_t[:-1])) < 0.1  # OU noise at this scale would be ~0.9

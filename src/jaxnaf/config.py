@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 ALGOS = ("naf", "ddpg")
-EXPLORATIONS = ("gaussian", "ou", "pinv")
+EXPLORATIONS = ("gaussian", "ou", "pinv", "boltzmann")
 BACKENDS = ("mjx", "generalized", "positional", "spring")
 MODELS = ("none", "fitted", "true", "nn")
 PRIORS = ("pooled", "gmm")
@@ -58,6 +58,9 @@ class TrainConfig:
   exploration: str = "ou"
   noise_spread: float = 0.0  # K envs' noise scales spread (trainer.noise_scales; not the paper)
   pinv_start_step: int = 0  # locally invariant noise only after this many env steps
+  # Soft (maximum-entropy) NAF, not in the paper: targets r + gamma V_soft(x'), V_soft the
+  # soft value of the quadratic Q at temperature alpha (naf.soft_value); 0 = the paper's NAF.
+  alpha: float = 0.0
   l_diag_bound: float = 5.0  # |pre-activation| of L's diagonal before exp (overflow guard)
   # Model-based acceleration (Algorithm 2): imagination rollouts under a model.
   model: str = "none"  # none | fitted (time-varying linear) | true (simulator) | nn
@@ -101,6 +104,19 @@ class TrainConfig:
           f"unknown exploration {self.exploration!r}; valid: {', '.join(EXPLORATIONS)}")
     if self.exploration == "pinv" and self.algo != "naf":
       bad("exploration", "'pinv' draws noise from NAF's P(x)^-1; it needs --algo naf")
+    if not (math.isfinite(self.alpha) and self.alpha >= 0):
+      bad("alpha", f"the soft-NAF temperature must be >= 0 (0 = off), got {self.alpha}")
+    if self.alpha > 0 and self.algo != "naf":
+      bad("alpha", "soft values need NAF's quadratic Q: --alpha needs --algo naf")
+    if self.exploration == "boltzmann":
+      if self.algo != "naf" or self.alpha <= 0:
+        bad("exploration", "'boltzmann' acts with NAF's soft policy N(mu, alpha P(x)^-1): it "
+            "needs --algo naf and --alpha > 0")
+      if self.noise_spread > 0:
+        bad("exploration", "'boltzmann' draws at the temperature alpha, not at a noise scale: "
+            "--noise-spread does not apply")
+      if self.model != "none":
+        bad("exploration", "'boltzmann' is not available with imagination rollouts (--model)")
     if not (0.0 <= self.noise_spread <= 1.0):
       bad("noise_spread", f"is a fraction of noise_scale, in [0, 1]; got {self.noise_spread}")
     if self.noise_spread > 0 and self.num_envs < 2:

@@ -12,6 +12,9 @@ The behaviour action is u = clip(mu(x) + noise_scale * n_t, low, high).
   tr(c P^-1) / du = 1: the innovations keep the shape of P^-1 and the magnitude of the
   plain OU's. A positive pinv_temperature fixes c instead. Before `pinv_start_step` env
   steps, plain OU innovations are used (the paper switched it on after 50,000 steps).
+- `boltzmann` (soft NAF, not in the paper): n_t ~ N(0, alpha P(x)^-1) independent over t,
+  added to mu at scale 1, so u ~ exp(Q(x, u) / alpha) / Z before clipping: the policy whose
+  value soft NAF's targets use (`naf.soft_value`).
 """
 
 from __future__ import annotations
@@ -53,11 +56,14 @@ def pinv_innovation(key: jax.Array, l_mat: jax.Array, temperature) -> jax.Array:
 
 
 def step(kind: str, state: NoiseState, key: jax.Array, hp, l_mat=None,
-         use_pinv=True) -> tuple[jax.Array, NoiseState]:
-  """Returns (n_t: [du], next state). `l_mat` [du, du] is needed by 'pinv'."""
+         use_pinv=True, alpha: float = 0.0) -> tuple[jax.Array, NoiseState]:
+  """Returns (n_t: [du], next state). `l_mat` [du, du] is needed by 'pinv' and
+  'boltzmann', `alpha` (> 0) by 'boltzmann'."""
   du = state.n.shape[-1]
   if kind == "gaussian":
     return jax.random.normal(key, (du,)), state
+  if kind == "boltzmann":
+    return pinv_innovation(key, l_mat, alpha), state
   if kind not in ("ou", "pinv"):
     raise ValueError(f"exploration: unknown kind {kind!r}")
   k_eps, k_pinv = jax.random.split(key)

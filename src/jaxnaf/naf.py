@@ -5,6 +5,9 @@ so argmax_u Q = mu(x) and Q(x, mu(x)) = V(x). Targets y = r + gamma V'(x') use a
 network with soft updates theta' <- tau theta + (1 - tau) theta'; the loss is the mean
 squared error (y - Q)^2; the optimiser is Adam with the learning rate a traced leaf.
 `twin_q` (not in the paper) trains two such nets on y = r + gamma min(V'_1, V'_2).
+`alpha` > 0 (soft NAF, not in the paper) replaces V' by the soft value of the quadratic Q at
+temperature alpha (`soft_value`): maximum-entropy Q-learning, whose policy exp(Q / alpha) / Z
+= N(mu, alpha P^-1) is NAF's own (exploration 'boltzmann').
 """
 
 from __future__ import annotations
@@ -32,6 +35,18 @@ def advantage(mu: jax.Array, l_mat: jax.Array, u: jax.Array) -> jax.Array:
   """A = -1/2 ||L^T (u - mu)||^2. mu, u: [B, du]; L: [B, du, du] -> [B]."""
   z = jnp.einsum("bij,bi->bj", l_mat, u - mu)  # L^T (u - mu)
   return -0.5 * jnp.sum(z**2, -1)
+
+
+def soft_value(v: jax.Array, l_mat: jax.Array, alpha: float) -> jax.Array:
+  """alpha log int exp(Q(x, u) / alpha) du for Q = V + A: [B] (v: [B], L: [B, du, du]).
+
+  A Gaussian integral: V + alpha/2 (du log(2 pi alpha) - log det P), log det P =
+  2 sum_i log L_ii. Equals E_pi[Q - alpha log pi] under pi = N(mu, alpha P^-1) (the
+  Boltzmann policy), over all of R^du: the action bounds are not in it.
+  """
+  du = l_mat.shape[-1]
+  log_det_p = 2.0 * jnp.sum(jnp.log(jnp.diagonal(l_mat, axis1=-2, axis2=-1)), -1)
+  return v + 0.5 * alpha * (du * jnp.log(2.0 * jnp.pi * alpha) - log_det_p)
 
 
 def precision(l_mat: jax.Array) -> jax.Array:
@@ -73,15 +88,22 @@ def make(cfg, task) -> Learner:
     return objective, (stats, {"loss": loss, "q": jnp.mean(q), "v": jnp.mean(v),
                                "l_diag_max": jnp.max(diag)})
 
+  def target_value(params, stats, x):
+    """V'(x) of one target net: [B]; the soft value at temperature alpha if alpha > 0."""
+    if cfg.alpha == 0:
+      return networks.naf_value(params, stats, x)
+    (v, _, l_mat), _ = networks.naf_apply(params, stats, x, False, bounds, cfg.l_diag_bound)
+    return soft_value(v, l_mat, cfg.alpha)
+
   def loss_fn(params, stats, target_params, target_stats, batch, hp):
     # y_t = r_t + gamma V'(x_{t+1}); no bootstrap through a termination. With twin_q the
     # smaller of the two target nets' V' (clipped double Q-learning): V' = max_u Q' is
     # biased up by the fit's noise, and the min of two independent fits cancels part of it.
     if cfg.twin_q:
-      v_next = jnp.min(jax.vmap(networks.naf_value, in_axes=(0, 0, None))(
+      v_next = jnp.min(jax.vmap(target_value, in_axes=(0, 0, None))(
           target_params, target_stats, batch.x_next), 0)
     else:
-      v_next = networks.naf_value(target_params, target_stats, batch.x_next)
+      v_next = target_value(target_params, target_stats, batch.x_next)
     y = jax.lax.stop_gradient(batch.r + hp.gamma * (1.0 - batch.terminal) * v_next)
     if not cfg.twin_q:
       return net_loss(params, stats, batch, y, hp)

@@ -52,12 +52,18 @@ OPTIONS: dict[str, Option] = {
                      "actor ascending the first critic"),
     "algo": Option("learner", ALGOS),
     "exploration": Option("noise on mu(x): gaussian, ou (Ornstein-Uhlenbeck), pinv (OU with "
-                          "N(0, c P(x)^-1) innovations, NAF only)", EXPLORATIONS),
+                          "N(0, c P(x)^-1) innovations, NAF only), boltzmann (u ~ N(mu(x), "
+                          "alpha P(x)^-1), soft NAF's policy exp(Q / alpha) / Z: needs "
+                          "--alpha; ignores the noise scale)", EXPLORATIONS),
     "noise_spread": Option("K envs: env k explores with noise_scale * (1 - spread * k / "
                            "(K - 1)), spanning [(1 - spread) noise_scale, noise_scale] "
                            "(PQL's mixed exploration; 0 = all alike)"),
     "pinv_start_step": Option("pinv: env steps of plain OU noise before P^-1 innovations "
                               "start"),
+    "alpha": Option("soft (maximum-entropy) NAF, not in the paper: temperature alpha of the "
+                    "targets r + gamma V_soft(x'), V_soft = alpha log int exp(Q(x', u) / "
+                    "alpha) du = V + alpha/2 (du log(2 pi alpha) - log det P) (0 = the "
+                    "paper's NAF)"),
     "l_diag_bound": Option("NAF: bound on L's diagonal pre-activation before exp"),
     "model": Option("model-based acceleration (Algorithm 2): imagination rollouts under the "
                     "fitted time-varying linear-Gaussian model, the true simulator, or a "

@@ -178,6 +178,11 @@ def make_behaviour(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mo
       mu, l_mat = learner.policy_and_l(state.learner, x)
       use_pinv = state.env_steps >= cfg.pinv_start_step
       n, noise = exploration.step("pinv", noise, key, state.hp, l_mat[0], use_pinv)
+    elif cfg.exploration == "boltzmann":  # n ~ N(0, alpha P^-1) is the whole deviation
+      mu, l_mat = learner.policy_and_l(state.learner, x)
+      n, noise = exploration.step("boltzmann", noise, key, state.hp, l_mat[0],
+                                  alpha=cfg.alpha)
+      scale = 1.0
     else:
       mu = learner.policy(state.learner, x)
       n, noise = exploration.step(cfg.exploration, noise, key, state.hp)
