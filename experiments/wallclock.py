@@ -74,8 +74,8 @@ CONFIGS = {
     # with its Boltzmann policy N(mu, alpha P^-1) (not in the paper; SAC's entropy, NAF's Q)
     "naf-soft-k32": ("naf", K32 + ["--obs-norm", "--alpha", "0.1", "--exploration",
                                    "boltzmann"]),
-    "naf-soft3-k32": ("naf", K32 + ["--obs-norm", "--alpha", "0.3", "--exploration",
-                                    "boltzmann"]),
+    "naf-soft03-k32": ("naf", K32 + ["--obs-norm", "--alpha", "0.03", "--exploration",
+                                     "boltzmann"]),
     # ... with the peer's Adam rate and target rate too (3e-4, 5e-3 for 1e-3, 1e-3)
     "naf-on-sac-k32": ("naf", K32 + ["--obs-norm", "--lr", "3e-4", "--tau", "5e-3"]),
     # the peer's whole recipe but its policy: K = 8, 5 updates of batch 256 per vector step
@@ -91,6 +91,8 @@ CONFIGS = {
     "naf-sac-k8-b64": ("naf", recipe_but(SAC_RECIPE, {"--batch-size": "64"})),
     "naf-sac-k8-k32": ("naf", recipe_but(SAC_RECIPE, {"--num-envs": "32",
                                                       "--updates-per-step": "8"})),
+    # the update-to-data ratio alone: 2 updates per vector step of 8 (0.25, as K32's 8 / 32)
+    "naf-sac-k8-i2": ("naf", recipe_but(SAC_RECIPE, {"--updates-per-step": "2"})),
     # P = L L^T held to exp(2)^2 on the diagonal (default bound 5: exp(5)^2)
     "naf-sac-k8-p2": ("naf", SAC_RECIPE + ["--l-diag-bound", "2"]),
     "ddpg-k8": ("ddpg", ["--num-envs", "8", "--updates-per-step", "5", "--batch-size", "64"]),

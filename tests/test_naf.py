@@ -563,6 +563,38 @@ def test_soft_value_is_alpha_log_integral_of_exp_q_over_alpha(alpha):
       np.testing.assert_allclose(got[b], v[b] - alpha + alpha * entropy, rtol=1e-9, atol=1e-9)
 
 
+def test_soft_value_over_the_action_box_is_an_upper_bound_exact_at_both_limits():
+  """With the box's log volume, soft_value bounds alpha log int_box exp(Q / alpha) du
+  (quadrature on the box) from above, never exceeds the unbounded Gaussian integral or
+  V + alpha log vol, and meets the box integral as P -> inf (mu inside) and as P -> 0."""
+  with jax.enable_x64(True):
+    alpha, low, high = 0.2, np.array([-1.0, -2.0]), np.array([1.0, 0.5])
+    log_vol = float(np.sum(np.log(high - low)))
+    n = 1601
+    g0, g1 = (np.linspace(lo, hi, n) for lo, hi in zip(low, high))
+    u = np.stack(np.meshgrid(g0, g1, indexing="ij"), -1).reshape(-1, 2)
+    w = np.outer(np.r_[0.5, np.ones(n - 2), 0.5], np.r_[0.5, np.ones(n - 2), 0.5]).ravel()
+    w *= (g0[1] - g0[0]) * (g1[1] - g1[0])  # trapezoid weights
+    rng = np.random.default_rng(7)
+    mu = np.array([[0.2, -0.4]])
+    gaps = []
+    for scale in (1e-5, 1e-1, 1.0, 10.0, 1e3):
+      l_mat = np.tril(rng.normal(size=(1, 2, 2))) * 0.3
+      l_mat[0, [0, 1], [0, 1]] = 1.0
+      l_mat = l_mat * np.sqrt(scale)
+      q = 0.7 + np.asarray(naf.advantage(jnp.asarray(mu), jnp.asarray(l_mat), jnp.asarray(u)))
+      box = 0.7 + alpha * np.log(np.sum(w * np.exp((q - 0.7) / alpha)))
+      args = (jnp.asarray([0.7]), jnp.asarray(l_mat), alpha)
+      bounded, free = float(naf.soft_value(*args, log_vol)[0]), float(naf.soft_value(*args)[0])
+      assert box <= bounded + 1e-6 and bounded <= free + 1e-12
+      assert bounded <= 0.7 + alpha * log_vol + 1e-12
+      gaps.append(bounded - box)
+    # P = 1e3 L0 L0^T: the Gaussian lies well inside the box; P = 1e-5: Q is flat on it
+    np.testing.assert_allclose(gaps[-1], 0.0, atol=1e-6)
+    np.testing.assert_allclose(gaps[0], 0.0, atol=2e-3 * alpha)
+    assert max(gaps[1:-1]) > 1e-3, gaps  # in between the bound is not tight: not a tautology
+
+
 @pytest.mark.parametrize("twin", [False, True])
 def test_soft_naf_update_is_the_hard_update_with_the_soft_values_in_the_targets(twin):
   """With alpha > 0 an update equals the paper's update (alpha = 0) on rewards shifted by
@@ -589,7 +621,7 @@ def test_soft_naf_update_is_the_hard_update_with_the_soft_values_in_the_targets(
 
       def v_and_soft(tp, ts, x_next=b.x_next):
         (v, _, l_mat), _ = naf_apply(tp, ts, x_next, False, (LOW, HIGH), 5.0)
-        return v, naf.soft_value(v, l_mat, alpha)
+        return v, naf.soft_value(v, l_mat, alpha, np.sum(np.log(HIGH - LOW)))
       if twin:
         vs, softs = jax.vmap(v_and_soft)(h.target_params, h.target_stats)
         v_hard, v_soft = jnp.min(vs, 0), jnp.min(softs, 0)

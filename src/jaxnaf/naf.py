@@ -6,8 +6,9 @@ network with soft updates theta' <- tau theta + (1 - tau) theta'; the loss is th
 squared error (y - Q)^2; the optimiser is Adam with the learning rate a traced leaf.
 `twin_q` (not in the paper) trains two such nets on y = r + gamma min(V'_1, V'_2).
 `alpha` > 0 (soft NAF, not in the paper) replaces V' by the soft value of the quadratic Q at
-temperature alpha (`soft_value`): maximum-entropy Q-learning, whose policy exp(Q / alpha) / Z
-= N(mu, alpha P^-1) is NAF's own (exploration 'boltzmann').
+temperature alpha over the action box (`soft_value`, bounded by the box's volume):
+maximum-entropy Q-learning, whose policy exp(Q / alpha) / Z = N(mu, alpha P^-1) is NAF's
+own (exploration 'boltzmann', clipped to the box).
 """
 
 from __future__ import annotations
@@ -37,16 +38,24 @@ def advantage(mu: jax.Array, l_mat: jax.Array, u: jax.Array) -> jax.Array:
   return -0.5 * jnp.sum(z**2, -1)
 
 
-def soft_value(v: jax.Array, l_mat: jax.Array, alpha: float) -> jax.Array:
+def soft_value(v: jax.Array, l_mat: jax.Array, alpha: float,
+               log_volume: float | None = None) -> jax.Array:
   """alpha log int exp(Q(x, u) / alpha) du for Q = V + A: [B] (v: [B], L: [B, du, du]).
 
-  A Gaussian integral: V + alpha/2 (du log(2 pi alpha) - log det P), log det P =
-  2 sum_i log L_ii. Equals E_pi[Q - alpha log pi] under pi = N(mu, alpha P^-1) (the
-  Boltzmann policy), over all of R^du: the action bounds are not in it.
+  Over all of R^du it is a Gaussian integral, V + alpha/2 (du log(2 pi alpha) - log det P)
+  with log det P = 2 sum_i log L_ii; it equals E_pi[Q - alpha log pi] under the Boltzmann
+  policy pi = N(mu, alpha P^-1). That integral grows without bound as P -> 0, where the
+  policy is wider than the action box its actions are clipped to. With `log_volume` =
+  sum_i log(high_i - low_i) the integral is over the box instead, bounded above by
+  min(the Gaussian one, vol exp(V / alpha)) (Q <= V on the box): the bound used, exact
+  for P -> inf with mu inside the box and for P -> 0, and never above alpha log vol plus V.
   """
   du = l_mat.shape[-1]
   log_det_p = 2.0 * jnp.sum(jnp.log(jnp.diagonal(l_mat, axis1=-2, axis2=-1)), -1)
-  return v + 0.5 * alpha * (du * jnp.log(2.0 * jnp.pi * alpha) - log_det_p)
+  log_z = 0.5 * (du * jnp.log(2.0 * jnp.pi * alpha) - log_det_p)  # log int exp(A / alpha)
+  if log_volume is not None:
+    log_z = jnp.minimum(log_z, log_volume)
+  return v + alpha * log_z
 
 
 def precision(l_mat: jax.Array) -> jax.Array:
@@ -56,6 +65,7 @@ def precision(l_mat: jax.Array) -> jax.Array:
 
 def make(cfg, task) -> Learner:
   bounds = (jnp.asarray(task.action_low), jnp.asarray(task.action_high))
+  log_volume = jnp.sum(jnp.log(bounds[1] - bounds[0]))  # of the action box (soft values)
   bn = cfg.batch_norm
 
   def heads(params, stats, x, train):
@@ -93,7 +103,7 @@ def make(cfg, task) -> Learner:
     if cfg.alpha == 0:
       return networks.naf_value(params, stats, x)
     (v, _, l_mat), _ = networks.naf_apply(params, stats, x, False, bounds, cfg.l_diag_bound)
-    return soft_value(v, l_mat, cfg.alpha)
+    return soft_value(v, l_mat, cfg.alpha, log_volume)
 
   def loss_fn(params, stats, target_params, target_stats, batch, hp):
     # y_t = r_t + gamma V'(x_{t+1}); no bootstrap through a termination. With twin_q the
