@@ -249,8 +249,9 @@ def peer_worker(args) -> int:
 # --- the report ------------------------------------------------------------------------------
 
 
-def curve(where) -> tuple[list[float], list[float], list[float]] | None:
-  """(minutes, env steps, test return) of one run, or None if it has no test yet."""
+def curve(where) -> tuple[list[float], ...] | None:
+  """(minutes, env steps, test return, mean Q, reward per step) of one run at its tests,
+  or None if it has no test yet; the critic's columns (jaxnaf-train's) NaN for the peer."""
   path = os.path.join(where, "evals.csv")
   if not os.path.exists(path):  # jaxnaf-train: the test rows of metrics.csv
     path = os.path.join(where, "metrics.csv")
@@ -260,8 +261,9 @@ def curve(where) -> tuple[list[float], list[float], list[float]] | None:
     rows = [r for r in csv.DictReader(f) if r.get("test_return") not in ("", None, "nan")]
   if not rows:
     return None
-  return ([float(r["wall_s"]) / 60 for r in rows], [float(r["env_steps"]) for r in rows],
-          [float(r["test_return"]) for r in rows])
+  col = lambda k: [float(r.get(k) or "nan") for r in rows]
+  return ([float(r["wall_s"]) / 60 for r in rows], col("env_steps"), col("test_return"),
+          col("q"), col("step_reward"))
 
 
 def until(c, minutes):
@@ -275,14 +277,14 @@ def until(c, minutes):
 
 def at_minute(c, minute) -> float:
   """The last test return at or before `minute` (NaN where the run had not got there)."""
-  mins, _, rets = c
+  mins, _, rets = c[:3]
   if mins[-1] < minute * 0.98:
     return float("nan")
   return [r for m, r in zip(mins, rets) if m <= minute * 1.02][-1]
 
 
 def reach_minute(c, level) -> float:
-  mins, _, rets = c
+  mins, _, rets = c[:3]
   return next((m for m, r in zip(mins, rets) if r >= level), float("nan"))
 
 
@@ -295,20 +297,20 @@ def report(args, names, seeds) -> str:
                 if (c := curve(run_dir(args.out, args.env, n, s)))] for n in names}
   reach = REACH.get(args.env, ())
 
-  def cell(values):
+  def cell(values, fmt=".0f"):
     v = np.asarray([x for x in values if np.isfinite(x)])
     if not len(v):
       return "-"
     if len(v) == 1:
-      return f"{v[0]:.0f}" if len(values) == 1 else f"{v[0]:.0f} (1 of {len(values)})"
+      return f"{v[0]:{fmt}}" if len(values) == 1 else f"{v[0]:{fmt}} (1 of {len(values)})"
     m, h = rep.mean_ci(v)
-    return f"{m:.0f} ± {h:.0f}" + ("" if len(v) == len(values) else f" ({len(v)} of "
+    return f"{m:{fmt}} ± {h:{fmt}}" + ("" if len(v) == len(values) else f" ({len(v)} of "
                                                                     f"{len(values)})")
 
   at = [m for m in AT_MINUTES if m <= args.minutes]
   head = (["config", "seeds", "minutes run", "env-steps/s", "first test"]
           + [f"return at {m} min" for m in at] + [f"min to {r}" for r in reach]
-          + ["best return", "final return"])
+          + ["best return", "final return", "mean Q at the end", "reward per step at the end"])
   rows = []
   for n in names:
     cs = curves[n]
@@ -319,7 +321,8 @@ def report(args, names, seeds) -> str:
         [n, str(len(cs)), cell([c[0][-1] for c in cs]), cell(speed), cell([c[2][0] for c in cs])]
         + [cell([at_minute(c, m) for c in cs]) for m in at]
         + [cell([reach_minute(c, r) for c in cs]) for r in reach]
-        + [cell([max(c[2]) for c in cs]), cell([c[2][-1] for c in cs])])
+        + [cell([max(c[2]) for c in cs]), cell([c[2][-1] for c in cs]),
+           cell([c[3][-1] for c in cs]), cell([c[4][-1] for c in cs], ".2f")])
   _plot(args, curves)
   return "\n".join(rep.markdown_table(head, rows))
 
