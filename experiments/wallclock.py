@@ -149,11 +149,40 @@ def done(where, name, minutes) -> bool:
   return CONFIGS[name][0] == "sac" or trained_minutes(where) >= 0.98 * minutes
 
 
+def machine() -> str:
+  """This CPU in a few words (env-steps/s compare only between runs on the same one)."""
+  info = {}
+  try:
+    with open("/proc/cpuinfo") as f:
+      for line in f:
+        k, _, v = line.partition(":")
+        info.setdefault(k.strip(), v.strip())
+  except OSError:
+    return "unknown"
+  flags = info.get("flags", "").split()
+  isa = ("amx" if "amx_bf16" in flags else "avx512" if "avx512f" in flags
+         else "avx2" if "avx2" in flags else "no avx2")
+  return (f"{info.get('model name', '?')} (family {info.get('cpu family', '?')} model "
+          f"{info.get('model', '?')}, {isa}), {os.cpu_count()} cores")
+
+
+def run_machine(where) -> str:
+  """The machine a run's log names last ("machine: ..." at each launch), if any."""
+  try:
+    with open(where + ".log") as f:
+      named = [line[len("machine: "):].strip() for line in f if line.startswith("machine: ")]
+  except OSError:
+    return "not recorded"
+  return named[-1] if named else "not recorded"
+
+
 def launch(env, name, seed, minutes, out):
   where = run_dir(out, env, name, seed)
   os.makedirs(os.path.dirname(where), exist_ok=True)
   make = peer_command if CONFIGS[name][0] == "sac" else ours_command
   log = open(where + ".log", "a")
+  log.write(f"machine: {machine()}\n")
+  log.flush()
   return subprocess.Popen(make(env, name, seed, minutes, where), stdout=log,
                           stderr=subprocess.STDOUT)
 
@@ -324,7 +353,15 @@ def report(args, names, seeds) -> str:
         + [cell([max(c[2]) for c in cs]), cell([c[2][-1] for c in cs]),
            cell([c[3][-1] for c in cs]), cell([c[4][-1] for c in cs], ".2f")])
   _plot(args, curves)
-  return "\n".join(rep.markdown_table(head, rows))
+  # env-steps/s compare only on one machine: name each run's (a resumed run, its last)
+  machines = {}
+  for n in names:
+    for s in seeds:
+      if os.path.exists(run_dir(args.out, args.env, n, s) + ".log"):
+        machines.setdefault(run_machine(run_dir(args.out, args.env, n, s)), []).append(
+            f"{n} seed {s}")
+  where_ran = ["", "Machines:"] + [f"- {m}: {', '.join(runs)}" for m, runs in machines.items()]
+  return "\n".join(rep.markdown_table(head, rows) + where_ran)
 
 
 def _plot(args, curves):
