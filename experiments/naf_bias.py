@@ -71,13 +71,14 @@ def quadratic_peak(y: np.ndarray, u: np.ndarray) -> float:
   return float(c + b @ u_star + 0.5 * u_star @ h @ u_star)
 
 
-def behaviour(rng, sigma, n):
-  return np.clip(sigma * rng.standard_normal((n, DU)), -1.0, 1.0).astype(np.float32)
+def behaviour(rng, sigma, n, du=DU):
+  """u = clip(sigma n, -1, 1) [n, du]."""
+  return np.clip(sigma * rng.standard_normal((n, du)), -1.0, 1.0).astype(np.float32)
 
 
-def closed_form(kind: str, sigma: float, n: int = 2**20, seed: int = 0) -> dict:
+def closed_form(kind: str, sigma: float, du: int = DU, n: int = 2**20, seed: int = 0) -> dict:
   """The fixed point the least-squares quadratic predicts for V, and the data's fall rate."""
-  u = behaviour(np.random.default_rng(seed), sigma, n).astype(np.float64)
+  u = behaviour(np.random.default_rng(seed), sigma, n, du).astype(np.float64)
   r, term = reward(kind, u)
   if kind == "quadratic":  # targets r + gamma V': the peak shifts by gamma V'
     p = quadratic_peak(r, u)
@@ -88,8 +89,10 @@ def closed_form(kind: str, sigma: float, n: int = 2**20, seed: int = 0) -> dict:
   return {"falls": float(term.mean()), "peak": p, "v_predicted": v}
 
 
-def train_naf(kind: str, sigma: float, updates: int, seed: int = 0) -> dict:
-  """NAF's V (mean over held-out x) after `updates` updates on a replay of the behaviour."""
+def train_naf(kind: str, sigma: float, updates: int, du: int = DU, hidden=(64, 64),
+              tau: float = 0.02, batch_size: int = 256, n: int = 2**16, seed: int = 0) -> dict:
+  """NAF's V (mean over held-out x) after `updates` updates (a multiple of 20) on a replay
+  of n transitions of the behaviour; V at every twentieth of them in "v_curve"."""
   import jax
   import jax.numpy as jnp
 
@@ -97,15 +100,15 @@ def train_naf(kind: str, sigma: float, updates: int, seed: int = 0) -> dict:
   from jaxnaf import naf
   from jaxnaf.replay import Transition
 
-  task = types.SimpleNamespace(obs_size=DX, action_size=DU,
-                               action_low=-np.ones(DU, np.float32),
-                               action_high=np.ones(DU, np.float32))
-  cfg = jcfg.TrainConfig(hidden=(64, 64), batch_size=256, buffer_capacity=1024).validate()
+  task = types.SimpleNamespace(obs_size=DX, action_size=du,
+                               action_low=-np.ones(du, np.float32),
+                               action_high=np.ones(du, np.float32))
+  cfg = jcfg.TrainConfig(hidden=tuple(hidden), batch_size=batch_size,
+                         buffer_capacity=1024).validate()
   learner = naf.make(cfg, task)
-  hp = jcfg.HParams(lr=1e-3, tau=0.02, gamma=GAMMA).validate().as_arrays()
+  hp = jcfg.HParams(lr=1e-3, tau=tau, gamma=GAMMA).validate().as_arrays()
   rng = np.random.default_rng(seed)
-  n = 2**16
-  u = behaviour(rng, sigma, n)
+  u = behaviour(rng, sigma, n, du)
   r, term = reward(kind, u)
   data = Transition(x=rng.uniform(-1, 1, (n, DX)).astype(np.float32), u=u,
                     r=np.asarray(r, np.float32),
@@ -113,7 +116,7 @@ def train_naf(kind: str, sigma: float, updates: int, seed: int = 0) -> dict:
                     terminal=np.asarray(term, np.float32), t=np.zeros(n, np.int32))
   data = jax.tree.map(jnp.asarray, data)
   x_test = jnp.asarray(rng.uniform(-1, 1, (1024, DX)), jnp.float32)
-  zero_u = jnp.zeros((1024, DU))
+  zero_u = jnp.zeros((1024, du))
 
   @jax.jit
   def run(state, key):
