@@ -5,21 +5,26 @@ is drawn afresh each step) and the reward depends on the action alone, at most 1
 so V*(x) = 1 / (1 - gamma) = 100 at gamma = 0.99 for every x. The behaviour is fixed,
 u = clip(sigma n, -1, 1), n ~ N(0, I_du), du = 8 (ant's), and NAF learns from a replay of
 its transitions with its own update (`jaxnaf.naf`; targets r + gamma (1 - terminal) V'(x')).
-Two rewards:
+Three rewards:
 
 - `quadratic`: r = 1 - mean_i u_i^2, never terminal. NAF's Q can be exact.
+- `cliff`: r = 1 where max_i |u_i| <= 0.5, else 0, never terminal: flat near the peak, then
+  a drop (a cost that small deviations do not pay and large ones do).
 - `fall`: r = 1, and the transition is terminal where max_i |u_i| > 0.5: small deviations
   are free, large ones end the episode (ant's structure: upright pays +1 per step, a fall
   ends the episode).
 
 With x uninformative the fit of Q is the least-squares quadratic in u of its targets, and
-its peak is V. For `fall` the targets are s(u) (1 + gamma V'), s = 1 where safe, so the fixed
-point is V = p / (1 - gamma p), p the peak of the least-squares quadratic of s(u) under the
-behaviour (p = 1 where no data fall). A quadratic cannot follow a cliff: where data fall,
-p > 1, and beyond p = 1 / gamma (a 1% overshoot at gamma = 0.99) there is no fixed point and
-V grows without bound. So NAF either explores narrowly enough never to fall (V stays at the
-standing value) or its V leaves the truth. The closed-form p is computed here by
-least squares on 2^20 draws; NAF's V is its mean over held-out x after training.
+its peak is V. For `quadratic` and `cliff` the targets are r(u) + gamma V', so the fixed
+point is V = p / (1 - gamma), p the peak of the least-squares quadratic of r(u) under the
+behaviour: NAF's V overestimates by (p - 1) / (1 - gamma), a misfit multiplied by 100. For
+`fall` the targets are s(u) (1 + gamma V'), s = 1 where safe, so V = p / (1 - gamma p), p
+the peak of the quadratic fit of s(u) (p = 1 where no data fall). A quadratic cannot follow
+a cliff: where data fall, p > 1, and beyond p = 1 / gamma (a 1% overshoot at gamma = 0.99)
+there is no fixed point and V grows without bound. So NAF either explores narrowly enough
+never to fall (V stays at the standing value) or its V leaves the truth. The closed-form p
+is computed here by least squares on 2^20 draws; NAF's V is its mean over held-out x after
+training.
 
     python experiments/naf_bias.py --out experiments/results/naf_bias
 
@@ -39,16 +44,18 @@ import numpy as np
 GAMMA = 0.99
 DX, DU = 4, 8
 FALL_AT = 0.5  # max_i |u_i| beyond this ends the episode (`fall`)
+REWARDS = ("quadratic", "cliff", "fall")
 SIGMAS = (0.05, 0.1, 0.15, 0.2, 0.3, 0.5)
 
 
 def reward(kind: str, u):
-  """(r, terminal) of actions u [N, du] (numpy or jax arrays)."""
-  xp = np
+  """(r, terminal) of actions u [N, du]."""
   if kind == "quadratic":
-    return 1.0 - xp.mean(u**2, axis=-1), xp.zeros(u.shape[:-1])
-  fell = xp.max(xp.abs(u), axis=-1) > FALL_AT
-  return xp.where(fell, 0.0, 1.0), fell.astype(np.float32)
+    return 1.0 - np.mean(u**2, axis=-1), np.zeros(u.shape[:-1])
+  fell = np.max(np.abs(u), axis=-1) > FALL_AT
+  if kind == "cliff":
+    return np.where(fell, 0.0, 1.0), np.zeros(u.shape[:-1])
+  return np.where(fell, 0.0, 1.0), fell.astype(np.float32)
 
 
 def quadratic_peak(y: np.ndarray, u: np.ndarray) -> float:
@@ -80,13 +87,15 @@ def closed_form(kind: str, sigma: float, du: int = DU, n: int = 2**20, seed: int
   """The fixed point the least-squares quadratic predicts for V, and the data's fall rate."""
   u = behaviour(np.random.default_rng(seed), sigma, n, du).astype(np.float64)
   r, term = reward(kind, u)
-  if kind == "quadratic":  # targets r + gamma V': the peak shifts by gamma V'
+  if kind in ("quadratic", "cliff"):  # targets r + gamma V': the peak shifts by gamma V'
     p = quadratic_peak(r, u)
     v = p / (1 - GAMMA)
   else:  # targets s (1 + gamma V')
     p = quadratic_peak(1.0 - term, u)
     v = p / (1 - GAMMA * p) if GAMMA * p < 1 else float("inf")
-  return {"falls": float(term.mean()), "peak": p, "v_predicted": v}
+  beyond = np.max(np.abs(u), axis=-1) > FALL_AT  # past the cliff (`cliff`, `fall`)
+  return {"falls": 0.0 if kind == "quadratic" else float(beyond.mean()), "peak": p,
+          "v_predicted": v}
 
 
 def train_naf(kind: str, sigma: float, updates: int, du: int = DU, hidden=(64, 64),
@@ -153,7 +162,7 @@ def main(argv=None) -> int:
 
   os.makedirs(args.out, exist_ok=True)
   cells, t0 = [], time.perf_counter()
-  for kind in ("quadratic", "fall"):
+  for kind in REWARDS:
     for sigma in SIGMAS:
       cell = {"reward": kind, "sigma": sigma, **closed_form(kind, sigma),
               **train_naf(kind, sigma, args.updates)}
@@ -167,7 +176,7 @@ def main(argv=None) -> int:
           "v_true": 1 / (1 - GAMMA), "seconds": time.perf_counter() - t0, "cells": cells}
   rundir.write_json(os.path.join(args.out, "naf_bias.json"), meta)
   fmt = lambda v: "diverges" if not np.isfinite(v) else f"{v:,.1f}"  # noqa: E731
-  head = ["reward", "sigma", "data that fall", "quadratic fit's peak p", "V predicted",
+  head = ["reward", "sigma", "data past the cliff", "quadratic fit's peak p", "V predicted",
           f"NAF's V after {args.updates // 2:,} / {args.updates:,} updates", "true V"]
   rows = [[c["reward"], f"{c['sigma']:g}", f"{c['falls']:.1%}", f"{c['peak']:.4f}",
            fmt(c["v_predicted"]), f"{fmt(c['v_naf_at_half'])} / {fmt(c['v_naf'])}", "100"]
