@@ -105,6 +105,18 @@ def assert_pinned(got: list[float], pinned: list[float], what: str,
                          f"got {got}")
 
 
+def load_experiment(name: str):
+  """experiments/NAME.py as a module (the scripts are not a package)."""
+  import importlib.util
+
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  spec = importlib.util.spec_from_file_location(name, os.path.join(root, "experiments",
+                                                                   f"{name}.py"))
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  return mod
+
+
 def make_task(obs_size: int = 3, action_size: int = 2, low=None, high=None):
   """A fake task with just what the learners' `make(cfg, task)` read."""
   low = np.full(action_size, -1.0, np.float32) if low is None else np.asarray(low, np.float32)

@@ -1,22 +1,14 @@
 """experiments/naf_bias.py: NAF's bootstrapped value on a continuing probe with a known
 answer (V* = 1 / (1 - gamma) = 100), and the least-squares peak that predicts where it goes."""
 
-import importlib.util
-import os
-
 import numpy as np
 import pytest
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from conftest import load_experiment
 
 
 @pytest.fixture(scope="module")
 def bias():
-  spec = importlib.util.spec_from_file_location(
-      "naf_bias", os.path.join(ROOT, "experiments", "naf_bias.py"))
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  return mod
+  return load_experiment("naf_bias")
 
 
 def test_quadratic_peak_of_an_exact_quadratic(bias):

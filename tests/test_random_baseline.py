@@ -1,23 +1,17 @@
 """experiments/random_baseline.py --merge, on stub tasks: a merged run keeps the other
 tasks' rows, replaces its own in place, appends new ones and joins the command lines."""
 
-import importlib.util
 import json
-import os
 import types
 
 import numpy as np
 import pytest
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from conftest import load_experiment
 
 
 @pytest.fixture()
 def baseline(monkeypatch):
-  spec = importlib.util.spec_from_file_location(
-      "random_baseline", os.path.join(ROOT, "experiments", "random_baseline.py"))
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
+  mod = load_experiment("random_baseline")
   from jaxnaf import envs
 
   returns = {"a": 1.0, "b": 2.0, "c": 3.0}

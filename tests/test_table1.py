@@ -3,22 +3,16 @@ a task is judged on the episodes all of them ran, the best setting per algorithm
 one with the best mean best-test-return, and the paper's metric follows."""
 
 import csv
-import importlib.util
 import json
 import os
 
 import pytest
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from conftest import load_experiment
 
 
 @pytest.fixture(scope="module")
 def table1():
-  spec = importlib.util.spec_from_file_location(
-      "table1", os.path.join(ROOT, "experiments", "table1.py"))
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  return mod
+  return load_experiment("table1")
 
 
 def _sweep(d, algo, curves, episodes, per_eval=None):
