@@ -107,7 +107,8 @@ def train_naf(kind: str, sigma: float, updates: int, du: int = DU, hidden=(64, 6
 
   from jaxnaf import config as jcfg
   from jaxnaf import naf
-  from jaxnaf.replay import Transition
+  from jaxnaf.learner import minibatch_updates
+  from jaxnaf.replay import ReplayState, Transition
 
   task = types.SimpleNamespace(obs_size=DX, action_size=du,
                                action_low=-np.ones(du, np.float32),
@@ -123,19 +124,15 @@ def train_naf(kind: str, sigma: float, updates: int, du: int = DU, hidden=(64, 6
                     r=np.asarray(r, np.float32),
                     x_next=rng.uniform(-1, 1, (n, DX)).astype(np.float32),
                     terminal=np.asarray(term, np.float32), t=np.zeros(n, np.int32))
-  data = jax.tree.map(jnp.asarray, data)
+  replay = ReplayState(jax.tree.map(jnp.asarray, data), jnp.zeros((), jnp.int32),
+                       jnp.asarray(n, jnp.int32))  # full: minibatches uniform over all n
   x_test = jnp.asarray(rng.uniform(-1, 1, (1024, DX)), jnp.float32)
   zero_u = jnp.zeros((1024, du))
 
   @jax.jit
   def run(state, key):
-    def one(s, k):
-      idx = jax.random.randint(k, (cfg.batch_size,), 0, n)
-      s, _ = learner.update(s, jax.tree.map(lambda a: a[idx], data), hp)
-      return s, None
-
     def block(s, k):  # V after every block of updates
-      s, _ = jax.lax.scan(one, s, jax.random.split(k, updates // 20))
+      s, _ = minibatch_updates(learner, s, replay, k, hp, updates // 20, cfg.batch_size)
       mu = learner.policy(s, x_test)
       return s, (jnp.mean(learner.q(s, x_test, mu)), jnp.mean(jnp.abs(mu)),
                  jnp.mean(learner.q(s, x_test, zero_u)))

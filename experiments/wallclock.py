@@ -28,6 +28,8 @@ import subprocess
 import sys
 import time
 
+from jaxnaf import bench
+
 K32 = ["--num-envs", "32", "--updates-per-step", "8", "--batch-size", "128"]  # I = 8, batch 128
 SAC_RECIPE = ["--num-envs", "8", "--updates-per-step", "5", "--batch-size", "256",
               "--min-replay", "8192", "--hidden", "256,256", "--twin-q", "--obs-norm",
@@ -149,23 +151,6 @@ def done(where, name, minutes) -> bool:
   return CONFIGS[name][0] == "sac" or trained_minutes(where) >= 0.98 * minutes
 
 
-def machine() -> str:
-  """This CPU in a few words (env-steps/s compare only between runs on the same one)."""
-  info = {}
-  try:
-    with open("/proc/cpuinfo") as f:
-      for line in f:
-        k, _, v = line.partition(":")
-        info.setdefault(k.strip(), v.strip())
-  except OSError:
-    return "unknown"
-  flags = info.get("flags", "").split()
-  isa = ("amx" if "amx_bf16" in flags else "avx512" if "avx512f" in flags
-         else "avx2" if "avx2" in flags else "no avx2")
-  return (f"{info.get('model name', '?')} (family {info.get('cpu family', '?')} model "
-          f"{info.get('model', '?')}, {isa}), {os.cpu_count()} cores")
-
-
 def run_machine(where) -> str:
   """The machine a run's log names last ("machine: ..." at each launch), if any."""
   try:
@@ -181,7 +166,7 @@ def launch(env, name, seed, minutes, out):
   os.makedirs(os.path.dirname(where), exist_ok=True)
   make = peer_command if CONFIGS[name][0] == "sac" else ours_command
   log = open(where + ".log", "a")
-  log.write(f"machine: {machine()}\n")
+  log.write(f"machine: {bench.cpu_description()}\n")
   log.flush()
   return subprocess.Popen(make(env, name, seed, minutes, where), stdout=log,
                           stderr=subprocess.STDOUT)
@@ -357,9 +342,8 @@ def report(args, names, seeds) -> str:
   machines = {}
   for n in names:
     for s in seeds:
-      if os.path.exists(run_dir(args.out, args.env, n, s) + ".log"):
-        machines.setdefault(run_machine(run_dir(args.out, args.env, n, s)), []).append(
-            f"{n} seed {s}")
+      if os.path.exists((where := run_dir(args.out, args.env, n, s)) + ".log"):
+        machines.setdefault(run_machine(where), []).append(f"{n} seed {s}")
   where_ran = ["", "Machines:"] + [f"- {m}: {', '.join(runs)}" for m, runs in machines.items()]
   return "\n".join(rep.markdown_table(head, rows) + where_ran)
 

@@ -35,13 +35,35 @@ import sys
 import time
 
 
-def cpu_model() -> str:
-  """The CPU's model name (Linux; platform.processor() is empty there), or ""."""
+def _cpuinfo() -> dict:
+  """The first CPU's /proc/cpuinfo fields ({} where there is none)."""
+  info = {}
   try:
     with open("/proc/cpuinfo") as f:
-      return next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "")
+      for line in f:
+        k, _, v = line.partition(":")
+        info.setdefault(k.strip(), v.strip())
   except OSError:
-    return ""
+    pass
+  return info
+
+
+def cpu_model() -> str:
+  """The CPU's model name (Linux; platform.processor() is empty there), or ""."""
+  return _cpuinfo().get("model name", "")
+
+
+def cpu_description() -> str:
+  """The CPU in a few words: model name, family and model (which tell apart CPUs that share
+  a name, as EPYC generations do), its widest vector ISA, and the core count."""
+  info = _cpuinfo()
+  if not info:
+    return "unknown"
+  flags = info.get("flags", "").split()
+  isa = ("amx" if "amx_bf16" in flags else "avx512" if "avx512f" in flags
+         else "avx2" if "avx2" in flags else "no avx2")
+  return (f"{info.get('model name', '?')} (family {info.get('cpu family', '?')} model "
+          f"{info.get('model', '?')}, {isa}), {os.cpu_count()} cores")
 
 
 def machine(**extra) -> dict:
