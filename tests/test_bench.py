@@ -29,3 +29,10 @@ def test_worker_reports_the_update_profile(capsys):
   assert res["update_matmul_mflop"] * 1e6 == matmul
   assert matmul <= prof["xla_flop_per_update"] <= 3 * matmul, (matmul, prof)
   assert prof["xla_bytes_accessed_per_update"] > 0
+
+
+def test_worker_measures_the_precision_it_is_given(capsys):
+  assert bench.main(ARGS + ["--precision", "bf16"]) == 0
+  (line,) = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("JSON ")]
+  res = json.loads(line[5:])
+  assert res["config"]["precision"] == "bf16" and res["train_env_steps_per_s"] > 0

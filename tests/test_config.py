@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from jaxnaf import envs
-from jaxnaf.config import ALGOS, BACKENDS, EXPLORATIONS, HParams, TrainConfig
+from jaxnaf.config import ALGOS, BACKENDS, EXPLORATIONS, PRECISIONS, HParams, TrainConfig
 
 
 def test_defaults_validate():
@@ -114,7 +114,7 @@ def test_unknown_env_lists_valid_names():
 
 @pytest.mark.parametrize("field,choices,bad", [
     ("backend", BACKENDS, "cuda"), ("algo", ALGOS, "sac"),
-    ("exploration", EXPLORATIONS, "epsilon")])
+    ("exploration", EXPLORATIONS, "epsilon"), ("precision", PRECISIONS, "fp16")])
 def test_unknown_choice_lists_valid_choices(field, choices, bad):
   with pytest.raises(ValueError) as info:
     TrainConfig(**{field: bad}).validate()

@@ -322,6 +322,8 @@ def test_oversized_buffer_is_bad_input_and_leaves_nothing(tmp_path, capsys, capa
      "refit_episodes: 5 is not a multiple of num_envs 4"),
     (["--num-envs", "4", "--model", "fitted", "--env", "hopper", "--refit-episodes", "8"],
      "num_envs: Algorithm 2 with 4 envs needs fixed-length episodes"),
+    (["--precision", "f32,fp16"], "precision: expected f32 or bf16 (a comma list compares "
+     "them), got 'fp16'"),
 ])
 def test_bench_bad_input_is_one_line_exit_2(capsys, args, needle):
   assert bench.main(args) == 2

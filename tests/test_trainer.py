@@ -41,6 +41,10 @@ CONFIGS = {
                             batch_size=16, hidden=(32, 32), updates_per_step=2,
                             eval_episodes=2, exploration="pinv", pinv_start_step=30,
                             twin_q=True),
+    # The nets' hidden-layer matmuls on bf16 inputs (--precision bf16).
+    "naf_bf16": TrainConfig(env="inverted_pendulum", horizon=T, buffer_capacity=500,
+                            batch_size=16, hidden=(32, 32), updates_per_step=2,
+                            eval_episodes=2, precision="bf16"),
 }
 
 
@@ -130,6 +134,9 @@ PINNED = {
     # recorded when twin_q was added (two nets: each leaf sums over both)
     "naf_twin": [0.09450942278, 2.800454523, 0.02545460407, 0.7204093317, 49.94721745,
         194.0117290, 20.67112100, 573.5995069, 0.1382152587, 3.777366901, 130, 7, 18],
+    # recorded when --precision bf16 was added (within ~1% of "naf", the same test return)
+    "naf_bf16": [0.04444663972, 1.482224662, 0.003484987188, 0.5742000178, 29.74157423,
+        99.54070766, 11.05577420, 285.0781775, 0.06705613434, 1.855792264, 130, 7, 38],
 }
 
 

@@ -13,7 +13,8 @@ I * l fictional updates per step; updates/s then counts real and fictional updat
 Each figure is the median over `--repeats` timed calls after compilation.
 
 XLA's CPU threading is set before JAX starts (see `jaxnaf.runtime`); `--threads` picks it,
-so thread settings can be compared in one command: `--threads 1,2`.
+so thread settings can be compared in one command: `--threads 1,2`. `--precision f32,bf16`
+compares the nets' matmul precision the same way (each in its own process; sweeps too).
 
 `--sweep-sizes 1,4,16,64` measures sweeps instead (`jaxnaf.sweep`): for each size N, the
 compile time of the sweep's training step and the aggregate and per-member env-steps/s,
@@ -94,12 +95,27 @@ def num_envs(text: str) -> list[int]:
   return [int(k) for k in ks]
 
 
-def config(args, k: int | None = None):
-  """The measured TrainConfig with K = k envs (default: the first of --num-envs), validated:
-  bad input is one line before any worker starts."""
+def precisions(text: str) -> list[str]:
+  """--precision: one of config.PRECISIONS, or a comma list of them."""
+  from jaxnaf.cli import UsageError
+  from jaxnaf.config import PRECISIONS
+
+  out = text.split(",")
+  for v in out:
+    if v not in PRECISIONS:
+      raise UsageError(f"precision: expected {' or '.join(PRECISIONS)} (a comma list "
+                       f"compares them), got {v!r}")
+  return out
+
+
+def config(args, k: int | None = None, precision: str | None = None):
+  """The measured TrainConfig with K = k envs (default: the first of --num-envs) and the
+  given precision (default: the first of --precision), validated: bad input is one line
+  before any worker starts."""
   from jaxnaf.config import TrainConfig
 
   return TrainConfig(env=args.env, backend=args.backend, algo=args.algo, horizon=args.horizon,
+                     precision=precision or precisions(args.precision)[0],
                      buffer_capacity=args.buffer, batch_size=args.batch_size,
                      updates_per_step=args.updates_per_step, shared_trunk=args.shared_trunk,
                      num_envs=num_envs(args.num_envs)[0] if k is None else k,
@@ -142,7 +158,8 @@ def _measure(args) -> dict:
                                                   "num_envs", "batch_size",
                                                   "updates_per_step",
                                                   "shared_trunk", "hidden", "model",
-                                                  "rollout_length", "refit_episodes")},
+                                                  "rollout_length", "refit_episodes",
+                                                  "precision")},
          "steps_per_chunk": tr.steps_per_chunk}
 
   def timed(fn, *a):
@@ -208,16 +225,20 @@ def _measure(args) -> dict:
   out["update_profile"] = update_profile(tr, state, cfg, hp, timed, n_upd)
 
   # The FLOP ceiling: matmul FLOPs of one update (forward, backward, target V) against
-  # this process's measured matmul rate at the same sizes.
+  # this process's measured matmul rate at the same sizes (and the nets' precision).
   flops = update_matmul_flops(cfg, task)
   out["update_matmul_mflop"] = flops / 1e6
   h = cfg.hidden[-1]
   a = jnp.ones((cfg.batch_size, h))
   w = jnp.ones((h, h)) / h
 
+  dt = cfg.dot_dtype or jnp.float32  # at the nets' matmul precision, accumulated in f32
+
   @jax.jit
   def mm_chain(a):
-    return jax.lax.scan(lambda c, _: (c @ w, ()), a, None, length=2000)[0]
+    def f(c, _):
+      return jnp.matmul(c.astype(dt), w.astype(dt), preferred_element_type=jnp.float32), ()
+    return jax.lax.scan(f, a, None, length=2000)[0]
   jax.block_until_ready(mm_chain(a))
   out["matmul_gflop_per_s"] = 2 * cfg.batch_size * h * h * 2000 / timed(mm_chain, a) / 1e9
   out["flop_ceiling_env_steps_per_s"] = (out["matmul_gflop_per_s"] * 1e9 / flops
@@ -259,7 +280,8 @@ def update_profile(tr, state, cfg, hp, timed, n: int) -> dict:
   def forward(ls, k):
     b = replay.sample(buffer, k, cfg.batch_size)
     if cfg.algo == "naf":  # the target is V'(x') alone
-      target = networks.naf_value(ls.target_params, ls.target_stats, b.x_next)
+      target = networks.naf_value(ls.target_params, ls.target_stats, b.x_next,
+                                  dot_dtype=cfg.dot_dtype)
     else:  # Q'(x', mu'(x'))
       t = ls._replace(params=ls.target_params, stats=ls.target_stats)
       target = lr.q(t, b.x_next, lr.policy(t, b.x_next))
@@ -414,24 +436,27 @@ def _sweep_main(args, argv) -> int:
   sizes = [int(v) for v in args.sweep_sizes.split(",")]
   compare = [int(v) for v in args.compare_sizes.split(",")]
   results = []
-  for i, name in enumerate(layouts):
+  precs = precisions(args.precision)
+  for (j, prec), (i, name) in [(p, n) for p in enumerate(precs) for n in enumerate(layouts)]:
     devices, threads, member_batch = LAYOUTS[name]
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
                         f" --xla_force_host_platform_device_count={devices}").strip()
-    use = sizes if i == 0 else compare
+    use = sizes if i == 0 and j == 0 else compare
     cmd = [sys.executable, "-m", "jaxnaf.bench", *argv, "--worker", "--threads", threads,
-           "--sweep-sizes", ",".join(map(str, use)), "--member-batch", member_batch]
-    print(f"layout {name} ({devices} device(s), threads {threads}): sizes {use}", flush=True)
+           "--sweep-sizes", ",".join(map(str, use)), "--member-batch", member_batch,
+           "--precision", prec]
+    print(f"layout {name} ({devices} device(s), threads {threads}), {prec}: sizes {use}",
+          flush=True)
     proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=env)
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("JSON ")]
     if proc.returncode or not line:
       return proc.returncode or 1
     for r in json.loads(line[-1][5:]):
-      r.update(layout=name, forced_devices=devices, threads=threads)
+      r.update(layout=name, forced_devices=devices, threads=threads, precision=prec)
       results.append(r)
-  by = {(r["layout"], r["members"]): r for r in results}
-  base = by.get(("pin1", 1)) or by.get((layouts[0], 1))
+  by = {(r["layout"], r["members"], r["precision"]): r for r in results}
+  base = by.get(("pin1", 1, precs[0])) or by.get((layouts[0], 1, precs[0]))
   summary = {}
   if base:
     flops = base.get("update_flops") or next(
@@ -440,7 +465,7 @@ def _sweep_main(args, argv) -> int:
                "one_member_env_steps_per_s": base["aggregate_env_steps_per_s"],
                "update_flops": flops,
                "flops_per_env_step": flops * args.updates_per_step}
-    for (name, n), r in by.items():
+    for r in by.values():
       r["ratio_to_one_member"] = r["aggregate_env_steps_per_s"] / base[
           "aggregate_env_steps_per_s"]
   report = {
@@ -453,7 +478,8 @@ def _sweep_main(args, argv) -> int:
       "summary": summary, "sweep_results": results}
   print(json.dumps(summary, indent=2))
   for r in results:
-    print(f"{r['layout']:8s} N={r['members']:3d}: {r['aggregate_env_steps_per_s']:7.0f} "
+    print(f"{r['layout']:8s} {r['precision']:4s} N={r['members']:4d}: "
+          f"{r['aggregate_env_steps_per_s']:7.0f} "
           f"aggregate, {r['per_member_env_steps_per_s']:6.1f} per member, compile "
           f"{r['compile_s']:.1f} s, x{r.get('ratio_to_one_member', float('nan')):.2f}")
   write_report(args.out, report)
@@ -484,6 +510,9 @@ def main(argv=None) -> int:
   p.add_argument("--buffer", type=int, default=1_000_000)
   p.add_argument("--updates", type=int, default=1000, help="updates per timed update scan")
   p.add_argument("--repeats", type=int, default=3)
+  p.add_argument("--precision", default="f32",
+                 help="the nets' matmul inputs, f32 or bf16 (f32 accumulation); a comma list "
+                      "(f32,bf16) measures each in its own process")
   p.add_argument("--threads", default="auto",
                  help="XLA CPU threading to compare, comma-separated: auto, 1, 2 (see "
                       "jaxnaf.runtime); each runs in its own process")
@@ -502,9 +531,10 @@ def main(argv=None) -> int:
   p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
   try:
     args = p.parse_args(argv)
-    ks = num_envs(args.num_envs)
+    ks, precs = num_envs(args.num_envs), precisions(args.precision)
     for k in ks:
-      config(args, k)
+      for prec in precs:
+        config(args, k, prec)
   except (ValueError, UsageError) as e:
     print(f"jaxnaf-bench: error: {e}", file=sys.stderr)
     return 2
@@ -530,10 +560,11 @@ def main(argv=None) -> int:
     return 0
 
   results = []
-  for threads, k in [(t, k) for k in ks for t in args.threads.split(",")]:
+  for threads, k, prec in [(t, k, p) for k in ks for p in precs
+                           for t in args.threads.split(",")]:
     # Later options win in argparse: the worker sees this one setting of each.
     cmd = [sys.executable, "-m", "jaxnaf.bench", "--worker", *argv, "--threads", threads,
-           "--num-envs", str(k)]
+           "--num-envs", str(k), "--precision", prec]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("JSON ")]
     if proc.returncode or not line:
@@ -541,7 +572,7 @@ def main(argv=None) -> int:
       return proc.returncode or 1
     res = json.loads(line[-1][5:])
     results.append(res)
-    print(f"threads={threads} K={k}: train {res['train_env_steps_per_s']:.0f} env-steps/s "
+    print(f"threads={threads} K={k} {prec}: train {res['train_env_steps_per_s']:.0f} env-steps/s "
           f"({res['train_updates_per_s']:.0f} updates/s), env {res['env_steps_per_s']:.0f} "
           f"steps/s, update alone {res['updates_per_s']:.0f}/s, compile "
           f"{res['compile_s']:.1f} s; FLOP ceiling {res['flop_ceiling_env_steps_per_s']:.0f} "

@@ -21,6 +21,7 @@ EXPLORATIONS = ("gaussian", "ou", "pinv", "boltzmann")
 BACKENDS = ("mjx", "generalized", "positional", "spring")
 MODELS = ("none", "fitted", "true", "nn")
 PRIORS = ("pooled", "gmm")
+PRECISIONS = ("f32", "bf16")
 # A run's test episodes draw from PRNGKey(seed + EVAL_KEY_OFFSET), a stream its training
 # never touches. Seeds are int32 (x64 off): a larger one would alias a smaller seed's run.
 EVAL_KEY_OFFSET = 1_000_003
@@ -62,6 +63,9 @@ class TrainConfig:
   # soft value of the quadratic Q at temperature alpha (naf.soft_value); 0 = the paper's NAF.
   alpha: float = 0.0
   l_diag_bound: float = 5.0  # |pre-activation| of L's diagonal before exp (overflow guard)
+  # The Q nets' (DDPG: actor's and critic's) hidden-layer matmul inputs: f32, or bf16 with
+  # f32 accumulation (networks.dense); parameters, Adam, targets, heads, loss stay f32.
+  precision: str = "f32"
   # Model-based acceleration (Algorithm 2): imagination rollouts under a model.
   model: str = "none"  # none | fitted (time-varying linear) | true (simulator) | nn
   rollout_length: int = 10  # l: steps per imagination rollout
@@ -99,6 +103,8 @@ class TrainConfig:
       bad("backend", f"unknown backend {self.backend!r}; valid: {', '.join(BACKENDS)}")
     if self.algo not in ALGOS:
       bad("algo", f"unknown algorithm {self.algo!r}; valid: {', '.join(ALGOS)}")
+    if self.precision not in PRECISIONS:
+      bad("precision", f"unknown precision {self.precision!r}; valid: {', '.join(PRECISIONS)}")
     if self.exploration not in EXPLORATIONS:
       bad("exploration",
           f"unknown exploration {self.exploration!r}; valid: {', '.join(EXPLORATIONS)}")
@@ -195,6 +201,11 @@ class TrainConfig:
     if self.shared_trunk and self.algo != "naf":
       bad("shared_trunk", "applies to NAF's V, mu and L heads only")
     return self
+
+  @property
+  def dot_dtype(self):
+    """The nets' matmul input dtype: None (f32 throughout) or jnp.bfloat16."""
+    return jnp.bfloat16 if self.precision == "bf16" else None
 
   @property
   def chunk_episodes(self) -> int:

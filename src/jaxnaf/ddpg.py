@@ -10,6 +10,8 @@ min(Q'_1, Q'_2)(x', mu'(x')), and the actor ascends the first.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -32,6 +34,9 @@ from jaxnaf.learner import (
 def make(cfg, task) -> Learner:
   bounds = (jnp.asarray(task.action_low), jnp.asarray(task.action_high))
   bn = cfg.batch_norm
+  # --precision: the trunks' matmul inputs (bf16) or f32 throughout (dot_dtype None).
+  actor_apply = functools.partial(networks.ddpg_actor, dot_dtype=cfg.dot_dtype)
+  critic_apply = functools.partial(networks.ddpg_critic, dot_dtype=cfg.dot_dtype)
 
   def acting(params, stats):
     """(params, stats) with the critic the actor ascends: the first of a twin pair."""
@@ -53,11 +58,11 @@ def make(cfg, task) -> Learner:
 
   def one_critic(critic, c_stats, x, u, train):
     """Q(x, u): [B] under one critic's params and stats, with its new stats."""
-    return networks.ddpg_critic({"critic": critic}, {"critic": c_stats} if bn else {}, x, u,
+    return critic_apply({"critic": critic}, {"critic": c_stats} if bn else {}, x, u,
                                 train)
 
   def critic_loss(critic, params, stats, target_params, target_stats, batch, hp):
-    mu_next, _ = networks.ddpg_actor(target_params, target_stats, batch.x_next, False, bounds)
+    mu_next, _ = actor_apply(target_params, target_stats, batch.x_next, False, bounds)
     t_stats = target_stats.get("critic", {})
     c_stats = stats.get("critic", {})
     if cfg.twin_q:
@@ -81,9 +86,9 @@ def make(cfg, task) -> Learner:
 
   def actor_loss(actor, params, stats, x, hp):
     params, stats = acting(params, stats)
-    (mu, pre), a_stats = networks.ddpg_actor({**params, "actor": actor}, stats, x, bn, bounds,
+    (mu, pre), a_stats = actor_apply({**params, "actor": actor}, stats, x, bn, bounds,
                                              with_pre=True)
-    q, _ = networks.ddpg_critic(params, stats, x, mu, False)
+    q, _ = critic_apply(params, stats, x, mu, False)
     return -jnp.mean(q) + hp.mu_reg * jnp.mean(pre**2), a_stats
 
   def update(state: LearnerState, batch, hp) -> tuple[LearnerState, dict]:
@@ -109,9 +114,9 @@ def make(cfg, task) -> Learner:
                                        state.target_stats))
 
   def policy(state: LearnerState, x: jax.Array) -> jax.Array:
-    return networks.ddpg_actor(state.params, state.stats, x, False, bounds)[0]
+    return actor_apply(state.params, state.stats, x, False, bounds)[0]
 
   def q(state: LearnerState, x, u):
-    return networks.ddpg_critic(*acting(state.params, state.stats), x, u, False)[0]
+    return critic_apply(*acting(state.params, state.stats), x, u, False)[0]
 
   return Learner(init=init, update=update, policy=policy, policy_and_l=None, q=q)

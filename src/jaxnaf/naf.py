@@ -13,6 +13,8 @@ own (exploration 'boltzmann', clipped to the box).
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -67,10 +69,13 @@ def make(cfg, task) -> Learner:
   bounds = (jnp.asarray(task.action_low), jnp.asarray(task.action_high))
   log_volume = jnp.sum(jnp.log(bounds[1] - bounds[0]))  # of the action box (soft values)
   bn = cfg.batch_norm
+  # --precision: the trunks' matmul inputs (bf16) or f32 throughout (dot_dtype None).
+  apply = functools.partial(networks.naf_apply, dot_dtype=cfg.dot_dtype)
+  value = functools.partial(networks.naf_value, dot_dtype=cfg.dot_dtype)
 
   def heads(params, stats, x, train):
     # The acting net: the first of a twin pair.
-    return networks.naf_apply(first_net(params, cfg.twin_q), first_net(stats, cfg.twin_q), x,
+    return apply(first_net(params, cfg.twin_q), first_net(stats, cfg.twin_q), x,
                               train, bounds, cfg.l_diag_bound)
 
   def init(key) -> LearnerState:
@@ -88,8 +93,8 @@ def make(cfg, task) -> Learner:
 
   def net_loss(params, stats, batch, y, hp):
     """One Q net's objective against the targets y: [B]."""
-    (v, mu, l_mat, pre), stats = networks.naf_apply(params, stats, batch.x, bn, bounds,
-                                                    cfg.l_diag_bound, with_pre=True)
+    (v, mu, l_mat, pre), stats = apply(params, stats, batch.x, bn, bounds, cfg.l_diag_bound,
+                                       with_pre=True)
     q = v + advantage(mu, l_mat, batch.u)
     loss = jnp.mean((y - q) ** 2)  # the paper's loss, reported as 'loss'
     # mu_reg keeps tanh(pre) out of saturation, where dmu/dpre ~ 0 and mu cannot return.
@@ -101,8 +106,8 @@ def make(cfg, task) -> Learner:
   def target_value(params, stats, x):
     """V'(x) of one target net: [B]; the soft value at temperature alpha if alpha > 0."""
     if cfg.alpha == 0:
-      return networks.naf_value(params, stats, x)
-    (v, _, l_mat), _ = networks.naf_apply(params, stats, x, False, bounds, cfg.l_diag_bound)
+      return value(params, stats, x)
+    (v, _, l_mat), _ = apply(params, stats, x, False, bounds, cfg.l_diag_bound)
     return soft_value(v, l_mat, cfg.alpha, log_volume)
 
   def loss_fn(params, stats, target_params, target_stats, batch, hp):

@@ -41,9 +41,15 @@ def _rows(v: jax.Array, x: jax.Array) -> jax.Array:
   return jnp.reshape(v, (1,) * (jnp.ndim(x) - jnp.ndim(v)) + jnp.shape(v))
 
 
-def dense(p: dict, x: jax.Array) -> jax.Array:
-  """x: [..., n_in] -> [..., n_out]."""
-  return x @ p["w"] + _rows(p["b"], x)
+def dense(p: dict, x: jax.Array, dot_dtype=None) -> jax.Array:
+  """x: [..., n_in] -> [..., n_out], f32. `dot_dtype` (bf16): x and w enter the matmul in
+  it and the products accumulate in f32 (`preferred_element_type`); w stays f32 (the
+  master copy Adam updates), and the bias and all that follows are f32."""
+  if dot_dtype is None:
+    return x @ p["w"] + _rows(p["b"], x)
+  y = jnp.matmul(x.astype(dot_dtype), p["w"].astype(dot_dtype),
+                 preferred_element_type=jnp.float32)
+  return y + _rows(p["b"], y)
 
 
 def bn_init(n: int) -> tuple[dict, dict]:
@@ -81,8 +87,9 @@ def trunk_init(key, n_in: int, hidden: tuple[int, ...], batch_norm_on: bool):
   return params, stats
 
 
-def trunk_apply(params, stats, x: jax.Array, train: bool, extra=None):
-  """x: [B, n_in] -> h: [B, hidden[-1]]. `extra` [B, k] joins the second layer's input."""
+def trunk_apply(params, stats, x: jax.Array, train: bool, extra=None, dot_dtype=None):
+  """x: [B, n_in] -> h: [B, hidden[-1]]. `extra` [B, k] joins the second layer's input.
+  `dot_dtype`: the layers' matmul inputs (see `dense`)."""
   new_bn = []
   h = x
   for i, layer in enumerate(params["layers"]):
@@ -91,7 +98,7 @@ def trunk_apply(params, stats, x: jax.Array, train: bool, extra=None):
       new_bn.append(s)
     if i == 1 and extra is not None:
       h = jnp.concatenate([h, extra], -1)
-    h = jax.nn.relu(dense(layer, h))
+    h = jax.nn.relu(dense(layer, h, dot_dtype))
   return h, ({"bn": new_bn} if new_bn else {})
 
 
@@ -120,22 +127,25 @@ def naf_init(key, obs_size: int, action_size: int, hidden, batch_norm_on: bool,
   return params, stats
 
 
-def _trunks(params, stats, x, train):
+def _trunks(params, stats, x, train, dot_dtype=None):
   """-> h: [n_trunks, B, H] (vmap over the stacked trunks), new stats."""
   s = stats.get("trunk", {})
-  h, s_new = jax.vmap(trunk_apply, in_axes=(0, 0, None, None))(params["trunk"], s, x, train)
+  h, s_new = jax.vmap(lambda p, s: trunk_apply(p, s, x, train, dot_dtype=dot_dtype))(
+      params["trunk"], s)
   return h, ({"trunk": s_new} if stats else {})
 
 
 def naf_apply(params, stats, x: jax.Array, train: bool, bounds, l_diag_bound: float,
-              with_pre: bool = False):
+              with_pre: bool = False, dot_dtype=None):
   """x: [B, dx] -> (V: [B], mu: [B, du], L: [B, du, du] lower-triangular), new stats.
 
   mu = tanh scaled to the action bounds (low, high: [du]); L's diagonal is exp of a
   pre-activation bounded smoothly to (-l_diag_bound, l_diag_bound), so P = L L^T stays
   finite and positive definite. `with_pre` appends mu's pre-tanh activation [B, du].
+  `dot_dtype` (bf16) applies to the trunks' matmuls; the V, mu and L heads stay f32, so
+  L's entries (exponentiated on the diagonal) and P carry no bf16 rounding.
   """
-  h, stats = _trunks(params, stats, x, train)
+  h, stats = _trunks(params, stats, x, train, dot_dtype)
   h_v, h_mu, h_l = (h[0], h[0], h[0]) if h.shape[0] == 1 else (h[0], h[1], h[2])
   v = dense(params["v"], h_v)[:, 0]
   pre = dense(params["mu"], h_mu)
@@ -144,11 +154,12 @@ def naf_apply(params, stats, x: jax.Array, train: bool, bounds, l_diag_bound: fl
   return ((v, mu, l_mat, pre) if with_pre else (v, mu, l_mat)), stats
 
 
-def naf_value(params, stats, x: jax.Array, bn_train: bool = False) -> jax.Array:
+def naf_value(params, stats, x: jax.Array, bn_train: bool = False,
+              dot_dtype=None) -> jax.Array:
   """V(x): [B] alone (the target needs only V: skips the mu and L trunks)."""
   p1 = jax.tree.map(lambda a: a[0], params["trunk"])
   s1 = jax.tree.map(lambda a: a[0], stats["trunk"]) if stats else {}
-  h, _ = trunk_apply(p1, s1, x, bn_train)
+  h, _ = trunk_apply(p1, s1, x, bn_train, dot_dtype=dot_dtype)
   return dense(params["v"], h)[:, 0]
 
 
@@ -191,14 +202,19 @@ def ddpg_init(key, obs_size: int, action_size: int, hidden, batch_norm_on: bool)
   return params, stats
 
 
-def ddpg_actor(params, stats, x, train: bool, bounds, with_pre: bool = False):
-  """x: [B, dx] -> mu: [B, du] (and its pre-tanh activation if with_pre), new stats."""
-  h, s = trunk_apply(params["actor"]["trunk"], stats.get("actor", {}), x, train)
+def ddpg_actor(params, stats, x, train: bool, bounds, with_pre: bool = False,
+               dot_dtype=None):
+  """x: [B, dx] -> mu: [B, du] (and its pre-tanh activation if with_pre), new stats.
+  `dot_dtype` (bf16): the trunk's matmuls; the output layer stays f32."""
+  h, s = trunk_apply(params["actor"]["trunk"], stats.get("actor", {}), x, train,
+                     dot_dtype=dot_dtype)
   pre = dense(params["actor"]["out"], h)
   return ((squash(pre, bounds), pre) if with_pre else squash(pre, bounds)), s
 
 
-def ddpg_critic(params, stats, x, u, train: bool):
-  """x: [B, dx], u: [B, du] -> Q: [B], new critic stats. u enters at the second layer."""
-  h, s = trunk_apply(params["critic"]["trunk"], stats.get("critic", {}), x, train, extra=u)
+def ddpg_critic(params, stats, x, u, train: bool, dot_dtype=None):
+  """x: [B, dx], u: [B, du] -> Q: [B], new critic stats. u enters at the second layer.
+  `dot_dtype` (bf16): the trunk's matmuls; the output layer stays f32."""
+  h, s = trunk_apply(params["critic"]["trunk"], stats.get("critic", {}), x, train, extra=u,
+                     dot_dtype=dot_dtype)
   return dense(params["critic"]["out"], h)[:, 0], s

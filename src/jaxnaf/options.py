@@ -14,7 +14,16 @@ import argparse
 import dataclasses
 from typing import NamedTuple
 
-from jaxnaf.config import ALGOS, BACKENDS, EXPLORATIONS, MODELS, PRIORS, HParams, TrainConfig
+from jaxnaf.config import (
+  ALGOS,
+  BACKENDS,
+  EXPLORATIONS,
+  MODELS,
+  PRECISIONS,
+  PRIORS,
+  HParams,
+  TrainConfig,
+)
 
 
 class Option(NamedTuple):
@@ -64,6 +73,10 @@ OPTIONS: dict[str, Option] = {
                     "targets r + gamma V_soft(x'), V_soft = alpha log int exp(Q(x', u) / "
                     "alpha) du = V + alpha/2 (du log(2 pi alpha) - log det P) (0 = the "
                     "paper's NAF)"),
+    "precision": Option("matmul inputs of the nets' hidden layers: f32, or bf16 with f32 "
+                        "accumulation (parameters, Adam, targets, the V / mu / L heads and "
+                        "the loss stay f32; dynamics models and iLQG are f32 either way)",
+                        PRECISIONS),
     "l_diag_bound": Option("NAF: bound on L's diagonal pre-activation before exp"),
     "model": Option("model-based acceleration (Algorithm 2): imagination rollouts under the "
                     "fitted time-varying linear-Gaussian model, the true simulator, or a "
