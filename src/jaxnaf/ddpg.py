@@ -58,8 +58,7 @@ def make(cfg, task) -> Learner:
 
   def one_critic(critic, c_stats, x, u, train):
     """Q(x, u): [B] under one critic's params and stats, with its new stats."""
-    return critic_apply({"critic": critic}, {"critic": c_stats} if bn else {}, x, u,
-                                train)
+    return critic_apply({"critic": critic}, {"critic": c_stats} if bn else {}, x, u, train)
 
   def critic_loss(critic, params, stats, target_params, target_stats, batch, hp):
     mu_next, _ = actor_apply(target_params, target_stats, batch.x_next, False, bounds)
@@ -87,7 +86,7 @@ def make(cfg, task) -> Learner:
   def actor_loss(actor, params, stats, x, hp):
     params, stats = acting(params, stats)
     (mu, pre), a_stats = actor_apply({**params, "actor": actor}, stats, x, bn, bounds,
-                                             with_pre=True)
+                                     with_pre=True)
     q, _ = critic_apply(params, stats, x, mu, False)
     return -jnp.mean(q) + hp.mu_reg * jnp.mean(pre**2), a_stats
 

@@ -75,8 +75,8 @@ def make(cfg, task) -> Learner:
 
   def heads(params, stats, x, train):
     # The acting net: the first of a twin pair.
-    return apply(first_net(params, cfg.twin_q), first_net(stats, cfg.twin_q), x,
-                              train, bounds, cfg.l_diag_bound)
+    return apply(first_net(params, cfg.twin_q), first_net(stats, cfg.twin_q), x, train,
+                 bounds, cfg.l_diag_bound)
 
   def init(key) -> LearnerState:
     def one(k):
