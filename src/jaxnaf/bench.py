@@ -144,7 +144,6 @@ def _train_laps(step, state, cfg, n: int):
 
 def _measure(args) -> dict:
   import jax
-  import jax.numpy as jnp
   import numpy as np
 
   from jaxnaf import compile_cache, replay, trainer
@@ -228,11 +227,22 @@ def _measure(args) -> dict:
   # this process's measured matmul rate at the same sizes (and the nets' precision).
   flops = update_matmul_flops(cfg, task)
   out["update_matmul_mflop"] = flops / 1e6
+  out["matmul_gflop_per_s"] = matmul_gflop_per_s(cfg, timed)
+  out["flop_ceiling_env_steps_per_s"] = (out["matmul_gflop_per_s"] * 1e9 / flops
+                                         / cfg.updates_per_step)
+  return out
+
+
+def matmul_gflop_per_s(cfg, timed) -> float:
+  """This process's matmul rate at the nets' sizes and precision: a chain of 2,000
+  [batch, H] x [H, H] products (inputs at the nets' dot dtype, accumulated in f32)."""
+  import jax
+  import jax.numpy as jnp
+
   h = cfg.hidden[-1]
   a = jnp.ones((cfg.batch_size, h))
   w = jnp.ones((h, h)) / h
-
-  dt = cfg.dot_dtype or jnp.float32  # at the nets' matmul precision, accumulated in f32
+  dt = cfg.dot_dtype or jnp.float32
 
   @jax.jit
   def mm_chain(a):
@@ -240,10 +250,7 @@ def _measure(args) -> dict:
       return jnp.matmul(c.astype(dt), w.astype(dt), preferred_element_type=jnp.float32), ()
     return jax.lax.scan(f, a, None, length=2000)[0]
   jax.block_until_ready(mm_chain(a))
-  out["matmul_gflop_per_s"] = 2 * cfg.batch_size * h * h * 2000 / timed(mm_chain, a) / 1e9
-  out["flop_ceiling_env_steps_per_s"] = (out["matmul_gflop_per_s"] * 1e9 / flops
-                                         / cfg.updates_per_step)
-  return out
+  return 2 * cfg.batch_size * h * h * 2000 / timed(mm_chain, a) / 1e9
 
 
 def update_profile(tr, state, cfg, hp, timed, n: int) -> dict:
@@ -486,6 +493,22 @@ def _sweep_main(args, argv) -> int:
   return 0
 
 
+def _print_result(res: dict, label: str) -> None:
+  """One worker's figures, two lines."""
+  print(f"{label}: train {res['train_env_steps_per_s']:.0f} env-steps/s "
+        f"({res['train_updates_per_s']:.0f} updates/s), env {res['env_steps_per_s']:.0f} "
+        f"steps/s, update alone {res['updates_per_s']:.0f}/s, compile "
+        f"{res['compile_s']:.1f} s; FLOP ceiling {res['flop_ceiling_env_steps_per_s']:.0f} "
+        f"env-steps/s ({res['update_matmul_mflop']:.0f} MFLOP/update at "
+        f"{res['matmul_gflop_per_s']:.0f} GFLOP/s)", flush=True)
+  prof = res["update_profile"]
+  print("  one update, us: " + ", ".join(
+      f"{k[:-3]} {prof[k]:.0f}" for k in ("sample_us", "forward_us", "backward_us",
+                                          "optimiser_us", "update_us"))
+      + f"; XLA counts {prof['xla_flop_per_update'] / 1e6:.2f} MFLOP, "
+        f"{prof['xla_bytes_accessed_per_update'] / 1e6:.1f} MB accessed", flush=True)
+
+
 def main(argv=None) -> int:
   from jaxnaf.cli import Parser, UsageError
 
@@ -572,18 +595,7 @@ def main(argv=None) -> int:
       return proc.returncode or 1
     res = json.loads(line[-1][5:])
     results.append(res)
-    print(f"threads={threads} K={k} {prec}: train {res['train_env_steps_per_s']:.0f} env-steps/s "
-          f"({res['train_updates_per_s']:.0f} updates/s), env {res['env_steps_per_s']:.0f} "
-          f"steps/s, update alone {res['updates_per_s']:.0f}/s, compile "
-          f"{res['compile_s']:.1f} s; FLOP ceiling {res['flop_ceiling_env_steps_per_s']:.0f} "
-          f"env-steps/s ({res['update_matmul_mflop']:.0f} MFLOP/update at "
-          f"{res['matmul_gflop_per_s']:.0f} GFLOP/s)", flush=True)
-    prof = res["update_profile"]
-    print("  one update, us: " + ", ".join(
-        f"{k[:-3]} {prof[k]:.0f}" for k in ("sample_us", "forward_us", "backward_us",
-                                            "optimiser_us", "update_us"))
-        + f"; XLA counts {prof['xla_flop_per_update'] / 1e6:.2f} MFLOP, "
-          f"{prof['xla_bytes_accessed_per_update'] / 1e6:.1f} MB accessed", flush=True)
+    _print_result(res, f"threads={threads} K={k} {prec}")
 
   import jax
   report = {

@@ -155,6 +155,22 @@ class TrainConfig:
       bad("min_replay", f"{self.min_replay} is below batch_size {self.batch_size}")
     if not (0 < self.l_diag_bound <= 40) or not math.isfinite(self.l_diag_bound):
       bad("l_diag_bound", f"must be in (0, 40] so exp() stays finite, got {self.l_diag_bound}")
+    self._validate_model(bad)
+    if not (0.0 <= self.ilqg_mix <= 1.0):
+      bad("ilqg_mix", f"is a probability, in [0, 1]; got {self.ilqg_mix}")
+    if self.ilqg_mix > 0 and self.model == "none":
+      bad("ilqg_mix", "iLQG plans on a model of the dynamics: needs --model fitted, true "
+          "or nn")
+    if not (self.kl_step > 0 and math.isfinite(self.kl_step)):
+      bad("kl_step", f"must be finite and > 0, got {self.kl_step}")
+    if self.shared_trunk and self.algo != "naf":
+      bad("shared_trunk", "applies to NAF's V, mu and L heads only")
+    return self
+
+  def _validate_model(self, bad) -> None:
+    """validate's model-based fields (Algorithm 2): `bad(field, why)` raises."""
+    from jaxnaf import envs
+
     if self.model not in MODELS:
       bad("model", f"unknown model {self.model!r}; valid: {', '.join(MODELS)}")
     if self.model != "none" and self.env not in envs.model_names():
@@ -191,16 +207,6 @@ class TrainConfig:
         bad("prior_clusters", f"must be >= 0 (0 = GPS's rule), got {self.prior_clusters}")
       if not self.model_hidden or any(h < 1 for h in self.model_hidden):
         bad("model_hidden", f"needs positive layer widths, got {self.model_hidden}")
-    if not (0.0 <= self.ilqg_mix <= 1.0):
-      bad("ilqg_mix", f"is a probability, in [0, 1]; got {self.ilqg_mix}")
-    if self.ilqg_mix > 0 and self.model == "none":
-      bad("ilqg_mix", "iLQG plans on a model of the dynamics: needs --model fitted, true "
-          "or nn")
-    if not (self.kl_step > 0 and math.isfinite(self.kl_step)):
-      bad("kl_step", f"must be finite and > 0, got {self.kl_step}")
-    if self.shared_trunk and self.algo != "naf":
-      bad("shared_trunk", "applies to NAF's V, mu and L heads only")
-    return self
 
   @property
   def dot_dtype(self):
