@@ -108,13 +108,100 @@ def load(dirs, budget: float | None = None):
       eps, y = aligned_curve([runs[s] for s in seeds])  # [K], [K, seeds]
       b, bh = mean_ci([m[0] for m in per_seed])
       at, ath = mean_ci([m[1] for m in per_seed])
+      final = [runs[s][-1][1] for s in seeds]  # each seed's last test within the cut
       algo = algo_of[prog]
       if algo not in out or b > out[algo]["best_mean"]:
         out[algo] = dict(lr=float(rows[0]["lr"]), noise_scale=float(rows[0]["noise_scale"]),
                          seeds=len(seeds), best_mean=b, best_ci95=bh, eps_mean=at,
                          eps_ci95=ath, curve=(np.asarray(eps), y), command=meta["command"],
-                         planned=meta["episodes"])
+                         planned=meta["episodes"], per_seed_best=[m[0] for m in per_seed],
+                         per_seed_eps=[m[1] for m in per_seed], per_seed_final=final,
+                         final_mean=mean_ci(final), throughput=throughput(meta, prog))
   return out, span
+
+
+def throughput(meta, program) -> dict | None:
+  """What the sweep's program achieved, from its sweep.json: aggregate env-steps/s over
+  its members, wall seconds of training, members, devices (None where not recorded)."""
+  for p in meta.get("programs", []):
+    if p.get("program") == program and "aggregate_env_steps_per_s" in p:
+      return dict(env_steps_per_s=p["aggregate_env_steps_per_s"], wall_s=p.get("wall_s"),
+                  members=p.get("members"), devices=p.get("devices"),
+                  time_limited=bool(p.get("stopped_at_time_limit")))
+  return None
+
+
+def verdict(d, n) -> str:
+  """Who has the higher mean best test return, and whether that is resolved: a winner is
+  named only where the 95% intervals do not overlap (nan intervals, one seed, never
+  overlap-test and are said to be single-seed)."""
+  winner = who_wins(d["best_mean"], n["best_mean"])
+  if winner.startswith("tie"):
+    return winner
+  seeds = min(d["seeds"], n["seeds"])
+  if seeds < 2:
+    return f"{winner} (1 seed: no interval)"
+  if abs(d["best_mean"] - n["best_mean"]) < d["best_ci95"] + n["best_ci95"]:
+    return f"not resolved at {seeds} seeds ({winner} ahead, CIs overlap)"
+  return winner
+
+
+def per_seed_section(tasks, loaded) -> list[str]:
+  """Per task and algorithm (its chosen setting): best and final test return per seed, the
+  mean final return (how far runs drift from their bests), episodes to within 5%, and the
+  throughput its sweep achieved."""
+  from jaxnaf.report import markdown_table
+
+  def nums(xs):
+    return ", ".join(f"{x:.3g}" if abs(x) < 1000 else f"{x:.0f}" for x in xs)
+
+  lines = ["## Per seed", ""]
+  head = ["task, algorithm", "best test return per seed", "final test return per seed",
+          "final mean ± 95% CI", "episodes to within 5% per seed", "sweep throughput"]
+  rows = []
+  for t in tasks:
+    for algo, r in sorted(loaded[t][0].items()):
+      fm, fh = r["final_mean"]
+      tp = r["throughput"]
+      speed = "-" if tp is None else (
+          f"{tp['env_steps_per_s']:.0f} env-steps/s, {tp['members']} runs on "
+          f"{tp['devices']} device(s), {tp['wall_s'] / 60:.0f} min"
+          + (" (stopped at its time limit)" if tp["time_limited"] else ""))
+      rows.append([f"{t}, {algo.upper()}", nums(r["per_seed_best"]),
+                   nums(r["per_seed_final"]), f"{fm:.3g} ± {fh:.2g}",
+                   ", ".join(f"{e:.0f}" for e in r["per_seed_eps"]), speed])
+  return lines + markdown_table(head, rows)
+
+
+def plot_curves(path, tasks, loaded) -> None:
+  """Test return of each algorithm's chosen setting per task: mean over seeds with its 95%
+  band, one panel per task."""
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  from jaxnaf.report import curve_band
+
+  cols = min(3, len(tasks))
+  rows = -(-len(tasks) // cols)
+  fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
+  for ax, t in zip(axes.flat, tasks):
+    for i, (algo, r) in enumerate(sorted(loaded[t][0].items())):
+      eps, y = r["curve"]
+      mean, half = curve_band(y)
+      ax.plot(eps, mean, color=f"C{i}", label=f"{algo.upper()} ({y.shape[1]} seeds)")
+      ax.fill_between(eps, mean - half, mean + half, color=f"C{i}", alpha=0.2)
+    ax.set_title(t)
+    ax.set_xlabel("episode")
+    ax.set_ylabel("test return")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+  for ax in list(axes.flat)[len(tasks):]:
+    ax.axis("off")
+  fig.tight_layout()
+  fig.savefig(path, dpi=100)
+  plt.close(fig)
 
 
 def main(argv=None) -> int:
@@ -162,10 +249,10 @@ def main(argv=None) -> int:
 
     d, n = best.get("ddpg"), best.get("naf")
     dc, nc = (cell(d) if d else ("-",) * 3), (cell(n) if n else ("-",) * 3)
-    winner = who_wins(d["best_mean"], n["best_mean"]) if d and n else "-"
-    if d and n and not winner.startswith("tie") and (
-        abs(d["best_mean"] - n["best_mean"]) < d["best_ci95"] + n["best_ci95"]):
-      winner += " (CIs overlap)"  # nan CIs (one seed) compare False: no claim of overlap
+    winner = verdict(d, n) if d and n else "-"
+    paper_budget = max(p_ddpg[1], p_naf[1])  # the slower algorithm's episodes to 5%
+    if hi < paper_budget:
+      budget += f" (paper: {paper_budget})"
     p_win = who_wins(p_ddpg[0], p_naf[0])
     rnd = random.get(t)
     rnd = f"{rnd['mean']:.3g}" if rnd else "-"
@@ -173,40 +260,24 @@ def main(argv=None) -> int:
                  f"({p_ddpg[1]}), {p_naf[0]} ({p_naf[1]}), {p_win}"])
     commands += [f"- {t}, {a}: `{b['command']}`" for a, b in sorted(best.items())]
   lines += markdown_table(head, rows)
+  lines += ["", "Winner: named only where the two 95% intervals do not overlap; otherwise "
+            "the claim is not resolved at that many seeds. Episodes: what the runs ran, and "
+            "the paper's episodes to within 5% for the slower algorithm where ours are "
+            "fewer.", ""]
+  lines += per_seed_section(tasks, loaded)
   lines += ["", "Seeds per setting and the grid are in each task's `sweep.json`; per-member "
-            "curves in `evals.csv`, per-setting tables in `results.md`.", "",
+            "curves in `evals.csv`, per-setting tables in `results.md`; each task's curves "
+            "in `curves_TASK.png`, all of them in `curves.png`.", "",
             "Commands (one per row):", "", *commands,
             "", f"Table: `python experiments/table1.py --out {args.out}`"]
   with open(os.path.join(args.out, "results.md"), "w") as f:
     f.write("\n".join(lines) + "\n")
   print("\n".join(lines))
 
-  import matplotlib
-
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-
-  from jaxnaf.report import curve_band
-
-  cols = min(3, len(tasks))
-  rows = -(-len(tasks) // cols)
-  fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
-  for ax, t in zip(axes.flat, tasks):
-    for i, (algo, r) in enumerate(sorted(loaded[t][0].items())):
-      eps, y = r["curve"]
-      mean, half = curve_band(y)
-      ax.plot(eps, mean, color=f"C{i}", label=f"{algo.upper()} ({y.shape[1]} seeds)")
-      ax.fill_between(eps, mean - half, mean + half, color=f"C{i}", alpha=0.2)
-    ax.set_title(t)
-    ax.set_xlabel("episode")
-    ax.set_ylabel("test return")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-  for ax in list(axes.flat)[len(tasks):]:
-    ax.axis("off")
-  fig.tight_layout()
-  fig.savefig(os.path.join(args.out, "curves.png"), dpi=100)
-  print(f"wrote {os.path.join(args.out, 'results.md')} and curves.png")
+  plot_curves(os.path.join(args.out, "curves.png"), tasks, loaded)
+  for t in tasks:
+    plot_curves(os.path.join(args.out, f"curves_{t}.png"), [t], loaded)
+  print(f"wrote {os.path.join(args.out, 'results.md')}, curves.png and curves_TASK.png")
   return 0
 
 

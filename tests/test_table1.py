@@ -15,13 +15,13 @@ def table1():
   return load_experiment("table1")
 
 
-def _sweep(d, algo, curves, episodes, per_eval=None):
+def _sweep(d, algo, curves, episodes, per_eval=None, speed=None):
   """A jaxnaf-sweep directory: curves {(setting, lr, noise): {seed: [returns]}}, tested
   every 500 env steps, after 5 episodes of 100 steps (or per_eval[seed] episodes, where
-  episodes end early)."""
+  episodes end early); speed: the program's recorded throughput fields, if any."""
   os.makedirs(d)
   json.dump({"command": f"jaxnaf-sweep --algo {algo}", "episodes": episodes,
-             "programs": [{"program": 0, "config": {"algo": algo}}]},
+             "programs": [{"program": 0, "config": {"algo": algo}, **(speed or {})}]},
             open(os.path.join(d, "sweep.json"), "w"))
   with open(os.path.join(d, "evals.csv"), "w", newline="") as f:
     w = csv.writer(f)
@@ -45,7 +45,9 @@ def test_common_budget_best_setting_and_metric(tmp_path, table1):
   _sweep(tmp_path / "peg-ddpg", "ddpg", {
       (0, 1e-3, 0.3): {0: [-6, -5, -4, -3, 10, 10], 1: [-6, -5, -4, -3, 10, 10]},
       (1, 1e-4, 0.1): {0: [-4, -3, -2.5, -2.5, -2.5, -2.5],
-                       1: [-4, -3, -3, -3, -3, -3]}}, 200)
+                       1: [-4, -3, -3, -3, -3, -3]}}, 200,
+         speed=dict(aggregate_env_steps_per_s=123.4, wall_s=600.0, members=4, devices=2,
+                    stopped_at_time_limit=True))
   best, span = table1.load(table1.task_dirs(str(tmp_path), "peg"))
   assert span == (20, 20, 2000)
   n, d = best["naf"], best["ddpg"]
@@ -56,14 +58,21 @@ def test_common_budget_best_setting_and_metric(tmp_path, table1):
   assert (d["lr"], d["best_mean"]) == (1e-4, pytest.approx(-2.75))
   assert n["curve"][1].shape == (4, 2)
   assert table1.who_wins(d["best_mean"], n["best_mean"]) == "NAF"
+  assert n["per_seed_best"] == [-1, -1.02] and n["per_seed_eps"] == [15, 20]
+  assert d["per_seed_final"] == [-2.5, -3]  # the last tests within the common budget
+  assert n["throughput"] is None and d["throughput"]["env_steps_per_s"] == 123.4
+  # Two seeds of -1.01 +- 0.13 against -2.75 +- 3.2: the intervals overlap.
+  assert table1.verdict(d, n) == "not resolved at 2 seeds (NAF ahead, CIs overlap)"
   # A budget over what every sweep ran is clipped to it.
   _, s30 = table1.load(table1.task_dirs(str(tmp_path), "peg"), budget=30)
   assert s30 == (20, 20, None)
   assert table1.main(["--out", str(tmp_path), "--random", str(tmp_path / "none.json"),
                       "--budget", "15"]) == 0
   text = open(tmp_path / "results.md").read()
-  assert "| peg | 15 |" in text and "jaxnaf-sweep --algo naf" in text
-  assert os.path.exists(tmp_path / "curves.png")
+  assert "| peg | 15 (paper: 690) |" in text and "jaxnaf-sweep --algo naf" in text
+  assert "| peg, DDPG | -2.5, -3 | -2.5, -3 | -2.75 ± 3.2 | 15, 10 |" in text  # on 15 episodes
+  assert "123 env-steps/s, 4 runs on 2 device(s), 10 min (stopped at its time limit)" in text
+  assert os.path.exists(tmp_path / "curves.png") and os.path.exists(tmp_path / "curves_peg.png")
 
 
 def test_runs_whose_episodes_end_early_share_env_steps(tmp_path, table1):
@@ -80,7 +89,17 @@ def test_runs_whose_episodes_end_early_share_env_steps(tmp_path, table1):
   assert (d["best_mean"], d["eps_mean"]) == (pytest.approx(8), pytest.approx(8))
   assert n["curve"][0].tolist() == [15, 30, 45, 60]  # the seeds' mean episodes per test
   assert table1.main(["--out", str(tmp_path), "--random", str(tmp_path / "none.json")]) == 0
-  assert "| walker2d | 8-80 |" in open(tmp_path / "results.md").read()
+  assert "| walker2d | 8-80 (paper: 1530) |" in open(tmp_path / "results.md").read()
+
+
+def test_verdict_names_a_winner_only_outside_the_intervals(table1):
+  r = lambda m, h, n=5: dict(best_mean=m, best_ci95=h, seeds=n)  # noqa: E731
+  assert table1.verdict(r(-3.0, 0.5), r(-1.0, 0.5)) == "NAF"
+  assert table1.verdict(r(-3.0, 1.5), r(-1.0, 0.6)) == (
+      "not resolved at 5 seeds (NAF ahead, CIs overlap)")
+  assert table1.verdict(r(-1.0, 5.0), r(-1.02, 5.0)) == "tie (within 5%)"
+  assert table1.verdict(r(2.0, float("nan"), 1), r(1.0, float("nan"), 1)) == (
+      "DDPG (1 seed: no interval)")
 
 
 def test_who_wins_tie_rule(table1):
