@@ -72,6 +72,7 @@ def test_tiny_run_writes_run_directory(tmp_path):
     assert (run_dir / f).exists(), f
   cfg = json.loads((run_dir / "config.json").read_text())
   assert cfg["config"]["horizon"] == 20 and cfg["versions"]["jax"]
+  assert cfg["versions"]["machine"].endswith("; 1 x cpu")  # the CPU and jax's devices
   summary = json.loads((run_dir / "summary.json").read_text())
   assert summary["env_steps"] == 60
   assert -1e3 < summary["first_test_return"] <= summary["best_test_return"] < 0  # lqr: cost

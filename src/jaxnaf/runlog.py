@@ -14,12 +14,20 @@ from jaxnaf import rundir
 
 
 def versions() -> dict:
+  """What a result came from: the packages' versions and the machine (the CPU, and the
+  devices jax trains on), so that a throughput figure names its hardware."""
+  import jax
+
+  from jaxnaf.bench import cpu_description
+
   out = {"python": platform.python_version()}
   for pkg in ("jax", "jaxlib", "brax", "mujoco", "mujoco-mjx", "flax", "optax", "jaxnaf"):
     try:
       out[pkg] = metadata.version(pkg)
     except metadata.PackageNotFoundError:
       out[pkg] = None
+  devices = jax.devices()
+  out["machine"] = f"{cpu_description()}; {len(devices)} x {devices[0].device_kind}"
   return out
 
 
