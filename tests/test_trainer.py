@@ -187,6 +187,11 @@ def test_evaluate_deterministic_policy(compiled):
   np.testing.assert_array_equal(r1, r2)
   # inverted_pendulum pays 1 per step alive: a return is a step count in [1, T].
   assert np.all((r1 >= 1) & (r1 <= T))
+  # Test episodes one after another (the CPU default) or vmapped: the same returns.
+  for sequential in (True, False):
+    ev, _ = trainer.make_evaluate(c.tr.cfg, c.tr.task, c.tr.learner, sequential=sequential)
+    np.testing.assert_allclose(np.asarray(jax.jit(ev)(state, jax.random.PRNGKey(5))), r1,
+                               rtol=1e-5)
 
 
 @pytest.mark.parametrize("name", ["naf", "naf_k4"])

@@ -334,9 +334,16 @@ def chunk_metrics(state: TrainState, out: StepOut) -> dict:
   return metrics
 
 
-def make_evaluate(cfg: TrainConfig, task: envs.Task, learner: Learner):
-  """(evaluate, record): test episodes under the deterministic mu(x)."""
+def make_evaluate(cfg: TrainConfig, task: envs.Task, learner: Learner,
+                  sequential: bool | None = None):
+  """(evaluate, record): test episodes under the deterministic mu(x); sequential: run
+  evaluate's episodes one after another rather than vmapped (default: on CPU devices)."""
   T = task.horizon
+  if sequential is None:
+    sequential = jax.devices()[0].platform == "cpu"
+
+  def over_episodes(f, keys):  # f per key [n, 2] -> its outputs stacked [n, ...]
+    return jax.lax.map(f, keys) if sequential else jax.vmap(f)(keys)
 
   def test_episode(state: TrainState, k: jax.Array, record: bool):
     """One episode under the deterministic mu(x): (return, per step (q, running) or None)."""
@@ -357,13 +364,18 @@ def make_evaluate(cfg: TrainConfig, task: envs.Task, learner: Learner):
     return total, rows
 
   def evaluate(state: TrainState, key: jax.Array) -> jax.Array:
-    """Returns of cfg.eval_episodes test episodes under the deterministic mu(x): [E]."""
-    return jax.vmap(lambda k: test_episode(state, k, False)[0])(
-        jax.random.split(key, cfg.eval_episodes))
+    """Returns of cfg.eval_episodes test episodes under the deterministic mu(x): [E].
+
+    On a CPU the episodes run one after another (`lax.map`): vmapped MJX steps can be far
+    slower there than unbatched ones (swimmer6's fluid model ~9x, which made its tests
+    most of a run's time), while a few test episodes give a CPU no width to fill.
+    Elsewhere they are vmapped. The same keys give the same returns either way."""
+    return over_episodes(lambda k: test_episode(state, k, False)[0],
+                         jax.random.split(key, cfg.eval_episodes))
 
   def record(state: TrainState, key: jax.Array, n: int):
-    total, (q, running, goal, success) = jax.vmap(lambda k: test_episode(state, k, True))(
-        jax.random.split(key, n))
+    total, (q, running, goal, success) = over_episodes(
+        lambda k: test_episode(state, k, True), jax.random.split(key, n))
     return dict(returns=total, q=q, running=running, goal=goal, success=success)
 
   return evaluate, record
