@@ -106,3 +106,47 @@ def test_who_wins_tie_rule(table1):
   assert table1.who_wins(-1.0, -1.04) == "tie (within 5%)"
   assert table1.who_wins(-1.0, -1.2) == "DDPG"
   assert table1.who_wins(8.23, 7.91) == "tie (within 5%)"
+
+
+def test_paper_budget_script(tmp_path):
+  """experiments/table1_paper.sh: every command it would run parses as a jaxnaf-sweep, runs
+  the paper's episodes for its task, and for a committed sweep matches its recorded
+  setting; a run directory that exists is resumed, and an unknown task is refused."""
+  import subprocess
+  from pathlib import Path
+
+  from jaxnaf import sweep_cli
+
+  root = Path(__file__).resolve().parents[1]
+  paper_episodes = {"cartpole_swingup": 420, "reacher3": 1370, "peg": 690, "swimmer6": 220,
+                    "canada2d": 1040, "gripper_mobile": 1350, "gripper": 2420}
+
+  def dry(**env):
+    r = subprocess.run(["bash", "experiments/table1_paper.sh"], cwd=root, text=True,
+                       capture_output=True, env={**os.environ, "DRY": "1", **env})
+    return r.returncode, r.stdout, r.stderr
+
+  rc, out, _ = dry(OUT=str(tmp_path), LIMIT="600")
+  runs = [line.split() for line in out.splitlines() if "jaxnaf-sweep" in line]
+  assert rc == 0 and len(runs) == 2 * len(paper_episodes)
+  parser = sweep_cli.build_parser()
+  seen = set()
+  for words in runs:
+    args = parser.parse_args(words[words.index("jaxnaf-sweep") + 1:])
+    seen.add((args.env, args.algo))
+    assert int(args.episodes) == paper_episodes[args.env] and args.seeds == "5"
+    assert args.time_limit == 600 and args.run_dir == f"{tmp_path}/{args.env}-{args.algo}"
+    committed = root / "experiments/results/table1_paper" / f"{args.env}-{args.algo}"
+    if (committed / "sweep.json").exists():
+      saved = json.load(open(committed / "sweep.json"))
+      assert saved["episodes"] == int(args.episodes)
+      assert [s["lr"] for s in saved["settings"]] == [float(args.lr)]
+  assert seen == {(t, a) for t in paper_episodes for a in ("naf", "ddpg")}
+
+  os.makedirs(tmp_path / "peg-naf")
+  open(tmp_path / "peg-naf" / "sweep.json", "w").write("{}")
+  rc, out, _ = dry(OUT=str(tmp_path), TASKS="peg")
+  assert rc == 0 and f"--resume {tmp_path}/peg-naf --quiet" in out
+  assert f"--run-dir {tmp_path}/peg-ddpg" in out
+  rc, _, err = dry(OUT=str(tmp_path), TASKS="peg walker9")
+  assert rc == 2 and err.strip().startswith("table1_paper.sh: unknown task walker9")
