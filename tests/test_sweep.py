@@ -370,6 +370,25 @@ def test_vmapped_and_grouped_members_match_the_loop(swept):
     np.testing.assert_array_equal(state.learner.updates, s2.learner.updates)
 
 
+
+def test_members_are_tested_as_they_are_trained(swept):
+  """The test episodes loop over members where train_step does (member_batch 1, the CPU
+  default: vmapped MJX steps run far slower there) and are vmapped where it vmaps: the
+  eval program's outermost loop runs over the members, their groups, or (all vmapped) the
+  episodes."""
+  sw, state, _ = swept
+  tr = trainer.make(TrainConfig(**{**CFG_KW, "eval_episodes": 3}))  # 3 episodes: 1 loop each
+
+  def outer_loops(b):
+    other = sweep.make(tr, sw.members, mesh=None, member_batch=b)
+    (call,) = jax.make_jaxpr(lambda s: other.evaluate(s, 0))(state).eqns  # the jitted eval
+    return [e.params["length"] for e in call.params["jaxpr"].eqns
+            if e.primitive.name == "scan"]
+
+  assert outer_loops(1) == [sw.members.n]  # the members, the episodes inside each
+  assert outer_loops(4) == [3]  # the episodes, the 4 members vmapped inside
+  assert outer_loops(2) == [2]  # 2 groups of 2, vmapped within
+
 @pytest.mark.parametrize("b", [0, 3, 5, "many"])
 def test_bad_member_batch_is_named(swept, b):
   with pytest.raises(ValueError, match=r"^member_batch: expected 'auto' or an int in \[1, 4\]"):

@@ -257,9 +257,11 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
     return init_fn(keys_init(seeds), hp)
 
   def eval_members(state, seeds, chunk):
-    def one(st, seed):
-      return tr.evaluate(st, driver.test_key(seed, chunk))
-    return jax.vmap(one)(state, seeds)
+    # Members as train_step has them (vmap or lax.map): a vmapped test episode per member
+    # would undo the trainer's unbatched CPU episodes (swimmer6's ~9x slower vmapped MJX).
+    def one(st, seed, c):
+      return tr.evaluate(st, driver.test_key(seed, c))
+    return over_members(one)(state, seeds, jnp.broadcast_to(chunk, seeds.shape))
 
   if sharding is not None:
     eval_fn = jax.jit(eval_members, in_shardings=(sharding, sharding, None),
