@@ -31,6 +31,7 @@ import time
 from jaxnaf import bench
 
 K32 = ["--num-envs", "32", "--updates-per-step", "8", "--batch-size", "128"]  # I = 8, batch 128
+K1024 = ["--num-envs", "1024", "--updates-per-step", "8", "--batch-size", "4096"]
 SAC_RECIPE = ["--num-envs", "8", "--updates-per-step", "5", "--batch-size", "256",
               "--min-replay", "8192", "--hidden", "256,256", "--twin-q", "--obs-norm",
               "--lr", "3e-4", "--tau", "5e-3"]
@@ -100,6 +101,9 @@ CONFIGS = {
     "ddpg-k8": ("ddpg", ["--num-envs", "8", "--updates-per-step", "5", "--batch-size", "64"]),
     "ddpg-k32": ("ddpg", K32),
     "ddpg-twin-k32": ("ddpg", K32 + ["--twin-q"]),
+    # a GPU's width (FastTD3's scale): 1,024 envs, 8 updates of batch 4,096 per vector step
+    "naf-k1024": ("naf", K1024),
+    "ddpg-k1024": ("ddpg", K1024),
     # brax.training.agents.sac: K envs, batch 256, `grad_updates_per_step` per vector step
     "sac-k8": ("sac", dict(num_envs=8, grad_updates_per_step=5, batch_size=256)),
     "sac-k32": ("sac", dict(num_envs=32, grad_updates_per_step=8, batch_size=256)),
