@@ -122,11 +122,14 @@ def load(dirs, budget: float | None = None):
 
 def throughput(meta, program) -> dict | None:
   """What the sweep's program achieved, from its sweep.json: aggregate env-steps/s over
-  its members, wall seconds of training, members, devices (None where not recorded)."""
+  its members, wall seconds of training, members, devices, named by kind where sweep.json
+  records the machine ("1 x NVIDIA H200"; None where not recorded)."""
+  machine = meta.get("versions", {}).get("machine") or ""
   for p in meta.get("programs", []):
     if p.get("program") == program and "aggregate_env_steps_per_s" in p:
+      kind = machine.rpartition("; ")[2] if "; " in machine else f"{p.get('devices')} device(s)"
       return dict(env_steps_per_s=p["aggregate_env_steps_per_s"], wall_s=p.get("wall_s"),
-                  members=p.get("members"), devices=p.get("devices"),
+                  members=p.get("members"), devices=p.get("devices"), on=kind,
                   time_limited=bool(p.get("stopped_at_time_limit")))
   return None
 
@@ -164,8 +167,8 @@ def per_seed_section(tasks, loaded) -> list[str]:
       fm, fh = r["final_mean"]
       tp = r["throughput"]
       speed = "-" if tp is None else (
-          f"{tp['env_steps_per_s']:.0f} env-steps/s, {tp['members']} runs on "
-          f"{tp['devices']} device(s), {tp['wall_s'] / 60:.0f} min"
+          f"{tp['env_steps_per_s']:.0f} env-steps/s, {tp['members']} runs on {tp['on']}, "
+          f"{tp['wall_s'] / 60:.0f} min"
           + (" (stopped at its time limit)" if tp["time_limited"] else ""))
       rows.append([f"{t}, {algo.upper()}", nums(r["per_seed_best"]),
                    nums(r["per_seed_final"]), f"{fm:.3g} ± {fh:.2g}",

@@ -61,6 +61,9 @@ def test_common_budget_best_setting_and_metric(tmp_path, table1):
   assert n["per_seed_best"] == [-1, -1.02] and n["per_seed_eps"] == [15, 20]
   assert d["per_seed_final"] == [-2.5, -3]  # the last tests within the common budget
   assert n["throughput"] is None and d["throughput"]["env_steps_per_s"] == 123.4
+  gpu = {"programs": [{"program": 0, "aggregate_env_steps_per_s": 1.0, "devices": 1}],
+         "versions": {"machine": "Intel(R) Xeon(R) Processor (amx), 16 cores; 1 x NVIDIA H200"}}
+  assert table1.throughput(gpu, 0)["on"] == "1 x NVIDIA H200"
   # Two seeds of -1.01 +- 0.13 against -2.75 +- 3.2: the intervals overlap.
   assert table1.verdict(d, n) == "not resolved at 2 seeds (NAF ahead, CIs overlap)"
   # A budget over what every sweep ran is clipped to it.
