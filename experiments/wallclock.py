@@ -405,9 +405,11 @@ def main(argv=None) -> int:
   command = [a for a in (argv if argv is not None else sys.argv[1:]) if a != "--report"]
   text = (f"# {args.env}: test return against wall-clock\n\n"
           f"`python experiments/wallclock.py {' '.join(command)}`\n\n"
-          f"Each run on one core of its own, {args.parallel} at a time; minutes of training "
-          f"(compiles excluded), tests of {EVAL_EPISODES} episodes every "
-          f"~{EVAL_EVERY_STEPS} env steps. 'first test': the barely trained policy"
+          f"Each run a process of its own (on a CPU, pinned to a core of its own), "
+          f"{args.parallel} at a time; minutes of training (compiles excluded), tests of "
+          f"{EVAL_EPISODES} episodes every ~{EVAL_EVERY_STEPS} env steps (with K envs at "
+          f"most once per vector episode, K x 1,000 env steps). 'first test': the barely "
+          f"trained policy"
           + (" (brax's ant pays ~1,000 for standing still)" if args.env == "ant" else "")
           + f".\n\n{table}\n")
   os.makedirs(args.out, exist_ok=True)
