@@ -25,11 +25,14 @@ declare -A LR_DDPG=([cartpole_swingup]=1e-4 [reacher3]=1e-3 [peg]=1e-3 [swimmer6
                     [canada2d]=1e-3 [gripper_mobile]=1e-3 [gripper]=1e-3)
 declare -A LR_NAF=([cartpole_swingup]=1e-4 [reacher3]=1e-3 [peg]=1e-3 [swimmer6]=1e-4
                    [canada2d]=1e-4 [gripper_mobile]=1e-3 [gripper]=1e-4)
+# further settings, ALGO:LR, each into TASK-ALGO-lrLR after the task's two sweeps: swimmer6's
+# NAF learnt nothing at 220 episodes with the lr chosen at 20 (1e-4), so 1e-3 too
+declare -A EXTRA=([swimmer6]="naf:1e-3")
 run() { if [ -n "${DRY:-}" ]; then echo "$*"; else "$@"; fi; }
 pin() { if command -v taskset > /dev/null && [ "$(nproc)" -ge 2 ]; then echo taskset -c "$1"; fi; }
 
-sweep() {  # sweep TASK ALGO LR CORE
-  local dir=$OUT/$1-$2 limit=()
+sweep() {  # sweep TASK ALGO LR CORE [DIR-SUFFIX]
+  local dir=$OUT/$1-$2${5:-} limit=()
   [ -n "${LIMIT:-}" ] && limit=(--time-limit "$LIMIT")
   if [ -f "$dir/sweep.json" ]; then
     run $(pin "$4") "$SWEEP" --resume "$dir" "${limit[@]}" --quiet
@@ -45,13 +48,18 @@ if [ -z "${TABLE:-}" ]; then
     if [ -z "${EPISODES[$T]:-}" ]; then
       echo "table1_paper.sh: unknown task $T (known: ${!EPISODES[*]})" >&2; exit 2
     fi
-    if [ -n "${DRY:-}" ]; then
-      sweep "$T" naf "${LR_NAF[$T]}" 0; sweep "$T" ddpg "${LR_DDPG[$T]}" 1; continue
-    fi
+    jobs=("naf ${LR_NAF[$T]} 0" "ddpg ${LR_DDPG[$T]} 1" wait)
+    core=0
+    for X in ${EXTRA[$T]:-}; do
+      jobs+=("${X%%:*} ${X##*:} $core -lr${X##*:}"); core=$(( 1 - core ))
+    done
     mkdir -p "$LOGS"
-    sweep "$T" naf "${LR_NAF[$T]}" 0 > "$LOGS/$T-naf.log" 2>&1 &
-    sweep "$T" ddpg "${LR_DDPG[$T]}" 1 > "$LOGS/$T-ddpg.log" 2>&1 &
-    wait
+    for J in "${jobs[@]}" wait; do
+      if [ "$J" = wait ]; then wait; continue; fi
+      read -r A LR CORE SUFFIX <<< "$J"
+      if [ -n "${DRY:-}" ]; then sweep "$T" "$A" "$LR" "$CORE" "$SUFFIX"; continue; fi
+      sweep "$T" "$A" "$LR" "$CORE" "$SUFFIX" > "$LOGS/$T-$A$SUFFIX.log" 2>&1 &
+    done
   done
 fi
 run "${PYTHON:-python}" experiments/table1.py --out "$OUT"

@@ -131,15 +131,17 @@ def test_paper_budget_script(tmp_path):
 
   rc, out, _ = dry(OUT=str(tmp_path), LIMIT="600")
   runs = [line.split() for line in out.splitlines() if "jaxnaf-sweep" in line]
-  assert rc == 0 and len(runs) == 2 * len(paper_episodes)
+  assert rc == 0 and len(runs) == 2 * len(paper_episodes) + 1  # + swimmer6's NAF at 1e-3
   parser = sweep_cli.build_parser()
   seen = set()
   for words in runs:
     args = parser.parse_args(words[words.index("jaxnaf-sweep") + 1:])
     seen.add((args.env, args.algo))
+    name = os.path.basename(args.run_dir)
     assert int(args.episodes) == paper_episodes[args.env] and args.seeds == "5"
-    assert args.time_limit == 600 and args.run_dir == f"{tmp_path}/{args.env}-{args.algo}"
-    committed = root / "experiments/results/table1_paper" / f"{args.env}-{args.algo}"
+    assert args.time_limit == 600 and args.run_dir == f"{tmp_path}/{name}"
+    assert name in (f"{args.env}-{args.algo}", f"{args.env}-{args.algo}-lr{args.lr}")
+    committed = root / "experiments/results/table1_paper" / name
     if (committed / "sweep.json").exists():
       saved = json.load(open(committed / "sweep.json"))
       assert saved["episodes"] == int(args.episodes)
