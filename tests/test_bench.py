@@ -36,3 +36,52 @@ def test_worker_measures_the_precision_it_is_given(capsys):
   (line,) = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("JSON ")]
   res = json.loads(line[5:])
   assert res["config"]["precision"] == "bf16" and res["train_env_steps_per_s"] > 0
+
+
+def _gpu_flags():
+  import importlib.util
+  import os
+
+  path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                      "benchmarks", "gpu_flags.py")
+  spec = importlib.util.spec_from_file_location("gpu_flags", path)
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  return mod, path
+
+
+def test_gpu_flags_summary_and_its_committed_report():
+  """benchmarks/gpu_flags.py: each variant's sweep parses as the paper-budget sweep, ratios
+  are to the default's throughput, and the committed report is its own summary."""
+  import os
+
+  from jaxnaf import sweep_cli
+
+  gf, path = _gpu_flags()
+  args = sweep_cli.build_parser().parse_args(gf.sweep_argv("gripper_mobile", 30, "/tmp/x"))
+  assert (args.env, args.algo, args.seeds, args.lr, args.episodes) == (
+      "gripper_mobile", "naf", "5", "1e-3", "30") and not args.compile_cache
+
+  def sweep(rate):
+    return {"command": "c", "versions": {"machine": "m"},
+            "programs": [{"episodes_done": 30.0, "compile_s": 60.0, "wall_s": 40.0,
+                          "aggregate_env_steps_per_s": rate}]}
+
+  r = gf.summarise({"default": sweep(600.0), "none": sweep(150.0)})
+  assert r["machine"] == "m" and r["variants"]["none"]["vs_default"] == 0.25
+  assert r["variants"]["default"]["vs_default"] == 1.0
+
+  saved = json.load(open(os.path.join(os.path.dirname(path), "results",
+                                      "gpu_gripper_mobile_flags.json")))
+  assert "H200" in saved["machine"] and set(saved["variants"]) == set(gf.VARIANTS)
+  for name, row in saved["variants"].items():
+    assert row["xla_flags"] == gf.VARIANTS[name]
+    base = saved["variants"]["default"]["aggregate_env_steps_per_s"]
+    assert row["vs_default"] == round(row["aggregate_env_steps_per_s"] / base, 3)
+
+
+def test_gpu_flags_refuses_an_unknown_variant(capsys):
+  gf, _ = _gpu_flags()
+  assert gf.main(["--variants", "default,graphs"]) == 2
+  err = capsys.readouterr().err.strip()
+  assert err.count("\n") == 0 and "unknown variant(s) graphs" in err
