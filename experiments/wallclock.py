@@ -107,9 +107,25 @@ CONFIGS = {
     # brax.training.agents.sac: K envs, batch 256, `grad_updates_per_step` per vector step
     "sac-k8": ("sac", dict(num_envs=8, grad_updates_per_step=5, batch_size=256)),
     "sac-k32": ("sac", dict(num_envs=32, grad_updates_per_step=8, batch_size=256)),
+    # a GPU's width, as naf-k1024: 8 updates of batch 4,096 per vector step of 1,024 envs
+    "sac-k1024": ("sac", dict(num_envs=1024, grad_updates_per_step=8, batch_size=4096)),
 }
 EVAL_EPISODES = 5
 EVAL_EVERY_STEPS = 16_000  # env steps between tests, for every config alike
+
+
+def peer_schedule(num_envs: int, minutes: float) -> tuple[int, int]:
+  """The peer's (num_timesteps, num_evals): brax's SAC tests once per epoch of about
+  num_timesteps / num_evals env steps, so an epoch is what ours test at, EVAL_EVERY_STEPS
+  and at most once per vector episode (K x 1,000 env steps); num_timesteps only bounds the
+  run (the time limit ends it first): 100 env-steps/s per env (at least 20 envs' worth),
+  past anything measured (the peer at K = 8 on a CPU core: ~140 in all; ours at
+  K = 1,024 on an H200: ~80 per env)."""
+  every = max(EVAL_EVERY_STEPS, num_envs * 1000)
+  total = max(int(100 * max(num_envs, 20) * 60 * minutes), 2 * every)
+  return total, max(2, total // every)
+
+
 AT_MINUTES = (5, 10, 15, 20, 30, 60)  # those up to --minutes are reported
 REACH = {"ant": (1500, 2000, 3000), "halfcheetah": (1000, 2000, 4000),
          "walker2d": (500, 1000, 2000)}
@@ -229,8 +245,7 @@ def peer_worker(args) -> int:
   where = args.out
   os.makedirs(where, exist_ok=True)
   rows, t0 = [], [None]
-  steps_per_s_guess = 2000  # bounds num_timesteps; the time limit ends the run first
-  total = int(steps_per_s_guess * 60 * args.minutes)
+  total, num_evals = peer_schedule(kw["num_envs"], args.minutes)
 
   def progress(step, metrics):
     now = time.perf_counter()
@@ -248,7 +263,7 @@ def peer_worker(args) -> int:
   env = envs.get_environment(args.env, backend="mjx")
   try:
     sac.train(environment=env, num_timesteps=total, episode_length=1000,
-              num_evals=max(2, total // EVAL_EVERY_STEPS), num_eval_envs=EVAL_EPISODES,
+              num_evals=num_evals, num_eval_envs=EVAL_EPISODES,
               learning_rate=3e-4, discounting=0.99, tau=0.005, reward_scaling=1.0,
               normalize_observations=True, min_replay_size=8192, max_replay_size=1_000_000,
               seed=seed, deterministic_eval=True, progress_fn=progress, **kw)
