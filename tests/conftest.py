@@ -105,13 +105,12 @@ def assert_pinned(got: list[float], pinned: list[float], what: str,
                          f"got {got}")
 
 
-def load_experiment(name: str):
-  """experiments/NAME.py as a module (the scripts are not a package)."""
+def load_experiment(name: str, folder: str = "experiments"):
+  """FOLDER/NAME.py (experiments/, benchmarks/) as a module (the scripts are not a package)."""
   import importlib.util
 
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  spec = importlib.util.spec_from_file_location(name, os.path.join(root, "experiments",
-                                                                   f"{name}.py"))
+  spec = importlib.util.spec_from_file_location(name, os.path.join(root, folder, f"{name}.py"))
   mod = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(mod)
   return mod

@@ -39,15 +39,10 @@ def test_worker_measures_the_precision_it_is_given(capsys):
 
 
 def _gpu_flags():
-  import importlib.util
-  import os
+  from conftest import load_experiment
 
-  path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                      "benchmarks", "gpu_flags.py")
-  spec = importlib.util.spec_from_file_location("gpu_flags", path)
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  return mod, path
+  mod = load_experiment("gpu_flags", "benchmarks")
+  return mod, mod.__file__
 
 
 def test_gpu_flags_summary_and_its_committed_report():
