@@ -19,6 +19,9 @@ results.md and curves.png (test return of each algorithm's chosen setting: mean 
 seeds, 95% CI band) into --out.
 
     python experiments/table1.py --out experiments/results/table1
+
+`--include DIR` fills the tasks --out lacks from other directories (a shorter budget's
+sweeps, say), each such row named in the notes with where it came from.
 """
 
 from __future__ import annotations
@@ -216,12 +219,23 @@ def main(argv=None) -> int:
   p.add_argument("--budget", type=float, default=None, metavar="EPISODES",
                  help="judge every run on its first EPISODES episodes (default: on the "
                       "fewest env steps any run of a task's sweeps made)")
+  p.add_argument("--include", action="append", default=[], metavar="DIR",
+                 help="a task with no sweeps under --out is read from the first such DIR "
+                      "that has it (repeatable), e.g. a shorter budget's runs; the table "
+                      "says which rows came from where")
   args = p.parse_args(argv)
+  for d in args.include:
+    if not os.path.isdir(d):
+      p.error(f"--include: no such directory: {d}")
   from jaxnaf.report import markdown_table
 
-  tasks = [t for t in PAPER if task_dirs(args.out, t)]
+  where = {}  # task -> the directory its sweeps are read from: --out first, then --include
+  for t in PAPER:
+    where[t] = next((d for d in [args.out, *args.include] if task_dirs(d, t)), None)
+  tasks = [t for t in PAPER if where[t]]
   if not tasks:
-    raise SystemExit(f"table1: no task sweeps (DIR/TASK[-SUFFIX]/results.csv) under {args.out}")
+    raise SystemExit(f"table1: no task sweeps (DIR/TASK[-SUFFIX]/results.csv) under "
+                     f"{', '.join([args.out, *args.include])}")
   random = {}
   if os.path.exists(args.random):
     for r in json.load(open(args.random)).get("results", []):
@@ -238,7 +252,7 @@ def main(argv=None) -> int:
           "paper: random, DDPG best (eps), NAF best (eps), winner"]
   commands, loaded, rows = [], {}, []
   for t in tasks:
-    best, (lo, hi, _) = loaded[t] = load(task_dirs(args.out, t), args.budget)
+    best, (lo, hi, _) = loaded[t] = load(task_dirs(where[t], t), args.budget)
     budget = f"{lo:.0f}" if lo == hi else f"{lo:.0f}-{hi:.0f}"  # runs end episodes early
     name, p_rand, p_ddpg, p_naf = PAPER[t]
 
@@ -266,13 +280,18 @@ def main(argv=None) -> int:
   lines += ["", "Winner: named only where the two 95% intervals do not overlap; otherwise "
             "the claim is not resolved at that many seeds. Episodes: what the runs ran, and "
             "the paper's episodes to within 5% for the slower algorithm where ours are "
-            "fewer.", ""]
+            "fewer."]
+  elsewhere = [f"{t} from `{where[t]}`" for t in tasks if where[t] != args.out]
+  if elsewhere:
+    lines += ["", f"Rows not run into `{args.out}`: {', '.join(elsewhere)}."]
+  lines += [""]
   lines += per_seed_section(tasks, loaded)
   lines += ["", "Seeds per setting and the grid are in each task's `sweep.json`; per-member "
             "curves in `evals.csv`, per-setting tables in `results.md`; each task's curves "
             "in `curves_TASK.png`, all of them in `curves.png`.", "",
             "Commands (one per row):", "", *commands,
-            "", f"Table: `python experiments/table1.py --out {args.out}`"]
+            "", "Table: `python experiments/table1.py --out "
+            + " --include ".join([args.out, *args.include]) + "`"]
   with open(os.path.join(args.out, "results.md"), "w") as f:
     f.write("\n".join(lines) + "\n")
   print("\n".join(lines))

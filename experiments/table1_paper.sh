@@ -7,6 +7,7 @@
 #   bash experiments/table1_paper.sh                        # every task, in this order
 #   TASKS="canada2d gripper" bash experiments/table1_paper.sh
 #   LIMIT=5400 bash experiments/table1_paper.sh             # stop each sweep after 90 min
+#   SEEDS=3 TASKS=gripper bash experiments/table1_paper.sh  # 3 seeds where time forbids 5
 # A sweep whose run directory exists is resumed from its checkpoints (with LIMIT, for
 # another LIMIT seconds) and one that is complete is left as it is, so the same command
 # chains time-limited runs until every sweep is complete (to run one again from scratch,
@@ -37,7 +38,7 @@ sweep() {  # sweep TASK ALGO LR CORE [DIR-SUFFIX]
   if [ -f "$dir/sweep.json" ]; then
     run $(pin "$4") "$SWEEP" --resume "$dir" "${limit[@]}" --quiet
   else
-    run $(pin "$4") "$SWEEP" --env "$1" --algo "$2" --seeds 5 --lr "$3" --noise 0.3 \
+    run $(pin "$4") "$SWEEP" --env "$1" --algo "$2" --seeds "${SEEDS:-5}" --lr "$3" --noise 0.3 \
       --episodes "${EPISODES[$1]}" --eval-every 10 --buffer-capacity 100000 \
       --checkpoint-every 50 --devices 1 --threads 1 "${limit[@]}" --run-dir "$dir" --quiet
   fi

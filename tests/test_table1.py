@@ -95,6 +95,27 @@ def test_runs_whose_episodes_end_early_share_env_steps(tmp_path, table1):
   assert "| walker2d | 8-80 (paper: 1530) |" in open(tmp_path / "results.md").read()
 
 
+def test_include_fills_the_tasks_out_lacks(tmp_path, table1, capsys):
+  """A task under --out is read from there even where an --include has it too; a task only
+  under an --include comes from it, and the notes and the table's command say so."""
+  curves = {(0, 1e-3, 0.3): {0: [-3, -2], 1: [-3, -1]}}
+  for d, task in (("out", "peg"), ("short", "peg"), ("short", "reacher3")):
+    for algo in ("naf", "ddpg"):
+      _sweep(tmp_path / d / f"{task}-{algo}", algo,
+             {k: {s: [y + (d == "short") * 100 for y in ys] for s, ys in v.items()}
+              for k, v in curves.items()}, 10)
+  out, short = str(tmp_path / "out"), str(tmp_path / "short")
+  assert table1.main(["--out", out, "--include", short, "--random", "none.json"]) == 0
+  text = open(tmp_path / "out" / "results.md").read()
+  assert "| peg | 10 (paper: 690) | - | -1.5 ± 6.4 |" in text  # from --out, not +100
+  assert "| reacher3 | 10 (paper: 1370) | - | 98.5 ± 6.4 |" in text
+  assert f"Rows not run into `{out}`: reacher3 from `{short}`." in text
+  assert f"`python experiments/table1.py --out {out} --include {short}`" in text
+  with pytest.raises(SystemExit):
+    table1.main(["--out", out, "--include", str(tmp_path / "nope")])
+  assert "--include: no such directory" in capsys.readouterr().err
+
+
 def test_verdict_names_a_winner_only_outside_the_intervals(table1):
   r = lambda m, h, n=5: dict(best_mean=m, best_ci95=h, seeds=n)  # noqa: E731
   assert table1.verdict(r(-3.0, 0.5), r(-1.0, 0.5)) == "NAF"
