@@ -268,7 +268,7 @@ def main(argv=None) -> int:
     dc, nc = (cell(d) if d else ("-",) * 3), (cell(n) if n else ("-",) * 3)
     winner = verdict(d, n) if d and n else "-"
     paper_budget = max(p_ddpg[1], p_naf[1])  # the slower algorithm's episodes to 5%
-    if hi < paper_budget:
+    if lo < paper_budget:  # some run had fewer episodes than the paper needed
       budget += f" (paper: {paper_budget})"
     p_win = who_wins(p_ddpg[0], p_naf[0])
     rnd = random.get(t)
@@ -279,8 +279,8 @@ def main(argv=None) -> int:
   lines += markdown_table(head, rows)
   lines += ["", "Winner: named only where the two 95% intervals do not overlap; otherwise "
             "the claim is not resolved at that many seeds. Episodes: what the runs ran, and "
-            "the paper's episodes to within 5% for the slower algorithm where ours are "
-            "fewer."]
+            "the paper's episodes to within 5% for the slower algorithm where some run "
+            "had fewer."]
   elsewhere = [f"{t} from `{where[t]}`" for t in tasks if where[t] != args.out]
   if elsewhere:
     lines += ["", f"Rows not run into `{args.out}`: {', '.join(elsewhere)}."]

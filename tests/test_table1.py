@@ -93,6 +93,14 @@ def test_runs_whose_episodes_end_early_share_env_steps(tmp_path, table1):
   assert n["curve"][0].tolist() == [15, 30, 45, 60]  # the seeds' mean episodes per test
   assert table1.main(["--out", str(tmp_path), "--random", str(tmp_path / "none.json")]) == 0
   assert "| walker2d | 8-80 (paper: 1530) |" in open(tmp_path / "results.md").read()
+  # A run that fell often has more episodes than the paper's count, but one that stayed up
+  # has fewer: the budget is still short of the paper's, and the label says so.
+  _sweep(tmp_path / "long" / "walker2d-naf", "naf", {(0, 1e-3, 0.3): {0: [1, 2]}}, 40,
+         per_eval={0: 1000})
+  _sweep(tmp_path / "long" / "walker2d-ddpg", "ddpg", {(0, 1e-3, 0.3): {0: [1, 2]}}, 40,
+         per_eval={0: 100})
+  assert table1.main(["--out", str(tmp_path / "long"), "--random", "none.json"]) == 0
+  assert "| walker2d | 200-2000 (paper: 1530) |" in open(tmp_path / "long" / "results.md").read()
 
 
 def test_include_fills_the_tasks_out_lacks(tmp_path, table1, capsys):
