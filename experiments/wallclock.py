@@ -14,8 +14,9 @@ minutes it lacks. The peer cannot resume: its runs are taken as they are.
 
 writes results_ENV_MINmin.md (per config: test return at fixed minutes, minutes to reach
 fixed returns, env-steps/s; mean over seeds, 95% CI where there are several) and
-curves_ENV_MINmin.png (test return against minutes and against env steps) into --out.
-`--report` only reads.
+curves_ENV_MINmin.png (test return against minutes and against env steps) into --out;
+`--tag T` names them results_ENV_MINmin_T.md and curves_ENV_MINmin_T.png, so that reports
+of other configs or seeds over the same runs sit side by side. `--report` only reads.
 """
 
 from __future__ import annotations
@@ -367,6 +368,11 @@ def report(args, names, seeds) -> str:
   return "\n".join(rep.markdown_table(head, rows) + where_ran)
 
 
+def report_name(args) -> str:
+  """ENV_MINmin[_TAG]: the stem of a report's results_*.md and curves_*.png."""
+  return f"{args.env}_{args.minutes:g}min" + (f"_{args.tag}" if args.tag else "")
+
+
 def _plot(args, curves):
   import matplotlib
 
@@ -389,7 +395,7 @@ def _plot(args, curves):
   axes[0].legend()
   fig.suptitle(f"{args.env}: test return, each seed a line")
   fig.tight_layout()
-  rundir.write_atomically(os.path.join(args.out, f"curves_{args.env}_{args.minutes:g}min.png"),
+  rundir.write_atomically(os.path.join(args.out, f"curves_{report_name(args)}.png"),
                           lambda path: fig.savefig(path, dpi=100, format="png"))
   plt.close(fig)
 
@@ -405,12 +411,15 @@ def main(argv=None) -> int:
   p.add_argument("--parallel", type=int, default=2, help="runs at a time (one core each)")
   p.add_argument("--out", default="experiments/results/wallclock")
   p.add_argument("--report", action="store_true", help="only read the runs and report")
+  p.add_argument("--tag", default="", help="suffix of the report's file names (default none)")
   p.add_argument("--peer-worker", action="store_true", help=argparse.SUPPRESS)
   args = p.parse_args(argv)
   names = args.configs.split(",")
   for n in names:
     if n not in CONFIGS:
       p.error(f"configs: unknown {n!r}; valid: {', '.join(CONFIGS)}")
+  if args.tag and not all(c.isalnum() or c in "-_" for c in args.tag):
+    p.error(f"--tag: letters, digits, '-' and '_' only, not {args.tag!r}")
   seeds = [int(s) for s in args.seeds.split(",")]
   if args.peer_worker:
     return peer_worker(args)
@@ -428,7 +437,7 @@ def main(argv=None) -> int:
           + (" (brax's ant pays ~1,000 for standing still)" if args.env == "ant" else "")
           + f".\n\n{table}\n")
   os.makedirs(args.out, exist_ok=True)
-  with open(os.path.join(args.out, f"results_{args.env}_{args.minutes:g}min.md"), "w") as f:
+  with open(os.path.join(args.out, f"results_{report_name(args)}.md"), "w") as f:
     f.write(text)
   print(text)
   return 0
