@@ -229,13 +229,13 @@ def main(argv=None) -> int:
       p.error(f"--include: no such directory: {d}")
   from jaxnaf.report import markdown_table
 
-  where = {}  # task -> the directory its sweeps are read from: --out first, then --include
-  for t in PAPER:
-    where[t] = next((d for d in [args.out, *args.include] if task_dirs(d, t)), None)
+  sources = [args.out, *args.include]
+  # task -> the directory its sweeps are read from: the first of sources that has them
+  where = {t: next((d for d in sources if task_dirs(d, t)), None) for t in PAPER}
   tasks = [t for t in PAPER if where[t]]
   if not tasks:
     raise SystemExit(f"table1: no task sweeps (DIR/TASK[-SUFFIX]/results.csv) under "
-                     f"{', '.join([args.out, *args.include])}")
+                     f"{', '.join(sources)}")
   random = {}
   if os.path.exists(args.random):
     for r in json.load(open(args.random)).get("results", []):
@@ -290,8 +290,7 @@ def main(argv=None) -> int:
             "curves in `evals.csv`, per-setting tables in `results.md`; each task's curves "
             "in `curves_TASK.png`, all of them in `curves.png`.", "",
             "Commands (one per row):", "", *commands,
-            "", "Table: `python experiments/table1.py --out "
-            + " --include ".join([args.out, *args.include]) + "`"]
+            "", f"Table: `python experiments/table1.py --out {' --include '.join(sources)}`"]
   with open(os.path.join(args.out, "results.md"), "w") as f:
     f.write("\n".join(lines) + "\n")
   print("\n".join(lines))
