@@ -34,8 +34,8 @@ def test_peer_schedule_tests_as_ours_do(wallclock, k, minutes, every):
 
 
 def test_report_reads_runs_and_tags_its_files(wallclock, tmp_path, capsys):
-  """--report over two seeds' metrics.csv: the mean of their tests at a minute, the
-  minutes to a return, and --tag's file names beside the untagged report's."""
+  """--report over two seeds' metrics.csv: minutes run, env-steps/s and the first test's
+  mean ± CI, and --tag's file names beside the untagged report's."""
   for seed, ys in ((0, [900, 1600, 2100]), (1, [1000, 1400, 1900])):
     where = tmp_path / "ant" / "naf-k32" / f"seed-{seed}"
     where.mkdir(parents=True)
