@@ -32,6 +32,8 @@ import time
 from jaxnaf import bench
 
 K32 = ["--num-envs", "32", "--updates-per-step", "8", "--batch-size", "128"]  # I = 8, batch 128
+# K = 128 at K32's replay ratio, as K1024's: I x batch / K = 32 samples drawn per env step
+K128 = ["--num-envs", "128", "--updates-per-step", "8", "--batch-size", "512"]
 K1024 = ["--num-envs", "1024", "--updates-per-step", "8", "--batch-size", "4096"]
 SAC_RECIPE = ["--num-envs", "8", "--updates-per-step", "5", "--batch-size", "256",
               "--min-replay", "8192", "--hidden", "256,256", "--twin-q", "--obs-norm",
@@ -102,6 +104,8 @@ CONFIGS = {
     "ddpg-k8": ("ddpg", ["--num-envs", "8", "--updates-per-step", "5", "--batch-size", "64"]),
     "ddpg-k32": ("ddpg", K32),
     "ddpg-twin-k32": ("ddpg", K32 + ["--twin-q"]),
+    "naf-k128": ("naf", K128),
+    "ddpg-k128": ("ddpg", K128),
     # a GPU's width (FastTD3's scale): 1,024 envs, 8 updates of batch 4,096 per vector step
     "naf-k1024": ("naf", K1024),
     "ddpg-k1024": ("ddpg", K1024),
