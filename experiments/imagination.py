@@ -109,7 +109,26 @@ def load_runs(out, variants) -> dict:
   return result
 
 
-def summarise(rows_by_variant, out, args) -> None:
+def load_sweep(run_dir) -> tuple[list, dict]:
+  """(rows, meta) as run_variant gives them, from a jaxnaf-sweep of one setting's seeds (a
+  variant run in resumable slices by experiments/pending.py)."""
+  nan = float("nan")
+  with open(os.path.join(run_dir, "sweep.json")) as f:
+    saved = json.load(f)
+  device = (saved.get("versions") or {}).get("machine", "?")
+  rows = []
+  with open(os.path.join(run_dir, "members.csv")) as f:
+    for r in csv.DictReader(f):
+      num = lambda k: float(r[k]) if r.get(k) not in (None, "") else nan
+      rows.append((int(r["seed"]), num("episodes"), num("env_steps"), num("train_return"),
+                   num("test_return"), num("imagined"), num("fictional_updates")))
+  prog = saved["programs"][-1]
+  return rows, {"wall_s": prog["wall_s"], "compile_s": prog["compile_s"], "device": device}
+
+
+def summarise(rows_by_variant, out, args, command=None) -> None:
+  """results.csv / .md, curves.png and runs/ in `out`; `command` is the one the table
+  names (default: this script's own command line)."""
   import numpy as np
 
   from jaxnaf.report import curve_band, markdown_table, mean_ci, paper_metric, write_csv
@@ -132,6 +151,8 @@ def summarise(rows_by_variant, out, args) -> None:
                     "wall_s_all_seeds": meta["wall_s"], "device": meta.get("device", "?")})
     with open(os.path.join(out, "runs", f"{variant}.json"), "w") as f:
       json.dump(meta, f)
+  if command is None:
+    command = f"python experiments/imagination.py {shlex.join(sys.argv[1:])}"
   ci = mean_ci  # the one interval: 95% Student-t over seeds
 
   # A common bar as well: the first test at or above the no-model runs' mean best (within
@@ -167,7 +188,7 @@ def summarise(rows_by_variant, out, args) -> None:
            f"Seeds {args.seeds}; {args.episodes} episodes per run; tested as jaxnaf-train "
            f"tests (after episode 1, then every {args.eval_every} episodes, and the last; "
            f"mean of the test episodes, deterministic mu); intervals: 95% Student-t over "
-           f"seeds. Command: `python experiments/imagination.py {shlex.join(sys.argv[1:])}`",
+           f"seeds. Command: `{command}`",
            "", *markdown_table(head, rows), "", "Per run:", "",
            *markdown_table(["variant", "seed", "best", "episodes to within 5%", "final"],
                            [[r["variant"], r["seed"], f"{r['best_test_return']:.2f}",

@@ -1,0 +1,279 @@
+"""The paper-budget runs, resumed slice by slice on one core until each is complete.
+
+Each run is one `jaxnaf-sweep` (its seeds one program, checkpointed every few episodes), so
+it stops at a time limit and resumes bit for bit. Run directories live outside the source
+checkout, in $JAXNAF_RUNS (default ~/jaxnaf-runs), so a fresh checkout loses nothing; a
+ledger there (slices.jsonl) records each slice's wall time and episodes, from which the
+rate and the hours left are measured.
+
+    python experiments/pending.py                          # what is done, what is left
+    python experiments/pending.py run --limit 5400 --core 1   # 90 minutes of slices on core 1
+    python experiments/pending.py run --only gripper-naf --limit 3600
+    python experiments/pending.py collect                  # completed runs into experiments/results
+
+`run` resumes the runs already started first, then starts the rest in the plan's order
+(Table 2 on the true dynamics, Figure 2c, Table 1's gripper row), each for what is left of
+--limit; a run that completes is collected at once: its tables, summaries, evaluations and
+figures (not its checkpoints) are copied to experiments/results/<group>/<name>/ and the
+group's table is rebuilt, ready to commit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from typing import NamedTuple
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = os.path.join(REPO, "experiments", "results")
+# What a completed run's directory keeps in git: tables, summaries and figures.
+KEPT = ("sweep.json", "results.md", "results.csv", "summary.csv", "evals.csv", "curves.png")
+MARGIN_S = 300  # a slice's compile, last chunk and final checkpoint, past its time limit
+RUN_OPTS = ("--checkpoint-every", "10", "--devices", "1", "--threads", "1", "--quiet")
+
+
+class Run(NamedTuple):
+  group: str  # experiments/results/<group>: the table it belongs to
+  name: str  # its directory in the group
+  argv: tuple  # jaxnaf-sweep's options, but --run-dir, --time-limit and RUN_OPTS
+  episodes: int
+  estimate: float  # episodes an hour on one core, measured before it started (first slice)
+
+
+def _true(label, *flags):  # Table 2 on reacher3_single's true dynamics: 5 seeds, 100 episodes
+  argv = ("--env", "reacher3_single", "--seeds", "5", "--episodes", "100", "--eval-every", "5",
+          "--imagination-episodes", "50", *flags)
+  # the true model: 2.8 env-steps/s a member, 5 members looped, T = 100: ~20 episodes an
+  # hour; without one, NAF alone (~100 env-steps/s a member): ~700
+  return Run("table2_true_reacher3_single", label, argv, 100, 20.0 if flags else 700.0)
+
+
+def _fig2c(label, *flags):  # Figure 2c on gripper_single: 5 seeds, 300 episodes, l = 5
+  argv = ("--env", "gripper_single", "--seeds", "5", "--episodes", "300", "--eval-every", "10",
+          "--rollout-length", "5", "--imagination-episodes", "130", *flags)
+  # 11 env-steps/s a member (fitted), 5 members looped, T = 150: ~53 episodes an hour;
+  # without a model, gripper's 140 env-steps/s for 5 members: ~670
+  return Run("fig2c_gripper_single", label, argv, 300, 53.0 if flags else 670.0)
+
+
+def _table1(algo, lr):  # Table 1's gripper row at the paper's 2,420 episodes (table1_paper.sh)
+  argv = ("--env", "gripper", "--algo", algo, "--seeds", "5", "--lr", lr, "--noise", "0.3",
+          "--episodes", "2420", "--eval-every", "10", "--buffer-capacity", "100000")
+  # 140 env-steps/s for 5 members (gripper_mobile's sweep), T = 150: ~670 episodes an hour
+  return Run("table1_paper", f"gripper-{algo}", argv, 2420, 670.0)
+
+
+PLAN = (
+    _true("none"),
+    _true("ilqg-0.5", "--model", "true", "--ilqg-mix", "0.5", "--imagine", "off"),
+    _true("ilqg-1", "--model", "true", "--ilqg-mix", "1.0", "--imagine", "off"),
+    _true("imr", "--model", "true"),
+    _true("imr+ilqg-0.5", "--model", "true", "--ilqg-mix", "0.5"),
+    _true("imr+ilqg-1", "--model", "true", "--ilqg-mix", "1.0"),
+    _fig2c("none"),
+    _fig2c("fitted", "--model", "fitted"),
+    _fig2c("fitted-gmm", "--model", "fitted", "--prior", "gmm"),
+    _fig2c("nn", "--model", "nn"),
+    _table1("naf", "1e-4"),
+    _table1("ddpg", "1e-3"),
+)
+
+
+def runs_root() -> str:
+  return os.path.abspath(os.path.expanduser(os.environ.get("JAXNAF_RUNS", "~/jaxnaf-runs")))
+
+
+def run_dir(run: Run) -> str:
+  return os.path.join(runs_root(), run.group, run.name)
+
+
+def _sweep_json(run: Run) -> dict | None:
+  try:
+    with open(os.path.join(run_dir(run), "sweep.json")) as f:
+      return json.load(f)
+  except (OSError, ValueError):
+    return None
+
+
+def episodes_done(run: Run) -> float:
+  """Episodes every seed has done: the last slice's record, or the newest checkpoint (a
+  slice killed before it wrote its record)."""
+  saved = _sweep_json(run)
+  if saved and saved.get("status") == "complete":
+    return float(run.episodes)
+  done = max((p.get("episodes_done", 0.0) for p in (saved or {}).get("programs", [])),
+             default=0.0)
+  ckpts = os.path.join(run_dir(run), "program-0", "checkpoints")
+  if os.path.isdir(ckpts):  # one chunk is one episode for these runs
+    done = max([done, *(float(s) for s in os.listdir(ckpts) if s.isdigit())])
+  return done
+
+
+def state(run: Run) -> str:
+  saved = _sweep_json(run)
+  if saved is None:
+    return "not started"
+  return "complete" if saved.get("status") == "complete" else "partial"
+
+
+def ledger() -> list[dict]:
+  path = os.path.join(runs_root(), "slices.jsonl")
+  if not os.path.exists(path):
+    return []
+  with open(path) as f:
+    return [json.loads(line) for line in f if line.strip()]
+
+
+def rate(run: Run) -> tuple[float, str]:
+  """(episodes an hour, where the figure comes from): this run's slices where it has any."""
+  mine = [s for s in ledger() if s["run"] == f"{run.group}/{run.name}"]
+  wall = sum(s["wall_s"] for s in mine)
+  eps = sum(s["episodes_after"] - s["episodes_before"] for s in mine)
+  if wall > 0 and eps > 0:
+    return eps / wall * 3600, f"measured over {len(mine)} slice(s)"
+  return run.estimate, "estimate"
+
+
+def status(plan=PLAN) -> list[list]:
+  rows = []
+  for run in plan:
+    done, (per_h, src) = episodes_done(run), rate(run)
+    left = max(run.episodes - done, 0) / per_h
+    rows.append([f"{run.group}/{run.name}", state(run), f"{done:.0f}/{run.episodes}",
+                 f"{per_h:.0f} ({src})", f"{left:.1f}"])
+  return rows
+
+
+def print_status(plan=PLAN) -> None:
+  rows = status(plan)
+  head = ["run", "state", "episodes", "episodes/h on one core", "hours left"]
+  widths = [max(len(str(r[i])) for r in [head, *rows]) for i in range(len(head))]
+  for r in [head, ["-" * w for w in widths], *rows]:
+    print("  ".join(str(c).ljust(w) for c, w in zip(r, widths)).rstrip())
+  total = sum(float(r[-1]) for r in rows)
+  print(f"{sum(r[1] == 'complete' for r in rows)} of {len(rows)} complete; "
+        f"{total:.1f} core-hours left at these rates (runs in {runs_root()})")
+
+
+def command(run: Run, limit_s: float, core: int | None) -> list[str]:
+  """The slice's command: a resume where the run has started, else its start."""
+  sweep = [sys.executable, "-m", "jaxnaf.sweep_cli"]
+  limit = ["--time-limit", str(int(limit_s))]
+  pin = ["taskset", "-c", str(core)] if core is not None and shutil.which("taskset") else []
+  if state(run) == "not started":
+    return [*pin, *sweep, *run.argv, *RUN_OPTS, *limit, "--run-dir", run_dir(run)]
+  return [*pin, *sweep, "--resume", run_dir(run), *limit, "--quiet"]
+
+
+def slice_run(run: Run, limit_s: float, core: int | None) -> int:
+  """One slice of `run`, at most limit_s (plus MARGIN_S); the ledger gets its figures."""
+  cmd = command(run, limit_s, core)
+  os.makedirs(os.path.join(runs_root(), "logs"), exist_ok=True)
+  log = os.path.join(runs_root(), "logs", f"{run.group}-{run.name}.log")
+  before, t0 = episodes_done(run), time.time()
+  print(f"pending: {run.group}/{run.name} for {limit_s / 60:.0f} min: {shlex.join(cmd)}",
+        flush=True)
+  with open(log, "a") as f:
+    f.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')} {shlex.join(cmd)}\n")
+    f.flush()
+    rc = subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=REPO)
+  entry = {"run": f"{run.group}/{run.name}", "start": t0, "wall_s": time.time() - t0,
+           "episodes_before": before, "episodes_after": episodes_done(run), "rc": rc}
+  with open(os.path.join(runs_root(), "slices.jsonl"), "a") as f:
+    f.write(json.dumps(entry) + "\n")
+  print(f"pending: {run.group}/{run.name}: episodes {before:.0f} -> "
+        f"{entry['episodes_after']:.0f} of {run.episodes} in {entry['wall_s'] / 60:.1f} min "
+        f"(exit {rc}; log {log})", flush=True)
+  return rc
+
+
+def collect(plan=PLAN) -> list[str]:
+  """Copies each complete run's outputs into experiments/results and rebuilds the tables of
+  the groups that changed. -> the directories written."""
+  written, groups = [], []
+  for run in plan:
+    if state(run) != "complete":
+      continue
+    dest = os.path.join(RESULTS, run.group, run.name)
+    os.makedirs(dest, exist_ok=True)
+    for name in KEPT:
+      src = os.path.join(run_dir(run), name)
+      if os.path.exists(src):
+        shutil.copy2(src, os.path.join(dest, name))
+    written.append(dest)
+    groups.append(run.group) if run.group not in groups else None
+  for group in groups:
+    rebuild(group, [r for r in plan if r.group == group and state(r) == "complete"])
+  return written
+
+
+def rebuild(group: str, done: list[Run]) -> None:
+  """The group's table over its completed runs."""
+  out = os.path.join(RESULTS, group)
+  if group == "table1_paper":
+    subprocess.check_call([sys.executable, "experiments/table1.py", "--out", out], cwd=REPO)
+    return
+  # Table 2 and Figure 2c: experiments/imagination.py's table, from the sweeps' evaluations
+  sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+  import imagination
+
+  rows_by_variant = {run.name: imagination.load_sweep(run_dir(run)) for run in done}
+  first = done[0].argv
+  args = argparse.Namespace(env=first[first.index("--env") + 1], seeds="0,1,2,3,4",
+                            episodes=done[0].episodes,
+                            eval_every=int(first[first.index("--eval-every") + 1]))
+  imagination.summarise(rows_by_variant, out, args,
+                        command=f"python experiments/pending.py collect ({len(done)} of "
+                                f"{sum(r.group == group for r in PLAN)} variants complete)")
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("action", nargs="?", default="status", choices=("status", "run", "collect"))
+  p.add_argument("--limit", type=float, default=3600,
+                 help="run: seconds of slices in all (default: 3600)")
+  p.add_argument("--core", type=int, default=None,
+                 help="run: pin each slice to this core (taskset); default: not pinned")
+  p.add_argument("--only", default="",
+                 help="comma-separated run names (e.g. gripper-naf, table2_true_reacher3_single/imr)")
+  args = p.parse_args(argv)
+  plan = PLAN
+  if args.only:
+    want = args.only.split(",")
+    plan = tuple(r for r in PLAN if r.name in want or f"{r.group}/{r.name}" in want)
+    if not plan:
+      p.error(f"--only: no run named {args.only!r}; runs: "
+              + ", ".join(f"{r.group}/{r.name}" for r in PLAN))
+  if args.limit <= MARGIN_S and args.action == "run":
+    p.error(f"--limit: must exceed {MARGIN_S} s (a slice's compile and final checkpoint)")
+  if args.action == "status":
+    print_status(plan)
+  elif args.action == "collect":
+    for d in collect(plan):
+      print(f"pending: collected {os.path.relpath(d, REPO)}")
+  else:
+    end = time.time() + args.limit
+    order = sorted(plan, key=lambda r: state(r) != "partial")  # started ones first
+    for run in order:
+      left = end - time.time() - MARGIN_S
+      if left < 60:
+        break
+      if state(run) == "complete":
+        continue
+      slice_run(run, left, args.core)
+      if state(run) == "complete":
+        for d in collect(tuple(r for r in PLAN if r.group == run.group)):
+          print(f"pending: collected {os.path.relpath(d, REPO)}")
+    print_status(plan)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

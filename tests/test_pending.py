@@ -1,0 +1,77 @@
+"""experiments/pending.py: the paper-budget runs as resumable jaxnaf-sweep slices."""
+
+import json
+import os
+
+import pytest
+
+from conftest import load_experiment
+from jaxnaf import sweep_cli
+
+pending = load_experiment("pending")
+
+
+@pytest.mark.parametrize("run", pending.PLAN, ids=lambda r: f"{r.group}/{r.name}")
+def test_every_planned_run_is_a_valid_sweep(run, tmp_path):
+  """Each run's command parses and validates as jaxnaf-sweep would start it (a typo in a
+  flag would otherwise surface hours into a slice)."""
+  argv = [*run.argv, *pending.RUN_OPTS, "--run-dir", str(tmp_path / "r")]
+  pl = sweep_cli.plan(sweep_cli.build_parser().parse_args(argv))
+  assert pl.episodes == run.episodes
+  assert len(pl.seeds) == 5 and len(pl.configs) == 1
+
+
+def test_plan_names_are_unique():
+  names = [f"{r.group}/{r.name}" for r in pending.PLAN]
+  assert len(names) == len(set(names))
+
+
+def _fake_run(root, run, status, episodes_done, ckpt_steps=()):
+  d = root / run.group / run.name
+  d.mkdir(parents=True)
+  progs = [{"episodes_done": episodes_done, "wall_s": 10.0, "compile_s": 1.0}]
+  (d / "sweep.json").write_text(json.dumps({"status": status, "programs": progs}))
+  for s in ckpt_steps:
+    (d / "program-0" / "checkpoints" / str(s)).mkdir(parents=True)
+  return d
+
+
+def test_status_from_records_checkpoints_and_ledger(tmp_path, monkeypatch):
+  monkeypatch.setenv("JAXNAF_RUNS", str(tmp_path))
+  a, b, c = pending.PLAN[0], pending.PLAN[1], pending.PLAN[-1]
+  _fake_run(tmp_path, a, "complete", a.episodes)
+  # a slice killed after its checkpoint at 30 but before its record (20): the checkpoint counts
+  _fake_run(tmp_path, b, "running", 20.0, ckpt_steps=(10, 30))
+  assert pending.state(a) == "complete" and pending.episodes_done(a) == a.episodes
+  assert pending.state(b) == "partial" and pending.episodes_done(b) == 30
+  assert pending.state(c) == "not started" and pending.episodes_done(c) == 0
+  assert pending.rate(c) == (c.estimate, "estimate")
+  # two slices of b: 30 episodes in 1,800 s -> 60 an hour, measured
+  with open(tmp_path / "slices.jsonl", "w") as f:
+    for before, after in ((0, 10), (10, 30)):
+      f.write(json.dumps({"run": f"{b.group}/{b.name}", "wall_s": 900.0,
+                          "episodes_before": before, "episodes_after": after}) + "\n")
+  per_h, src = pending.rate(b)
+  assert per_h == pytest.approx(60.0) and src.startswith("measured")
+  rows = {r[0]: r for r in pending.status()}
+  assert rows[f"{b.group}/{b.name}"][4] == f"{(b.episodes - 30) / 60.0:.1f}"
+  assert rows[f"{a.group}/{a.name}"][4] == "0.0"
+
+
+def test_commands_start_then_resume(tmp_path, monkeypatch):
+  monkeypatch.setenv("JAXNAF_RUNS", str(tmp_path))
+  run = pending.PLAN[-1]
+  start = pending.command(run, 600, core=None)
+  assert start[-2:] == ["--run-dir", str(tmp_path / run.group / run.name)]
+  assert "--time-limit" in start and start[start.index("--time-limit") + 1] == "600"
+  _fake_run(tmp_path, run, "running", 5.0)
+  resume = pending.command(run, 900, core=None)
+  assert resume[resume.index("--resume") + 1] == str(tmp_path / run.group / run.name)
+  assert os.path.basename(resume[0]).startswith("python") or "python" in resume[0]
+
+
+def test_only_unknown_name_is_one_line(capsys):
+  with pytest.raises(SystemExit) as e:
+    pending.main(["status", "--only", "nope"])
+  assert e.value.code == 2
+  assert "--only: no run named 'nope'" in capsys.readouterr().err
