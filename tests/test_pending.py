@@ -75,3 +75,30 @@ def test_only_unknown_name_is_one_line(capsys):
     pending.main(["status", "--only", "nope"])
   assert e.value.code == 2
   assert "--only: no run named 'nope'" in capsys.readouterr().err
+
+
+def test_collect_builds_the_imagination_table(tmp_path, monkeypatch):
+  """Two complete Figure 2c variants: their outputs copied (no checkpoints) and
+  imagination.py's table built from their members.csv."""
+  monkeypatch.setenv("JAXNAF_RUNS", str(tmp_path / "runs"))
+  monkeypatch.setattr(pending, "RESULTS", str(tmp_path / "results"))
+  fig2c = [r for r in pending.PLAN if r.group == "fig2c_gripper_single"][:2]
+  head = "program,member,setting,seed,chunk,env_steps,episodes,train_return,imagined,test_return"
+  for k, run in enumerate(fig2c):
+    d = _fake_run(tmp_path / "runs", run, "complete", run.episodes, ckpt_steps=(300,))
+    lines = [head]
+    for seed in range(5):
+      for ep in (1, 2, 3):
+        test = f"{-10.0 + ep + seed + k:.1f}" if ep != 2 else ""
+        lines.append(f"0,{seed},0,{seed},{ep - 1},{150 * ep},{ep},-5.0,0,{test}")
+    (d / "members.csv").write_text("\n".join(lines) + "\n")
+    (d / "results.md").write_text(f"# {run.name}\n")
+  written = pending.collect()
+  assert len(written) == 2
+  out = tmp_path / "results" / "fig2c_gripper_single"
+  assert sorted(os.listdir(out / fig2c[0].name)) == ["results.md", "sweep.json"]
+  table = (out / "results.md").read_text()
+  assert "| none | -5.00 ± 1.96 |" in table  # best over seeds 0-4: -7 + seed, at episode 3
+  assert "| fitted | -4.00 ± 1.96 |" in table
+  assert "pending.py collect (2 of 4 variants complete)" in table
+  assert (out / "curves.png").exists() and (out / "runs" / "none-seed4.csv").exists()
