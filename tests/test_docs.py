@@ -32,6 +32,14 @@ def prose_lines(text: str):
       yield i, line
 
 
+def prose(text: str) -> str:
+  """The text with fenced code blocks and inline code spans blanked, lines kept in place
+  (a link's text may run over a line break)."""
+  keep = dict(prose_lines(text))
+  return "\n".join(CODE_SPAN.sub("", keep.get(i, ""))
+                   for i in range(1, len(text.splitlines()) + 1))
+
+
 def slug(heading: str) -> str:
   """GitHub's id for a heading: its text (markup removed), lower case, punctuation
   dropped, spaces as hyphens."""
@@ -56,27 +64,32 @@ def anchors(path: Path) -> set[str]:
   return out
 
 
+def links(path: Path) -> list[tuple[int, str]]:
+  """(line, target) of every link and image in the file's prose."""
+  text = prose(path.read_text())
+  return [(text.count("\n", 0, m.start()) + 1, m.group(1)) for m in LINK.finditer(text)]
+
+
 def broken_links(path: Path, root: Path = ROOT) -> list[str]:
   """'FILE:LINE: target (why)' for each relative link of `path` that does not resolve."""
   bad = []
-  for i, line in prose_lines(path.read_text()):
-    for m in LINK.finditer(CODE_SPAN.sub("", line)):
-      target = m.group(1)
-      if re.match(r"^[a-z][a-z0-9+.-]*:", target, re.I):  # http:, https:, mailto:
-        continue
-      file_part, _, anchor = target.partition("#")
-      dest = (path.parent / file_part).resolve() if file_part else path
-      where = f"{path.relative_to(root)}:{i}: {target}"
-      if not dest.exists():
-        bad.append(f"{where} (no such file)")
-      elif anchor and dest.suffix == ".md" and anchor not in anchors(dest):
-        bad.append(f"{where} (no heading #{anchor} in {dest.name})")
+  for i, target in links(path):
+    if re.match(r"^[a-z][a-z0-9+.-]*:", target, re.I):  # http:, https:, mailto:
+      continue
+    file_part, _, anchor = target.partition("#")
+    dest = (path.parent / file_part).resolve() if file_part else path
+    where = f"{path.relative_to(root)}:{i}: {target}"
+    if not dest.exists():
+      bad.append(f"{where} (no such file)")
+    elif anchor and dest.suffix == ".md" and anchor not in anchors(dest):
+      bad.append(f"{where} (no heading #{anchor} in {dest.name})")
   return bad
 
 
 def test_every_relative_link_resolves():
   files = doc_files()
   assert ROOT / "README.md" in files and len(files) > 5
+  assert sum(len(links(f)) for f in files) > 50  # the docs do link to each other
   bad = [b for f in files for b in broken_links(f)]
   assert not bad, "broken links:\n" + "\n".join(bad)
 
@@ -93,7 +106,7 @@ def test_checker_finds_broken_links_and_anchors(tmp_path):
       "![ok](fig.png) [ok](https://example.org/x.md) [ok](#top-heading)\n"
       "# Top heading\n"
       "`[in code](missing.md)`\n```\n[in a fence](missing.md)\n```\n"
-      "[gone](docs/b.md) ![gone](nope.png) [bad anchor](docs/a.md#nope)\n")
+      "[gone](docs/b.md) ![gone](nope.png) [bad\nanchor](docs/a.md#nope)\n")
   bad = broken_links(tmp_path / "README.md", tmp_path)
   assert [b.split(": ", 1)[1] for b in bad] == [
       "docs/b.md (no such file)", "nope.png (no such file)",
