@@ -213,11 +213,21 @@ def collect(plan=PLAN) -> list[str]:
   return written
 
 
+# The rows Table 1 takes from shorter budgets until their paper-budget runs exist
+# (docs/reproducing.md gives the same command).
+TABLE1_INCLUDES = ("table1_cpu_halfcheetah40", "table1_cpu_walker2d40", "table1_cpu")
+
+
+def table1_command(out: str) -> list[str]:
+  inc = [a for d in TABLE1_INCLUDES for a in ("--include", os.path.join(RESULTS, d))]
+  return [sys.executable, "experiments/table1.py", "--out", out, *inc]
+
+
 def rebuild(group: str, done: list[Run]) -> None:
   """The group's table over its completed runs."""
   out = os.path.join(RESULTS, group)
   if group == "table1_paper":
-    subprocess.check_call([sys.executable, "experiments/table1.py", "--out", out], cwd=REPO)
+    subprocess.check_call(table1_command(out), cwd=REPO)
     return
   # Table 2 and Figure 2c: experiments/imagination.py's table, from the sweeps' evaluations
   sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))

@@ -102,3 +102,13 @@ def test_collect_builds_the_imagination_table(tmp_path, monkeypatch):
   assert "| fitted | -4.00 ± 1.96 |" in table
   assert "pending.py collect (2 of 4 variants complete)" in table
   assert (out / "curves.png").exists() and (out / "runs" / "none-seed4.csv").exists()
+
+
+def test_table1_rebuild_keeps_the_short_rows():
+  """Collecting gripper rebuilds Table 1 with the rows it takes from shorter budgets, as
+  docs/reproducing.md's command does (without them the table would lose three rows)."""
+  cmd = pending.table1_command(os.path.join(pending.RESULTS, "table1_paper"))
+  doc = open(os.path.join(pending.REPO, "docs", "reproducing.md")).read()
+  for d in pending.TABLE1_INCLUDES:
+    assert os.path.join(pending.RESULTS, d) in cmd
+    assert f"--include experiments/results/{d}" in doc
