@@ -388,26 +388,38 @@ def _measure_sweep(args, sizes) -> list[dict]:
   import jax
   import numpy as np
 
-  from jaxnaf import compile_cache, sweep, trainer
+  from jaxnaf import compile_cache, memory, sweep, trainer
   from jaxnaf.config import HParams
 
   cfg = config(args)
   tr = trainer.make(cfg)
-  out = []
-  for n in sizes:
+
+  def make(n):
     # n members: the lr grid of the paper cycled over seeds 0..n-1 (values do not matter
     # for speed; distinct seeds and lrs make every member's work real).
     lrs = [1e-4, 1e-3, 1e-2]
     m = sweep.members([HParams()], range(n))
     m = m._replace(hp=m.hp._replace(lr=np.asarray([lrs[i % 3] for i in range(n)], np.float32)))
     b = args.member_batch
-    sw = sweep.make(tr, m, member_batch=b if b in ("auto", "all") else min(int(b), n))
-    state = sw.init()
-    jax.block_until_ready(state)
+    return sweep.make(tr, m, member_batch=b if b in ("auto", "all") else min(int(b), n))
+
+  def check(sw, compiled: bool):
+    memory.check_sweep(sw.need(compiled), sw.members.n, sw.devices, cfg.buffer_capacity,
+                       max(cfg.batch_size, cfg.min_replay), what="sweep-sizes",
+                       capacity_flag="--buffer")
+
+  for n in sizes:  # every size's state, before the first is measured
+    check(make(n), compiled=False)
+  out = []
+  for n in sizes:
+    sw = make(n)
     t0 = time.perf_counter()
     with compile_cache.Watch() as cached:
-      step = sw.compile(state)  # the step and the test episodes
+      check(sw, compiled=True)  # compiles the step and the test episodes from the shapes
     compile_s = time.perf_counter() - t0
+    state = sw.init()
+    jax.block_until_ready(state)
+    step = sw.compile(state)
     state, _ = step(state)  # past the warm-up: every timed chunk runs I updates per step
     jax.block_until_ready(state)
     times = []
@@ -569,7 +581,11 @@ def main(argv=None) -> int:
   if args.worker and args.sweep_sizes:
     from jaxnaf import runtime
     runtime.configure_threads(args.threads)
-    res = _measure_sweep(args, [int(v) for v in args.sweep_sizes.split(",")])
+    try:
+      res = _measure_sweep(args, [int(v) for v in args.sweep_sizes.split(",")])
+    except UsageError as e:  # a size that does not fit the device
+      print(f"jaxnaf-bench: error: {e}", file=sys.stderr)
+      return 2
     print("JSON " + json.dumps(res), flush=True)
     return 0
   if args.sweep_sizes:

@@ -274,7 +274,7 @@ class _Session:
     state = None
     if restore_step is not None:
       template = jax.eval_shape(tr.init, key, self.hp)
-      _check_memory(template)
+      _check_memory(template, cfg.buffer_capacity)
       # A corrupt checkpoint's late library callbacks print tracebacks: see quiet_stderr.
       with runtime.quiet_stderr(stay_on=(checkpoint.CheckpointError,)):
         state, meta = checkpoint.restore(self.mngr, restore_step, template, self.static,
@@ -302,7 +302,7 @@ class _Session:
     with compile_cache.Watch() as cached:
       if state is None:
         lowered = jax.jit(self.tr.init).lower(key, self.hp)
-        _check_memory(lowered.out_info)
+        _check_memory(lowered.out_info, self.cfg.buffer_capacity)
         state = lowered.compile()(key, self.hp)
       self.step, self.pending_evaluate = compile_fns(self.tr, state)
       self.recorder = videos.Recorder(self.tr, _shapes(state), self.run_dir,
@@ -413,22 +413,12 @@ def _resume_meta(mngr, step: int, static: dict, hparams: dict, progress: dict) -
   return meta
 
 
-def _check_memory(shapes) -> None:
-  """Refuses a state (replay buffer included) larger than this machine's memory, before
+def _check_memory(shapes, capacity: int) -> None:
+  """Refuses a state (replay buffer included) larger than the device's memory, before
   anything is allocated: one line naming the buffer instead of an allocator failure."""
-  import jax
-  import numpy as np
+  from jaxnaf import memory
 
-  nbytes = sum(int(np.prod(s.shape)) * np.dtype(s.dtype).itemsize
-               for s in jax.tree.leaves(shapes))
-  try:
-    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-  except (ValueError, OSError):
-    return
-  if nbytes > total:
-    raise UsageError(f"buffer_capacity: the training state (replay buffer included) needs "
-                     f"{nbytes / 2**30:.1f} GiB, more than this machine's "
-                     f"{total / 2**30:.1f} GiB; lower --buffer-capacity")
+  memory.check_train(shapes, capacity)
 
 
 def summarize(cfg: TrainConfig, m: dict, evals, run_dir: str,

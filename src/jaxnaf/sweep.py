@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxnaf import driver
+from jaxnaf import driver, memory
 from jaxnaf.config import HParams, TrainConfig
 from jaxnaf.trainer import Trainer, TrainState
 
@@ -171,8 +171,10 @@ class Sweep(NamedTuple):
   init: Callable  # () -> TrainState with leaves [N, ...]
   train_step: Callable  # TrainState -> (TrainState, metrics [N]); donates its input
   evaluate: Callable  # (TrainState, chunk) -> test returns [N, eval_episodes]
-  compile: Callable  # TrainState -> the compiled train_step (compiled once, then cached)
+  compile: Callable  # TrainState (or shapes) -> the compiled train_step (once, then cached)
   member_batch: int  # members each device trains at once (vmapped); the rest looped
+  shapes: Callable = None  # () -> init()'s TrainState as ShapeDtypeStructs (no allocation)
+  need: Callable = None  # (compiled: bool) -> memory.Need per device (`memory_need`)
 
   @property
   def devices(self) -> int:
@@ -275,13 +277,27 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
     return executables.get("eval", eval_fn)(state, seeds, jnp.asarray(chunk, jnp.int32))
 
   def compile_step(state: TrainState):
-    """The compiled train_step; compiles the test episodes too (without running them)."""
+    """The compiled train_step; compiles the test episodes too (without running them).
+    `state` may be its shapes (`shapes()`): nothing is allocated."""
     if "step" not in executables:
       executables["step"] = step_fn.lower(state).compile()
       executables["eval"] = eval_fn.lower(state, seeds, jnp.zeros((), jnp.int32)).compile()
     return executables["step"]
 
-  return Sweep(tr, m, mesh, init, step_fn, evaluate, compile_step, member_batch)
+  def shapes() -> TrainState:
+    return init_fn.lower(jax.eval_shape(keys_init, seeds), hp).out_info
+
+  def need(compiled: bool) -> memory.Need:
+    """The state's bytes per device; with `compiled`, also the compiled step's and test
+    episodes' peak (compiling them from the shapes, for `compile` to reuse)."""
+    st = shapes()
+    if compiled:
+      compile_step(st)
+    return memory.need(st, m.n // per_device,
+                       [executables[k] for k in ("step", "eval") if compiled])
+
+  return Sweep(tr, m, mesh, init, step_fn, evaluate, compile_step, member_batch, shapes,
+               need)
 
 
 # --- driving it (impure: Python loop at chunk boundaries) ------------------------------

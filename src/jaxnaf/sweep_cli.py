@@ -241,7 +241,7 @@ def run(args, pl: Plan, argv: list[str]) -> int:
 def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:
   import jax
 
-  from jaxnaf import sweep
+  from jaxnaf import sweep, trainer
   from jaxnaf.runlog import versions
 
   _member_batch(args.member_batch)  # checked before anything is written
@@ -249,11 +249,16 @@ def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:
                           or os.path.isdir(_program_dir(run_dir, 0))):
     raise UsageError(f"run-dir: {run_dir} already holds a sweep; continue it with --resume "
                      f"{run_dir} or choose another --run-dir")
+  members = sweep.members(pl.settings, pl.seeds)
+  # A fresh sweep's states are sized before anything is written (a resumed one's before
+  # each program restores): one that cannot fit is bad input, not an allocator failure.
+  trainers = {} if args.resume else {
+      p_i: _fits(_make_sweep(args, trainer.make(cfg), members), cfg, compiled=False)
+      for p_i, cfg in enumerate(pl.configs)}
   if not args.resume:
     rundir.write_json(os.path.join(run_dir, "sweep.json"), _record(argv, pl, [], "running"))
   cfg0 = pl.configs[0]
   n_chunks = math.ceil(pl.episodes / cfg0.chunk_episodes)
-  members = sweep.members(pl.settings, pl.seeds)
   devs = jax.devices()
   print(f"{PROG}: {len(pl.settings)} settings x {len(pl.seeds)} seeds = {members.n} members "
         f"per program, {n_chunks * cfg0.chunk_episodes} episodes each, on {len(devs)} "
@@ -268,7 +273,7 @@ def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:
   stopped = False
   try:
     for p_i, cfg in enumerate(pl.configs):
-      stopped = stop() or not _program(ctx, p_i, cfg, rows)
+      stopped = stop() or not _program(ctx, p_i, cfg, rows, trainers.pop(p_i, None))
       if stopped:  # the programs not begun start on --resume
         break
   finally:
@@ -307,10 +312,28 @@ def _program_dir(run_dir: str, p_i: int) -> str:
   return os.path.join(run_dir, f"program-{p_i}")
 
 
-def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict) -> bool:
+def _make_sweep(args, tr, members):
+  from jaxnaf import sweep
+
+  return sweep.make(tr, members, pad_members=args.pad,
+                    member_batch=_member_batch(args.member_batch))
+
+
+def _fits(sw, cfg: TrainConfig, compiled: bool):
+  """sw's trainer, once its memory (the state; `compiled`: the compiled step's too, which
+  compiles it for sw.compile) fits the devices (`memory.check_sweep`, UsageError if not)."""
+  from jaxnaf import memory
+
+  memory.check_sweep(sw.need(compiled), sw.members.n, sw.devices, cfg.buffer_capacity,
+                     max(cfg.batch_size, cfg.min_replay))
+  return sw.trainer
+
+
+def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict, tr=None) -> bool:
   """Trains (or continues, or with a finished checkpoint reads back) program p_i and adds
   its rows; False when a signal stopped it (its checkpoint and rows so far are kept). One
-  the time limit stopped is saved unfinished too, for --resume to train on."""
+  the time limit stopped is saved unfinished too, for --resume to train on. `tr`: its
+  trainer, when made already."""
   import jax
 
   from jaxnaf import checkpoint, sweep, trainer
@@ -333,9 +356,8 @@ def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict) -> bool:
     if ctx.bar is not None:
       ctx.bar[0].update(ctx.bar[1], advance=ctx.n_chunks)
     return True
-  tr = trainer.make(cfg)
-  sw = sweep.make(tr, members, pad_members=args.pad,
-                  member_batch=_member_batch(args.member_batch))
+  sw = _make_sweep(args, tr or trainer.make(cfg), members)
+  tr = sw.trainer
   if sw.members.n != members.n:
     ctx.say(f"{PROG}: {members.n} members padded to {sw.members.n} to split over "
             f"{sw.devices} devices (padding dropped from results)")
@@ -344,17 +366,20 @@ def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict) -> bool:
                                           sw.members.n // sw.devices
                                           else f"looped {sw.member_batch} at a time"))
   pr, state = sweep.Progress(), None
+  t_prog = time.perf_counter()
+  with compile_cache.Watch() as cached:  # compiled from the shapes, before allocating
+    _fits(sw, cfg, compiled=True)
+  compile_s = time.perf_counter() - t_prog
   if meta is not None:  # a stopped program: its state and progress, exactly
     state, meta = checkpoint.restore(mngr, saved[-1], jax.eval_shape(sw.init), static,
                                      hparams)
     state = sw.place(state)
     pr = sweep.Progress.from_json(meta["progress"]["sweep"])
     ctx.say(f"{tag}: resumed at chunk {pr.chunk} of {ctx.n_chunks}")
-  t_prog = time.perf_counter()
-  state = sw.init() if state is None else state
-  with compile_cache.Watch() as cached:
-    sw.compile(state)
-  compile_s = time.perf_counter() - t_prog
+  if state is None:
+    t_init = time.perf_counter()
+    state = sw.init()
+    compile_s += time.perf_counter() - t_init
   record = {"compile_s": compile_s, "compile_from_cache": cached.all_cached}
   board = runlog.SweepBoard(ctx.run_dir, p_i, members.n,
                             purge_step=pr.chunk * tr.steps_per_chunk if pr.chunk else None)
