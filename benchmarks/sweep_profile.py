@@ -102,7 +102,8 @@ def measure(args, n: int) -> dict:
   tr = trainer.make(cfg)
   m = sweep.members([HParams()], range(n))
   sw = sweep.make(tr, m, member_batch="all")
-  out = {"members": n, "precision": args.precision, "device": str(jax.devices()[0])}
+  out = {"members": n, "precision": args.precision, "device": str(jax.devices()[0]),
+         "device_kind": jax.devices()[0].device_kind}
   t0 = time.perf_counter()
   nd = sw.need(True)  # compiles the step from the shapes
   out["compile_s"] = time.perf_counter() - t0

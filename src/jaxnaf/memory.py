@@ -131,7 +131,10 @@ def need(shapes, devices: int = 1, compiled=()) -> Need:
 
 
 def _gib(n: float) -> str:
-  return f"{n / 2**30:.1f} GiB" if n >= 2**28 else f"{n / 2**20:.1f} MiB"
+  for unit, size in (("GiB", 2**30), ("MiB", 2**20)):
+    if n >= size / 4:
+      return f"{n / size:.1f} {unit}"
+  return f"{n / 2**10:.1f} KiB"
 
 
 def _required(nd: Need, devices: int, lim: Limit) -> int:
