@@ -15,7 +15,13 @@ member; ant by default), one process:
 
 Writes one JSON (the summary only; the trace folder is removed). On a GPU machine:
 
-    python benchmarks/sweep_profile.py --sizes 64,256,1024 --out benchmarks/results/gpu_ant_sweep_profile.json
+    python benchmarks/sweep_profile.py --sizes 64,256,1024 \
+        --out benchmarks/results/gpu_ant_sweep_profile.json
+
+Results (benchmarks/results/): gpu_ant_sweep_profile.json (H100, f32, with the analysis:
+the per-update Adam pass runs at HBM bandwidth), gpu_ant_sweep_profile_bf16.json (H200,
+bf16 matmul inputs, 1,024 members) and gpu_ant_sweep_fusions_n64.txt (the step's largest
+fusions, from XLA's optimized HLO).
 """
 
 from __future__ import annotations
