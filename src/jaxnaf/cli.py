@@ -199,12 +199,19 @@ def list_envs() -> None:
           f"{'yes' if terminates else 'no ':10s}  {kinds if name in models else '-'}")
 
 
-def run(args, cfg: TrainConfig, hp: HParams) -> int:
-  """Trains (with args.resume: continues) one run; returns the exit code."""
-  run_dir = args.resume or args.run_dir or os.path.join(
-      "runs", f"{cfg.env}-{cfg.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
+def default_run_dir(cfg: TrainConfig) -> str:
+  """runs/ENV-ALGO-TIME (a package.module:factory env: its factory's name)."""
+  env = cfg.env.rsplit(":", 1)[-1]
+  return os.path.join("runs", f"{env}-{cfg.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
+
+
+def run(args, cfg: TrainConfig, hp: HParams, at_once: bool = True, on_chunk=None) -> int:
+  """Trains (with args.resume: continues) one run; returns the exit code. at_once: see
+  driver.StopSignals; on_chunk(metrics): after each chunk's row is written."""
+  run_dir = args.resume or args.run_dir or default_run_dir(cfg)
   return driver.in_run_dir("jaxnaf-train", run_dir,
-                           lambda stop: _train(args, cfg, hp, stop, run_dir))
+                           lambda stop: _train(args, cfg, hp, stop, run_dir, on_chunk),
+                           at_once=at_once)
 
 
 # A run that skipped more than this fraction of its updates (non-finite loss or gradient)
@@ -213,7 +220,7 @@ DIVERGED_FRACTION = 0.1
 
 
 def _train(args, cfg: TrainConfig, hp: HParams, stop: driver.StopSignals,
-           run_dir: str) -> int:
+           run_dir: str, on_chunk=None) -> int:
   """Checks the run directory (and with --resume the checkpoint, before building
   anything: a mismatch or a finished run is quick), then trains the run's chunks."""
   from jaxnaf import checkpoint, rundir
@@ -229,7 +236,7 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: driver.StopSignals,
     raise UsageError(f"resume: no checkpoint in {checkpoint.directory(run_dir)}")
   episodes = cfg.episodes or catalog.default_episodes(cfg.env)
   n_chunks = math.ceil(episodes / cfg.chunk_episodes)
-  session = _Session(args, cfg, hp, stop, run_dir, n_chunks)
+  session = _Session(args, cfg, hp, stop, run_dir, n_chunks, on_chunk)
   if resume:
     meta = _resume_meta(session.mngr, saved_steps[-1], session.static, session.hparams,
                         session.progress)
@@ -251,10 +258,11 @@ class _Session:
   `chunk` rows; `evals` the test history; `wall_s` every session's training time)."""
 
   def __init__(self, args, cfg: TrainConfig, hp: HParams, stop: driver.StopSignals,
-               run_dir: str, n_chunks: int):
+               run_dir: str, n_chunks: int, on_chunk=None):
     from jaxnaf import checkpoint
 
     self.args, self.cfg, self.hp, self.stop, self.run_dir = args, cfg, hp, stop, run_dir
+    self.on_chunk = on_chunk
     self.n_chunks = n_chunks
     self.static = dataclasses.asdict(cfg)
     self.hparams = {k: float(v) for k, v in hp._asdict().items()}
@@ -364,6 +372,8 @@ class _Session:
     m["env_steps_per_s"] = m["env_steps"] / elapsed
     self.log.chunk(m)
     self.m = m
+    if self.on_chunk is not None:
+      self.on_chunk(dict(m))
 
   def _test(self, state, chunk: int):
     """The test episodes after `chunk` (`driver.test_key`): their returns [E]."""

@@ -97,8 +97,7 @@ class TrainConfig:
     def bad(field, why):
       raise ValueError(f"{field}: {why}")
 
-    if self.env not in envs.names():
-      bad("env", f"unknown environment {self.env!r}; valid: {', '.join(envs.names())}")
+    envs.check(self.env, self.backend, self.horizon)  # "env: ..." unless it is a task
     if self.backend not in BACKENDS:
       bad("backend", f"unknown backend {self.backend!r}; valid: {', '.join(BACKENDS)}")
     if self.algo not in ALGOS:
@@ -173,9 +172,9 @@ class TrainConfig:
 
     if self.model not in MODELS:
       bad("model", f"unknown model {self.model!r}; valid: {', '.join(MODELS)}")
-    if self.model != "none" and self.env not in envs.model_names():
+    if self.model != "none" and not envs.has_model(self.env, self.backend, self.horizon):
       bad("model", f"env {self.env!r} has no known reward function and state vector for "
-          f"model-based training; supported: {', '.join(envs.model_names())}")
+          f"model-based training (a ModelSpec); supported: {', '.join(envs.model_names())}")
     for f in ("rollout_length", "refit_episodes", "fictional_capacity", "model_buffer"):
       if getattr(self, f) < 1:
         bad(f, f"must be >= 1, got {getattr(self, f)}")
@@ -184,7 +183,7 @@ class TrainConfig:
         bad(f, f"must be >= 0, got {getattr(self, f)}")
     if self.model != "none" and self.num_envs > 1:
       # K envs fill B with K whole episodes side by side: all must last T steps.
-      if envs.terminates(self.env):
+      if envs.terminates(self.env, self.backend, self.horizon):
         bad("num_envs", f"Algorithm 2 with {self.num_envs} envs needs fixed-length "
             f"episodes, and env {self.env!r} ends episodes early; use --num-envs 1")
       if self.refit_episodes % self.num_envs:

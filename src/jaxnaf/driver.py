@@ -156,12 +156,15 @@ class StopSignals:
   "At once" holds during a compiled chunk or a compile too, when the main thread is
   inside XLA and Python-level handlers cannot run until it returns: the C-level handler
   writes each signal's number to a wakeup pipe, and a watcher thread reads it.
+
+  at_once=False (the Python API: the process is the caller's, never ended here): the
+  second signal raises KeyboardInterrupt in the main thread once it is back in Python.
   """
 
   SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-  def __init__(self, prog: str = "jaxnaf-train"):
-    self.prog, self.signum = prog, None
+  def __init__(self, prog: str = "jaxnaf-train", at_once: bool = True):
+    self.prog, self.signum, self.at_once = prog, None, at_once
     self.hint = ""  # appended to the second signal's line (how to resume)
     self._previous, self._wakeup = {}, None
 
@@ -172,6 +175,10 @@ class StopSignals:
   def __enter__(self):
     if threading.current_thread() is not threading.main_thread():  # only it sets handlers
       return self
+    if not self.at_once:
+      for sig in self.SIGNALS:
+        self._previous[sig] = signal.signal(sig, self._handle)
+      return self
     r, w = os.pipe()
     os.set_blocking(w, False)
     for sig in self.SIGNALS:
@@ -181,6 +188,8 @@ class StopSignals:
     return self
 
   def _handle(self, signum, frame):  # runs in the main thread, once it is back in Python
+    if self.signum is not None and not self.at_once:
+      raise KeyboardInterrupt(f"a second {signal.Signals(signum).name}{self.hint}")
     self.signum = self.signum or signum
 
   def _watch(self, r):
@@ -205,13 +214,13 @@ class StopSignals:
       os.close(w)  # the watcher reads EOF and ends
 
 
-def in_run_dir(prog: str, run_dir: str, body) -> int:
+def in_run_dir(prog: str, run_dir: str, body, at_once: bool = True) -> int:
   """body(stop) -> exit code, owning `run_dir` (`rundir.claim`) with SIGINT / SIGTERM
-  deferred to the next chunk boundary (`StopSignals`); bad input (a ValueError) leaves no
-  empty run directory behind."""
+  deferred to the next chunk boundary (`StopSignals`, `at_once` as there); bad input (a
+  ValueError) leaves no empty run directory behind."""
   from jaxnaf import rundir
 
-  with StopSignals(prog) as stop, rundir.claim(run_dir) as claim:
+  with StopSignals(prog, at_once) as stop, rundir.claim(run_dir) as claim:
     stop.hint = "; no checkpoint was written"
     try:
       return body(stop)

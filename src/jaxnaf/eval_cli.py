@@ -152,10 +152,45 @@ def _member_state(args):
           f"{float(last['test_return']):.6g})", None)
 
 
-def run(args) -> dict:
+def measure(tr, state, key, n: int, video: str = "", video_episodes: int = 1) -> dict:
+  """n test episodes of `state`'s deterministic mu(x) from `key` (`Trainer.record`): their
+  returns, mean, std and lengths (and successes, where the task has a test); with `video`,
+  the first `video_episodes` rendered into that mp4. Prints and writes nothing else."""
   import jax
   import numpy as np
 
+  if video and tr.task.mj_model is None:
+    raise cli.UsageError(f"video: env {tr.cfg.env!r} has no MuJoCo model to render "
+                         f"(Task.mj_model)")
+  t0 = time.perf_counter()
+  rec = jax.device_get(jax.jit(tr.record, static_argnums=2)(state, key, n))
+  returns, q, running = rec["returns"], rec["q"], rec["running"]
+  goal = rec["goal"] if tr.task.target is not None else None
+  lengths = running.sum(axis=1).astype(int)
+  out = {
+      "env": tr.cfg.env, "algo": tr.cfg.algo, "episodes": n,
+      "returns": [float(r) for r in returns], "mean_return": float(np.mean(returns)),
+      "std_return": float(np.std(returns)), "min_return": float(np.min(returns)),
+      "max_return": float(np.max(returns)), "episode_lengths": lengths.tolist(),
+      "eval_s": time.perf_counter() - t0,
+  }
+  if tr.task.success is not None:  # the task's own test at T (see its module)
+    out.update(successes=int(rec["success"].sum()), success=rec["success"].tolist())
+  if video:
+    from jaxnaf import render
+
+    k = min(video_episodes, n)
+    t0 = time.perf_counter()
+    frames = np.concatenate([
+        render.frames(tr.task, q[i, :lengths[i]], None if goal is None else goal[i, :lengths[i]])
+        for i in range(k)])
+    render.write_video(video, frames, render.fps(tr.task))
+    out.update(video=video, video_frames=len(frames), video_episodes=k,
+               video_s=time.perf_counter() - t0)
+  return out
+
+
+def run(args) -> dict:
   from jaxnaf import rundir
 
   for name in ("episodes", "video_episodes"):
@@ -166,37 +201,25 @@ def run(args) -> dict:
   tr, state, key, n, what, step = (_member_state if args.member is not None
                                    else _run_state)(args)
   cfg = tr.cfg
-  t0 = time.perf_counter()
-  rec = jax.device_get(jax.jit(tr.record, static_argnums=2)(state, key, n))
-  returns, q, running = rec["returns"], rec["q"], rec["running"]
-  goal = rec["goal"] if tr.task.target is not None else None
-  lengths = running.sum(axis=1).astype(int)
+  m = measure(tr, state, key, n, args.video, args.video_episodes)
   out = {
       "run_dir": args.run_dir, "checkpoint": step, "member": args.member,
       "program": args.program if args.member is not None else None, "env": cfg.env,
-      "algo": cfg.algo, "key": what, "episodes": n, "returns": [float(r) for r in returns],
-      "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
-      "episode_lengths": lengths.tolist(), "eval_s": time.perf_counter() - t0,
+      "algo": cfg.algo, "key": what, "episodes": n, "returns": m["returns"],
+      "mean_return": m["mean_return"], "std_return": m["std_return"],
+      "episode_lengths": m["episode_lengths"], "eval_s": m["eval_s"],
   }
-  if tr.task.success is not None:  # the task's own test at T (see its module)
-    out.update(successes=int(rec["success"].sum()), success=rec["success"].tolist())
+  if "successes" in m:
+    out.update(successes=m["successes"], success=m["success"])
   which = f"checkpoint {step}" if step is not None else f"member {args.member}"
   print(f"{PROG}: {cfg.env} {cfg.algo}, {which} of {args.run_dir}, {n} episodes "
         f"from {what}: test return {out['mean_return']:.2f} ± {out['std_return']:.2f} "
-        f"(min {np.min(returns):.2f}, max {np.max(returns):.2f})"
+        f"(min {m['min_return']:.2f}, max {m['max_return']:.2f})"
         + (f", success {out['successes']}/{n}" if "successes" in out else ""), flush=True)
   if args.video:
-    from jaxnaf import render
-
-    k = min(args.video_episodes, n)
-    t0 = time.perf_counter()
-    frames = np.concatenate([
-        render.frames(tr.task, q[i, :lengths[i]], None if goal is None else goal[i, :lengths[i]])
-        for i in range(k)])
-    render.write_video(args.video, frames, render.fps(tr.task))
-    out.update(video=args.video, video_frames=len(frames),
-               video_s=time.perf_counter() - t0)
-    print(f"{PROG}: {len(frames)} frames of {k} episode{'s' if k > 1 else ''} -> "
+    out.update(video=args.video, video_frames=m["video_frames"], video_s=m["video_s"])
+    k = m["video_episodes"]
+    print(f"{PROG}: {m['video_frames']} frames of {k} episode{'s' if k > 1 else ''} -> "
           f"{args.video} ({out['video_s']:.1f} s)", flush=True)
   name = "eval.json" if args.member is None else f"eval-p{args.program}-m{args.member}.json"
   rundir.write_json(os.path.join(args.run_dir, name), out)

@@ -40,6 +40,34 @@ def configure_threads(setting: str) -> None:
 SPARE_CORES: list[int] = []
 
 
+class threads:
+  """`configure_threads(setting)` for the length of a block, undone at its end: the calling
+  thread's CPU affinity, SPARE_CORES and XLA_FLAGS are as before (the Python API's
+  explicit `threads=`; a command's --threads stays for its process). None: nothing is
+  touched. XLA reads XLA_FLAGS once, when its CPU client starts (the process's first
+  computation), so 'flags1' only takes effect in a block that starts JAX."""
+
+  def __init__(self, setting: str | None):
+    self.setting = setting
+
+  def __enter__(self):
+    self._saved = (os.sched_getaffinity(0), list(SPARE_CORES), os.environ.get("XLA_FLAGS"))
+    if self.setting is not None:
+      configure_threads(self.setting)
+    return self
+
+  def __exit__(self, *exc):
+    affinity, spare, flags = self._saved
+    if os.sched_getaffinity(0) != affinity:
+      os.sched_setaffinity(0, affinity)
+    SPARE_CORES[:] = spare
+    if flags is None:
+      os.environ.pop("XLA_FLAGS", None)
+    else:
+      os.environ["XLA_FLAGS"] = flags
+    return False
+
+
 class Background:
   """`fn()` run on a thread of its own, on the SPARE_CORES when there are any (Linux sets
   a thread's affinity alone), so that host-side work such as tracing and compiling a

@@ -230,12 +230,19 @@ class Context(NamedTuple):
   stop: driver.StopSignals
 
 
-def run(args, pl: Plan, argv: list[str]) -> int:
-  """Runs (or with args.resume continues) the sweep; returns the exit code."""
+def default_run_dir(pl: Plan) -> str:
+  """runs/sweep-ENV-ALGO-TIME (a package.module:factory env: its factory's name)."""
   cfg0 = pl.configs[0]
-  run_dir = args.run_dir or os.path.join(
-      "runs", f"sweep-{cfg0.env}-{cfg0.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
-  return driver.in_run_dir(PROG, run_dir, lambda stop: _sweep(args, pl, argv, run_dir, stop))
+  env = cfg0.env.rsplit(":", 1)[-1]
+  return os.path.join("runs", f"sweep-{env}-{cfg0.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
+
+
+def run(args, pl: Plan, argv: list[str], at_once: bool = True) -> int:
+  """Runs (or with args.resume continues) the sweep; returns the exit code. at_once: see
+  driver.StopSignals."""
+  run_dir = args.run_dir or default_run_dir(pl)
+  return driver.in_run_dir(PROG, run_dir, lambda stop: _sweep(args, pl, argv, run_dir, stop),
+                           at_once=at_once)
 
 
 def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:

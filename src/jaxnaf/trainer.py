@@ -356,7 +356,8 @@ def make_evaluate(cfg: TrainConfig, task: envs.Task, learner: Learner,
       if not record:
         return (nxt, alive * (1.0 - done), total), None
       goal = task.target(nxt) if task.target is not None else jnp.zeros(3)
-      return (nxt, alive * (1.0 - done), total), (nxt.pipeline_state.q, alive, goal)
+      q = getattr(nxt.pipeline_state, "q", jnp.zeros((0,)))  # none in a pure-JAX user env
+      return (nxt, alive * (1.0 - done), total), (q, alive, goal)
     (last, _, total), rows = jax.lax.scan(step, (task.reset(k), jnp.ones(()), jnp.zeros(())),
                                           None, length=T)
     if record:

@@ -10,7 +10,9 @@ functions of it, and the simulator restarted from x.
 Two families: Brax's environments (`brax_envs.py`) and the paper's task suite written for
 MJX (`suite/`: cart-pole swing-up, 3-link reachers, peg insertion, swimmer, puck hitting,
 a planar gripper, fixed or on a mobile base); and `lqr` (`lqr.py`), a linear-quadratic
-point mass in pure JAX whose optimum is known.
+point mass in pure JAX whose optimum is known. A user's own environments come in through
+`registry.py`: `register_env(name, factory)`, or a `package.module:factory` name;
+`from_brax` makes a Task of a Brax env.
 """
 
 from __future__ import annotations
@@ -64,7 +66,7 @@ def _import_mjx_quietly() -> None:
 
 _default_gl()
 
-from jaxnaf.envs import lqr  # noqa: E402
+from jaxnaf.envs import lqr, registry  # noqa: E402
 from jaxnaf.envs.brax_envs import BRAX_TASKS, UNIT_ACTION, make_brax  # noqa: E402
 from jaxnaf.envs.models import ModelSpec, make_spec  # noqa: E402
 
@@ -89,10 +91,32 @@ def backends(name: str) -> tuple[str, ...]:
   return ("mjx",) if name in TASKS else BRAX_TASKS[name][1]
 
 
-def terminates(name: str) -> bool:
+def terminates(name: str, backend: str = "mjx", horizon: int = 0) -> bool:
   """Whether task `name` can end an episode before T (`Task.terminates`, without building
-  the task; the suite's tasks never do)."""
+  a built-in task; the suite's tasks never do)."""
+  if registry.is_user(name):
+    return make(name, backend, horizon).terminates
   return name in BRAX_TASKS and BRAX_TASKS[name][3]
+
+
+def check(name: str, backend: str = "mjx", horizon: int = 0) -> None:
+  """ValueError (one line) unless `name` is a task: a built-in one, or a user env whose
+  factory resolves and builds a Task that provides what training needs (registry.py)."""
+  if registry.is_user(name):
+    make(name, backend, horizon)
+  elif name not in names():
+    extra = (f"; registered in this process: {', '.join(registry.registered())}"
+             if registry.registered() else "")
+    raise ValueError(f"env: unknown environment {name!r}; valid: {', '.join(names())}"
+                     f"{extra}; or a factory as package.module:factory (an env registered "
+                     f"with jaxnaf.register_env is registered again in each process)")
+
+
+def has_model(name: str, backend: str = "mjx", horizon: int = 0) -> bool:
+  """Whether task `name` supports model-based training (a `ModelSpec`)."""
+  if registry.is_user(name):
+    return make(name, backend, horizon).model is not None
+  return name in model_names()
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -132,9 +156,16 @@ def model_names() -> list[str]:
   return sorted([*SPECS, *TASKS, lqr.NAME])
 
 
-@functools.cache
 def make(name: str, backend: str = "mjx", horizon: int = 0) -> Task:
-  """Builds the task `name`; `horizon` 0 keeps its default T."""
+  """Builds the task `name` (built-in, registered, or package.module:factory); `horizon` 0
+  keeps its default T."""
+  if registry.is_user(name):
+    return registry.make(name, backend, horizon)
+  return _make_builtin(name, backend, horizon)
+
+
+@functools.cache
+def _make_builtin(name: str, backend: str, horizon: int) -> Task:
   from jaxnaf.envs import suite
 
   if name == lqr.NAME:  # no physics engine: the default backend name means "as it is"
@@ -185,15 +216,41 @@ def make(name: str, backend: str = "mjx", horizon: int = 0) -> Task:
   )
 
 
+def from_brax(env, *, horizon: int, terminates: bool = False, model: ModelSpec | None = None,
+              name: str = "custom", action_low=None, action_high=None,
+              tracked: bool = False) -> Task:
+  """A `Task` of a Brax env (`brax.envs.Env`: reset, step, action_size; a PipelineEnv's
+  MuJoCo model, `sys.mj_model`, is kept for rendering).
+
+  horizon: T, the steps of one episode. terminates: whether `done` ends an episode early
+  (False: every episode lasts T steps and `done` is ignored). model: its `ModelSpec`, for
+  Algorithm 2 (--model; `models.pipeline_spec` builds one). action_low, action_high [du]:
+  the range the env's step takes (default [-1, 1], what Brax's own trainers pass)."""
+  reset, step = _jitted(env)
+  template = jax.eval_shape(reset, jax.random.PRNGKey(0))
+  du = int(env.action_size)
+  ones = np.ones(du, np.float32)
+  sys_ = getattr(env, "sys", None)
+  return Task(
+      name=name, backend=str(getattr(env, "backend", "jax")), horizon=int(horizon),
+      obs_size=int(template.obs.shape[-1]) if template.obs.ndim else 0, action_size=du,
+      action_low=-ones if action_low is None else np.asarray(action_low, np.float32),
+      action_high=ones if action_high is None else np.asarray(action_high, np.float32),
+      terminates=bool(terminates), dt=float(getattr(env, "dt", 0.0)), reset=reset,
+      step=step, model=model, mj_model=getattr(sys_, "mj_model", None), tracked=tracked)
+
+
 def _jitted(env):
   """The env's reset and step, each under its own `jax.jit`, and so are its physics
   (`pipeline_init`: a forward pass from (q, qd); `pipeline_step`): JAX traces a jitted
   function once per argument shape and reuses the trace wherever it is called (the shape
   template here, the first reset, the restart after a termination, the true model's
   restart from x, under vmap, scan and cond alike), so each MJX pass is traced once per
-  process instead of at every call site. XLA inlines the calls: the same program."""
-  env.pipeline_init = jax.jit(env.pipeline_init)
-  env.pipeline_step = jax.jit(env.pipeline_step)
+  process instead of at every call site. XLA inlines the calls: the same program. (An env
+  without a physics pipeline, a pure-JAX one, has only its reset and step jitted.)"""
+  if hasattr(env, "pipeline_init"):
+    env.pipeline_init = jax.jit(env.pipeline_init)
+    env.pipeline_step = jax.jit(env.pipeline_step)
   reset = jax.jit(lambda key: _canonical(env.reset(key)))
   step = jax.jit(lambda state, u: _canonical(env.step(state, u)))
   return reset, step

@@ -195,6 +195,19 @@ def make_spec(name: str, env, template=None) -> ModelSpec | None:
   if name not in SPECS:
     return None
   features, n_features, obs, reward, terminal = SPECS[name](env)
+  return pipeline_spec(env, obs, reward, terminal, features, n_features, template)
+
+
+def pipeline_spec(env, obs: Callable, reward: Callable, terminal: Callable | None = None,
+                  features: Callable | None = None, n_features: int = 0,
+                  template=None) -> ModelSpec:
+  """The `ModelSpec` of a Brax pipeline env (MJX, generalized, ...: `pipeline_init(q, qd)`
+  and `sys`) on x = [q, qd, features(pipeline_state)], its simulator restarted from x as
+  the 'true' model. A user env's way to --model fitted|true|nn.
+
+  obs(x) -> [obs_size] and reward(x, u (env units), x_next) -> [] must equal the env's;
+  terminal(x_next) -> [] 1.0 where its `done` fires (None: never); features(ps) -> [n_features]
+  what obs or reward read from the simulator beyond (q, qd) (None: nothing)."""
   nq, nqd = env.sys.q_size(), env.sys.qd_size()
 
   def state_of_pipeline(ps):
@@ -214,4 +227,5 @@ def make_spec(name: str, env, template=None) -> ModelSpec | None:
   return ModelSpec(
       state_size=nq + nqd + n_features,
       state=lambda s: state_of_pipeline(s.pipeline_state),
-      obs=obs, reward=reward, terminal=terminal, simulate=simulate)
+      obs=obs, reward=reward, terminal=_never if terminal is None else terminal,
+      simulate=simulate)
