@@ -70,4 +70,8 @@ def needs_argument(n):  # not a factory: it cannot be called with no arguments
   return Line()
 
 
+def returns_number():  # a factory of something that is no env
+  return 3
+
+
 NOT_CALLABLE = 3

@@ -80,8 +80,8 @@ def resolve(name: str) -> Callable:
       raise ValueError(f"env: {name!r}: module {module!r} has no attribute {attr!r}")
     obj = getattr(obj, part)
   if not callable(obj):
-    raise ValueError(f"env: {name!r} is a {type(obj).__name__}, not a factory (a callable "
-                     f"returning a jaxnaf.envs.Task or a Brax env)")
+    raise ValueError(f"env: {name!r} is not callable ({type(obj).__name__}): a factory "
+                     f"returns a jaxnaf.envs.Task or a Brax env")
   return obj
 
 
