@@ -76,9 +76,11 @@ def test_docs_session_runs_and_trains_what_jaxnaf_train_trains(tmp_path, monkeyp
   cli_run = jaxnaf.load(str(tmp_path / "cli"))
   assert run.evals == cli_run.evals and len(run.evals) == 3
   assert run.summary["best_test_return"] == summary["best_test_return"]
-  timing = ("wall_s", "env_steps_per_s")
-  assert [{k: v for k, v in r.items() if k not in timing} for r in run.metrics] == [
-      {k: v for k, v in r.items() if k not in timing} for r in cli_run.metrics]
+  def rows(r):  # metrics.csv without the timings; NaN (no value) as None
+    return [{k: None if v != v else v for k, v in m.items()
+             if k not in ("wall_s", "env_steps_per_s")} for m in r.metrics]
+
+  assert rows(run) == rows(cli_run)
   # The policy the Run gives is the one the tests ran: its returns are jaxnaf-eval's.
   ours = jaxnaf.evaluate(run, episodes=3, seed=5)
   from jaxnaf import eval_cli
@@ -216,3 +218,13 @@ def test_import_is_cheap():
                       "print('jax' in sys.modules, sorted(jaxnaf.__all__)[:2])"],
                      capture_output=True, text=True, timeout=120)
   assert p.returncode == 0 and p.stdout.split()[0] == "False", p.stderr
+
+
+def test_sweep_is_the_module_and_the_call():
+  """`jaxnaf.sweep` is jaxnaf/sweep.py (as the package imports it) and the API call."""
+  from jaxnaf import api, sweep
+
+  assert jaxnaf.sweep is sweep and callable(sweep) and sweep.grid is not None
+  with pytest.raises(ValueError, match=r"^no_such: not an option of jaxnaf-sweep"):
+    jaxnaf.sweep(no_such=1)
+  assert api.sweep.__doc__ and "jaxnaf-sweep" in api.sweep.__doc__
