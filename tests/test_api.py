@@ -57,9 +57,13 @@ def test_tiny_matches_the_docs_configuration():
 def test_docs_session_runs_and_trains_what_jaxnaf_train_trains(tmp_path, monkeypatch):
   """Every python block of docs/api.md, in order, in one namespace (a notebook); its run
   has jaxnaf-train's test returns for the same seed, bit for bit; the caller's CPU
-  affinity and XLA_FLAGS are as before (jaxnaf-train pins itself to one core)."""
+  affinity, XLA_FLAGS and matplotlib backend are as before (jaxnaf-train pins itself to
+  one core)."""
   monkeypatch.chdir(tmp_path)
-  affinity, flags = os.sched_getaffinity(0), os.environ.get("XLA_FLAGS")
+  import matplotlib
+
+  backend = lambda: dict.__getitem__(matplotlib.rcParams, "backend")  # noqa: E731 unresolved
+  affinity, flags, plots = os.sched_getaffinity(0), os.environ.get("XLA_FLAGS"), backend()
   ns: dict = {}
   blocks = _blocks(DOC)
   assert len(blocks) >= 4
@@ -67,6 +71,7 @@ def test_docs_session_runs_and_trains_what_jaxnaf_train_trains(tmp_path, monkeyp
     exec(compile(code, DOC, "exec"), ns)
   assert os.sched_getaffinity(0) == affinity
   assert os.environ.get("XLA_FLAGS") == flags
+  assert backend() == plots  # curve.png is drawn without choosing a matplotlib backend
   run = ns["run"]
   assert ns["line"].status == "complete" and ns["line"].config.env == "line"
 

@@ -64,12 +64,12 @@ class Run:
   run_dir: str
   config: TrainConfig
   hparams: HParams
-  state: Any
-  metrics: list
-  evals: list
-  summary: dict | None
-  status: str
-  checkpoint: int  # chunks done at the checkpoint `state` is from
+  state: Any = dataclasses.field(repr=False)
+  metrics: list = dataclasses.field(repr=False)
+  evals: list = dataclasses.field(repr=False)
+  summary: dict | None = dataclasses.field(repr=False)
+  status: str = ""
+  checkpoint: int = 0  # chunks done at the checkpoint `state` is from
 
   @functools.cached_property
   def trainer(self):

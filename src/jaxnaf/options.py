@@ -34,7 +34,8 @@ class Option(NamedTuple):
 
 
 OPTIONS: dict[str, Option] = {
-    "env": Option("task name (see --list-envs)"),
+    "env": Option("task name (see --list-envs), or package.module:factory for a task of "
+                  "your own (docs/api.md)"),
     "backend": Option("Brax physics backend", BACKENDS),
     "horizon": Option("episode length T in env steps (0 = the task's default)"),
     "episodes": Option("training length in episodes of T env steps (0 = a per-task "

@@ -226,14 +226,13 @@ def finish(run_dir: str, summary: dict, evals, rebuilt: bool = False) -> None:
 
 def plot(run_dir: str, evals) -> None:
   """RUN_DIR/curve.png: training returns (metrics.csv) and test returns against episodes."""
-  import matplotlib
-
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
+  # A Figure without pyplot: no backend is chosen or changed (a notebook's stays).
+  from matplotlib.figure import Figure
 
   path = os.path.join(run_dir, "metrics.csv")
   rows = list(csv.DictReader(open(path))) if os.path.exists(path) else []
-  fig, ax = plt.subplots(figsize=(6, 4))
+  fig = Figure(figsize=(6, 4))
+  ax = fig.subplots()
   tr = [(float(r["episodes"]), float(r["train_return"])) for r in rows
         if r.get("train_return") not in ("", "nan")]
   if tr:
@@ -248,4 +247,3 @@ def plot(run_dir: str, evals) -> None:
   fig.tight_layout()
   rundir.write_atomically(os.path.join(run_dir, "curve.png"),
                           lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
-  plt.close(fig)

@@ -579,15 +579,14 @@ def write(run_dir, argv, pl, rows, results, vers, status: str = "complete"):
 
 def plot(path, pl, eval_rows, results, top: int = 10):
   """Mean test return per setting over seeds (band: min-max), the `top` best settings."""
-  import matplotlib
-
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
+  # A Figure without pyplot: no backend is chosen or changed (a notebook's stays).
+  from matplotlib.figure import Figure
 
   from jaxnaf.report import aligned_curve
 
   keys = _label_keys(pl)
-  fig, ax = plt.subplots(figsize=(7, 4.5))
+  fig = Figure(figsize=(7, 4.5))
+  ax = fig.subplots()
   for i, r in enumerate(results[:top]):
     runs: dict = {}  # member -> its evaluations in order
     for e in eval_rows:
@@ -603,7 +602,6 @@ def plot(path, pl, eval_rows, results, top: int = 10):
   ax.legend(fontsize=7)
   fig.tight_layout()
   rundir.write_atomically(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
-  plt.close(fig)
 
 
 # What a --resume may give beside it: how to run, never what to train.
