@@ -126,6 +126,28 @@ def test_progress_fn_sees_every_chunk_row(tmp_path):
             if "test_return" in m]
   assert tested == run.evals
 
+  # Ctrl-C (SIGINT) in a notebook: the run stops at the chunk's end, checkpointed, and
+  # KeyboardInterrupt says how to go on; the caller's handler is back; resumed, the run
+  # ends as the uninterrupted one did.
+  import signal
+
+  handler = signal.getsignal(signal.SIGINT)
+  part = str(tmp_path / "part")
+
+  def interrupt(steps, m):
+    if steps == 40:
+      os.kill(os.getpid(), signal.SIGINT)
+
+  with pytest.raises(KeyboardInterrupt, match="continues it"):
+    jaxnaf.train("lqr", episodes=4, seed=2, run_dir=part, quiet=True, progress_fn=interrupt,
+                 **SAME)
+  assert signal.getsignal(signal.SIGINT) is handler
+  stopped = jaxnaf.load(part)
+  assert stopped.status == "stopped" and stopped.checkpoint == 2
+  done = jaxnaf.train(resume=part, quiet=True)
+  assert done.status == "complete" and done.evals == run.evals
+  assert [m["loss"] for m in done.metrics] == [m["loss"] for m in run.metrics]
+
 
 @pytest.mark.parametrize("env,needle", [
     ("no_such_module_xyz:make", "env: 'no_such_module_xyz:make': cannot import module "
