@@ -276,7 +276,9 @@ def nonfinite(tree, batched: bool = False) -> list[tuple[str, list[int]]]:
   pairs = [(p, x) for p, x in jax.tree_util.tree_leaves_with_path(tree)
            if jnp.issubdtype(x.dtype, jnp.inexact) and np.size(x)]
   fn = _finite_per_member if batched else _finite_per_leaf
-  ok = jax.device_get(fn([x for _, x in pairs]))
+  from jaxnaf import distributed
+
+  ok = distributed.host(fn([x for _, x in pairs]))  # a sweep over processes: gathered
   out = []
   for (p, _), good in zip(pairs, ok):
     good = np.asarray(good)

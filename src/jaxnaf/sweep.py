@@ -23,9 +23,11 @@ name `sweep`) with `NamedSharding(mesh, P('sweep'))` on every leaf of the TrainS
 each device trains N / D members and no data moves between devices during training. A
 member count that does not split evenly is padded by repeating the last member (the
 padding is marked in `Members.valid` and dropped from results) or, with `pad=False`,
-refused. Several hosts: call `jax.distributed.initialize()` before anything else on every
-host; `jax.devices()` then lists all hosts' devices, and `make_mesh(jax.devices())` lays the
-sweep over all of them (each host holds and feeds its own members' shards).
+refused. Several processes (hosts): `jaxnaf.distributed.initialize` before anything else
+on every process; `jax.devices()` then lists all of them, the mesh spans every process's
+devices, each process feeds its own members' shards (`jax.make_array_from_process_local_data`)
+and steps, tests and guards them; `run` gathers the per-member numbers each chunk
+(`distributed.host`), so every process holds the same History.
 
 Members per device: `vmap` or a loop. `member_batch` b runs a device's members b at a
 time, `jax.lax.map(..., batch_size=b)` (b members vmapped, groups looped; inside
@@ -49,7 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxnaf import driver, memory
+from jaxnaf import distributed, driver, memory
 from jaxnaf.config import HParams, TrainConfig
 from jaxnaf.trainer import Trainer, TrainState
 
@@ -159,7 +161,7 @@ def make_mesh(devices=None, n_members: int | None = None) -> Mesh:
   after jax.distributed.initialize()); with n_members below the device count, only the
   first n_members devices (more would hold only padding)."""
   devices = list(jax.devices() if devices is None else devices)
-  if n_members is not None:
+  if n_members is not None and jax.process_count() == 1:  # every process needs a device
     devices = devices[:max(1, min(len(devices), n_members))]
   return Mesh(np.asarray(devices), (SWEEP_AXIS,))
 
@@ -184,7 +186,21 @@ class Sweep(NamedTuple):
     """A state (e.g. restored from a checkpoint) laid out as `init()` lays it out."""
     if self.mesh is None:
       return state
-    return jax.device_put(state, NamedSharding(self.mesh, PartitionSpec(SWEEP_AXIS)))
+    return put(state, NamedSharding(self.mesh, PartitionSpec(SWEEP_AXIS)))
+
+
+def put(tree, sharding: NamedSharding):
+  """Whole arrays (every process holds them) laid out over `sharding`: device_put in one
+  process; across processes each feeds only the members on its own devices."""
+  if jax.process_count() == 1:
+    return jax.device_put(tree, sharding)
+
+  def one(x):
+    x = np.asarray(x)
+    rows = sorted({i for d in sharding.addressable_devices
+                   for i in range(x.shape[0])[sharding.devices_indices_map(x.shape)[d][0]]})
+    return jax.make_array_from_process_local_data(sharding, x[rows], x.shape)
+  return jax.tree.map(one, tree)
 
 
 def default_member_batch(n_per_device: int, platform: str | None = None) -> int:
@@ -250,7 +266,8 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
   seeds = jnp.asarray(m.seeds, jnp.int32)
   hp = HParams(*(jnp.asarray(v, jnp.float32) for v in m.hp))
   if sharding is not None:
-    seeds, hp = jax.device_put((seeds, hp), sharding)
+    seeds, hp = put((np.asarray(m.seeds, np.int32), HParams(*(np.asarray(v, np.float32)
+                                                                for v in m.hp))), sharding)
   keys_init = jit(jax.vmap(jax.random.PRNGKey))
   init_fn = jit(jax.vmap(tr.init))
   step_fn = jit(over_members(tr.train_step), donate_argnums=0 if donate else ())
@@ -265,8 +282,9 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
       return tr.evaluate(st, driver.test_key(seed, c))
     return over_members(one)(state, seeds, jnp.broadcast_to(chunk, seeds.shape))
 
-  if sharding is not None:
-    eval_fn = jax.jit(eval_members, in_shardings=(sharding, sharding, None),
+  if sharding is not None:  # the chunk: a host scalar, the same on every process
+    eval_fn = jax.jit(eval_members, in_shardings=(sharding, sharding,
+                                                  NamedSharding(mesh, PartitionSpec())),
                       out_shardings=sharding)
   else:
     eval_fn = jax.jit(eval_members)
@@ -274,14 +292,14 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
   executables = {}
 
   def evaluate(state: TrainState, chunk) -> jax.Array:
-    return executables.get("eval", eval_fn)(state, seeds, jnp.asarray(chunk, jnp.int32))
+    return executables.get("eval", eval_fn)(state, seeds, np.int32(chunk))
 
   def compile_step(state: TrainState):
     """The compiled train_step; compiles the test episodes too (without running them).
     `state` may be its shapes (`shapes()`): nothing is allocated."""
     if "step" not in executables:
       executables["step"] = step_fn.lower(state).compile()
-      executables["eval"] = eval_fn.lower(state, seeds, jnp.zeros((), jnp.int32)).compile()
+      executables["eval"] = eval_fn.lower(state, seeds, np.int32(0)).compile()
     return executables["step"]
 
   def shapes() -> TrainState:
@@ -384,8 +402,12 @@ def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
                      time_limit_s, checkpoint_every)
   t0 = time.perf_counter()
   state = sw.init() if state is None else state
-  step = sw.compile(state)  # the step and the test episodes; a no-op if done already
+  compiled = sw.compile(state)  # the step and the test episodes; a no-op if done already
   compile_s = time.perf_counter() - t0
+
+  def step(state):  # metrics [N] as host numpy, gathered from every process
+    state, m = compiled(state)
+    return state, distributed.host(m)
   pr = Progress() if progress is None else progress
   valid = np.asarray(sw.members.valid)
 
@@ -393,7 +415,7 @@ def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
     _check_members(state, valid, chunk, pr, check_finite == "flag")
 
   def test(state, chunk):
-    returns = np.asarray(sw.evaluate(state, chunk)).mean(axis=-1)[valid]
+    returns = distributed.host(sw.evaluate(state, chunk)).mean(axis=-1)[valid]
     returns[list(pr.diverged)] = np.nan  # a non-finite policy's test means nothing
     return returns
 

@@ -27,7 +27,8 @@ import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
-from jaxnaf import cli, compile_cache, driver, options, report, rundir, runlog, runtime
+from jaxnaf import (cli, compile_cache, distributed, driver, options, report, rundir, runlog,
+                    runtime)
 from jaxnaf.config import HParams, TrainConfig, seed_error
 
 PROG = "jaxnaf-sweep"
@@ -95,6 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
   r.add_argument("--no-compile-cache", dest="compile_cache", action="store_false",
                  help=compile_cache.FLAG_HELP)
   r.add_argument("--quiet", action="store_true", help="no progress bar")
+  distributed.add_options(p)
   return p
 
 
@@ -245,8 +247,9 @@ def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:
   from jaxnaf.runlog import versions
 
   _member_batch(args.member_batch)  # checked before anything is written
-  if not args.resume and (os.path.exists(os.path.join(run_dir, "sweep.json"))
-                          or os.path.isdir(_program_dir(run_dir, 0))):
+  held = not args.resume and (os.path.exists(os.path.join(run_dir, "sweep.json"))
+                              or os.path.isdir(_program_dir(run_dir, 0)))
+  if distributed.any_process(int(held)):  # every process looks before process 0 writes
     raise UsageError(f"run-dir: {run_dir} already holds a sweep; continue it with --resume "
                      f"{run_dir} or choose another --run-dir")
   members = sweep.members(pl.settings, pl.seeds)
@@ -255,14 +258,17 @@ def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:
   trainers = {} if args.resume else {
       p_i: _fits(_make_sweep(args, trainer.make(cfg), members), cfg, compiled=False)
       for p_i, cfg in enumerate(pl.configs)}
-  if not args.resume:
+  if not args.resume and distributed.primary():
     rundir.write_json(os.path.join(run_dir, "sweep.json"), _record(argv, pl, [], "running"))
   cfg0 = pl.configs[0]
   n_chunks = math.ceil(pl.episodes / cfg0.chunk_episodes)
   devs = jax.devices()
+  procs = f" of {jax.process_count()} processes" if jax.process_count() > 1 else ""
   print(f"{PROG}: {len(pl.settings)} settings x {len(pl.seeds)} seeds = {members.n} members "
         f"per program, {n_chunks * cfg0.chunk_episodes} episodes each, on {len(devs)} "
-        f"{devs[0].platform} device(s)", flush=True)
+        f"{devs[0].platform} device(s){procs}", flush=True)
+  if jax.process_count() > 1:
+    stop = distributed.AgreedStop(stop)
   if len(pl.configs) > 1:
     print(f"{PROG}: {len(pl.configs)} compiled programs, run one after another (static "
           f"choices that change shapes: {', '.join(pl.static_swept)})", flush=True)
@@ -281,8 +287,10 @@ def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:
       ctx.bar[0].stop()
   results = tabulate(pl, rows["summary"])
   limited = any(r["stopped_at_time_limit"] for r in rows["programs"])
-  write(run_dir, argv, pl, rows, results, versions(),
-        "stopped" if stopped else "time-limit" if limited else "complete")
+  if distributed.primary():  # the others hold the same rows
+    write(run_dir, argv, pl, rows, results, versions(),
+          "stopped" if stopped else "time-limit" if limited else "complete")
+  distributed.finish()
   if stopped:
     print(f"{PROG}: stopped by {signal.Signals(stop.signum).name}; wrote the results so far "
           f"to {run_dir}{stop.hint}", file=sys.stderr, flush=True)
@@ -371,6 +379,7 @@ def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict, tr=None) -> b
     _fits(sw, cfg, compiled=True)
   compile_s = time.perf_counter() - t_prog
   if meta is not None:  # a stopped program: its state and progress, exactly
+    check_layout(meta, sw, checkpoint.path(mngr, saved[-1]))
     state, meta = checkpoint.restore(mngr, saved[-1], jax.eval_shape(sw.init), static,
                                      hparams)
     state = sw.place(state)
@@ -381,8 +390,8 @@ def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict, tr=None) -> b
     state = sw.init()
     compile_s += time.perf_counter() - t_init
   record = {"compile_s": compile_s, "compile_from_cache": cached.all_cached}
-  board = runlog.SweepBoard(ctx.run_dir, p_i, members.n,
-                            purge_step=pr.chunk * tr.steps_per_chunk if pr.chunk else None)
+  board = _board(ctx.run_dir, p_i, members.n,
+                 purge_step=pr.chunk * tr.steps_per_chunk if pr.chunk else None)
   on_chunk = _progress_bar(ctx, tag, board)
 
   def save(st, progress, final):
@@ -449,8 +458,10 @@ def _save_params(run_dir: str, p_i: int, state, n: int) -> None:
   import numpy as np
 
   ls = state.learner
-  params, stats, obs = jax.device_get((jax.tree.leaves(ls.params), jax.tree.leaves(ls.stats),
-                                       jax.tree.leaves(ls.obs)))
+  params, stats, obs = distributed.host((jax.tree.leaves(ls.params), jax.tree.leaves(ls.stats),
+                                         jax.tree.leaves(ls.obs)))
+  if not distributed.primary():
+    return
   np.savez(os.path.join(run_dir, f"params-{p_i}.npz"),
            **{f"leaf{j}": np.asarray(v)[:n] for j, v in enumerate(params)},
            **{f"stats{j}": np.asarray(v)[:n] for j, v in enumerate(stats)},
@@ -600,7 +611,8 @@ def plot(path, pl, eval_rows, results, top: int = 10):
 
 
 # What a --resume may give beside it: how to run, never what to train.
-RESUME_OPTIONS = ("quiet", "checkpoint_every", "keep_checkpoints", "compile_cache", "time_limit")
+RESUME_OPTIONS = ("quiet", "checkpoint_every", "keep_checkpoints", "compile_cache", "time_limit",
+                  "coordinator", "num_processes", "process_id", "peer_timeout")
 
 
 def resumed(args, argv) -> tuple[argparse.Namespace, list[str]] | None:
@@ -648,13 +660,59 @@ def _main(argv) -> int:
   for name in ("checkpoint_every", "keep_checkpoints"):
     if getattr(args, name) < 0:
       raise UsageError(f"{name}: must be >= 0, got {getattr(args, name)}")
+  launch = distributed.setup(args)
+  if launch is not None:
+    multiprocess_args(args, launch)
   if args.resume:
     if (got := resumed(args, argv)) is None:
       return 0
     args, argv = got
   configure_cpu(args.devices, args.threads)  # before JAX starts its CPU client
+  if launch is not None:
+    distributed.initialize(launch, PROG)
   compile_cache.enable(disable=not args.compile_cache)
-  return run(args, plan(args), argv)
+  return run(args, plan(args), distributed.strip(argv))
+
+
+# --- several processes (jaxnaf.distributed) ------------------------------------------------
+
+
+def multiprocess_args(args, launch: distributed.Setup) -> None:
+  """What a sweep over several processes refuses, and its per-process lock: each process
+  holds RUN_DIR/.lock (process 0) or .lock-I while it runs."""
+  if args.time_limit is not None:  # each process's clock would stop it at another chunk
+    raise UsageError("time-limit: not available over several processes (each would stop "
+                     "at its own chunk); use --episodes, or stop them with a signal")
+  rank = launch.process_id if launch.process_id is not None else int(
+      os.environ.get("SLURM_PROCID", "0"))
+  if rank:
+    rundir.LOCK = f"{rundir.LOCK}-{rank}"
+
+
+def check_layout(meta: dict, sw, where: str) -> None:
+  """Refuses (one line) a checkpoint whose padded member count differs from this launch's:
+  members are re-sharded over another device or process count only when they pad alike."""
+  saved = meta["leaves"][0][1][0] if meta.get("leaves") and meta["leaves"][0][1] else None
+  if saved is not None and saved != sw.members.n:
+    raise UsageError(f"resume: checkpoint {where} holds {saved} members (padded) and "
+                     f"{sw.devices} devices pad them to {sw.members.n}; resume on a device "
+                     f"count that {saved} members split over evenly")
+
+
+def _board(run_dir: str, p_i: int, n: int, purge_step):
+  """The TensorBoard runs: written by process 0 (every process holds every member's
+  numbers), none elsewhere."""
+  if distributed.primary():
+    return runlog.SweepBoard(run_dir, p_i, n, purge_step=purge_step)
+  return _NoBoard()
+
+
+class _NoBoard:
+  def chunk(self, m, test) -> None:
+    pass
+
+  def finish(self, members, summaries) -> None:
+    pass
 
 
 def entry() -> None:
