@@ -97,13 +97,39 @@ def initialize(s: Setup, prog: str) -> None:
   over gloo; JAX's own heartbeat is set past the Watchdog's, so the one-line exit fires
   first."""
   import jax
+  from jax._src import distributed as jd
 
   jax.config.update("jax_cpu_collectives_implementation", "gloo")
   beat = int(max(2 * s.peer_timeout, 10))
-  jax.distributed.initialize(s.coordinator, s.num_processes, s.process_id,
-                             heartbeat_timeout_seconds=beat,
-                             shutdown_timeout_seconds=max(beat, 60))
+  # The client's error callback: without one, a coordinator that goes away (process 0
+  # died) terminates this process from a C++ thread with a page of log.
+  make_client = jd._jax.get_distributed_runtime_client
+
+  def client_with_callback(*a, **kw):
+    lost = lambda *status: _end_once(prog, "the coordinator (process 0) is gone")  # noqa: E731
+    return make_client(*a, missed_heartbeat_callback=lost, **kw)
+  jd._jax.get_distributed_runtime_client = client_with_callback
+  try:
+    jax.distributed.initialize(s.coordinator, s.num_processes, s.process_id,
+                               heartbeat_timeout_seconds=beat,
+                               shutdown_timeout_seconds=max(beat, 60))
+  finally:
+    jd._jax.get_distributed_runtime_client = make_client
   Watchdog(s.peer_timeout, prog).start()
+
+
+_ENDING = threading.Lock()  # held by whichever path reports a lost peer: one line only
+
+
+def _end_once(prog: str, why: str) -> None:
+  """Reports a lost peer (one line) and ends the process, unless another thread is
+  reporting it already (then waits for that thread to end the process)."""
+  if not _ENDING.acquire(blocking=False):
+    threading.Event().wait()
+  print(f"{prog}: error: process {index()}: {why}; stopping (the last checkpoint is "
+        f"intact: --resume on every process continues)", file=runtime.stderr(), flush=True)
+  sys.stdout.flush()
+  os._exit(EXIT_PEER)
 
 
 def count() -> int:
@@ -156,8 +182,11 @@ def _collective(fn):
   except Exception as e:  # XlaRuntimeError / ValueError from gloo
     text = str(e)
     if "Gloo" in text or "Connection closed" in text or "UNAVAILABLE" in text:
+      if not _ENDING.acquire(blocking=False):  # another thread is reporting it
+        threading.Event().wait()
       raise PeerLost(f"process {index()}: another process of the run is gone (a collective "
-                     f"failed: {' '.join(text.split())[:160]})") from None
+                     f"failed: {' '.join(text.split())[:160]}); the last checkpoint is "
+                     f"intact: --resume on every process continues") from None
     raise
 
 
@@ -239,11 +268,7 @@ class Watchdog:
       self._done.wait(self.period)
 
   def _end(self, why: str) -> None:
-    print(f"{self.prog}: error: process {index()}: {why}; stopping (the last "
-          f"checkpoint is intact: --resume on every process continues)",
-          file=runtime.stderr(), flush=True)
-    sys.stdout.flush()
-    os._exit(EXIT_PEER)
+    _end_once(self.prog, why)
 
 
 def finish() -> None:
