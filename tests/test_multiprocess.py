@@ -166,4 +166,4 @@ def test_a_resume_that_pads_the_members_otherwise_is_refused():
 def test_time_limit_is_refused_over_several_processes():
   args = types.SimpleNamespace(time_limit=60.0)
   with pytest.raises(runtime.UsageError, match="time-limit"):
-    sweep_cli.multiprocess_args(args, distributed.Setup("h:1", 2, 1))
+    sweep_cli.multiprocess_args(args)

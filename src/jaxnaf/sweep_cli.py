@@ -662,11 +662,13 @@ def _main(argv) -> int:
       raise UsageError(f"{name}: must be >= 0, got {getattr(args, name)}")
   launch = distributed.setup(args)
   if launch is not None:
-    multiprocess_args(args, launch)
+    lock_per_process(launch)  # before a resume looks at the run directory's lock
   if args.resume:
     if (got := resumed(args, argv)) is None:
       return 0
     args, argv = got
+  if launch is not None:
+    multiprocess_args(args)
   configure_cpu(args.devices, args.threads)  # before JAX starts its CPU client
   if launch is not None:
     distributed.initialize(launch, PROG)
@@ -677,12 +679,16 @@ def _main(argv) -> int:
 # --- several processes (jaxnaf.distributed) ------------------------------------------------
 
 
-def multiprocess_args(args, launch: distributed.Setup) -> None:
-  """What a sweep over several processes refuses, and its per-process lock: each process
-  holds RUN_DIR/.lock (process 0) or .lock-I while it runs."""
+def multiprocess_args(args) -> None:
+  """What a sweep over several processes refuses (the resumed command's options too)."""
   if args.time_limit is not None:  # each process's clock would stop it at another chunk
     raise UsageError("time-limit: not available over several processes (each would stop "
                      "at its own chunk); use --episodes, or stop them with a signal")
+
+
+def lock_per_process(launch: distributed.Setup) -> None:
+  """Each process holds its own lock on the run directory while it runs: RUN_DIR/.lock
+  (process 0) or .lock-I."""
   rank = launch.process_id if launch.process_id is not None else int(
       os.environ.get("SLURM_PROCID", "0"))
   if rank:
