@@ -26,8 +26,8 @@ ARGS = ["--env", "lqr", "--horizon", "20", "--buffer-capacity", "300", "--batch-
         "--eval-every", "3", "--episodes", "6", "--seed", "5", "--seeds", "2",
         "--lr", "1e-3,3e-3", "--quiet", "--devices", "1", "--checkpoint-every", "2"]
 COMPARED = ("members.csv", "evals.csv", "summary.csv")
-PEER_TIMEOUT = 10  # seconds; the bound below allows for a loaded machine
-BOUND_S = 60
+PEER_TIMEOUT = 30  # seconds: the watchdog's; a closed peer is seen sooner (its sockets)
+BOUND_S = PEER_TIMEOUT + 30  # the margin allows for a loaded machine
 
 
 def _port() -> int:

@@ -35,6 +35,7 @@ from jaxnaf import runtime
 
 EXIT_PEER = 4  # a peer process died or the coordinator stopped answering
 DEFAULT_PEER_TIMEOUT = 60.0
+JOIN_TIMEOUT_S = 300  # every process must have started by then (a batch system's skew)
 _KEY = "jaxnaf/beat"
 
 
@@ -111,8 +112,13 @@ def initialize(s: Setup, prog: str) -> None:
   jd._jax.get_distributed_runtime_client = client_with_callback
   try:
     jax.distributed.initialize(s.coordinator, s.num_processes, s.process_id,
+                               initialization_timeout=JOIN_TIMEOUT_S,
                                heartbeat_timeout_seconds=beat,
                                shutdown_timeout_seconds=max(beat, 60))
+  except (RuntimeError, ValueError) as e:  # JaxRuntimeError: no coordinator, a bad id
+    where = s.coordinator or "the coordinator SLURM names"
+    raise PeerLost(f"could not join the run at {where} within {JOIN_TIMEOUT_S} s "
+                   f"({' '.join(str(e).split())[:160]})") from None
   finally:
     jd._jax.get_distributed_runtime_client = make_client
   Watchdog(s.peer_timeout, prog).start()

@@ -10,7 +10,9 @@ compiled program, and the programs run one after another. The run directory hold
 sweep.json (plan, configs, timings, versions), members.csv (per member and chunk),
 evals.csv (test returns), summary.csv (per member: best test return, episodes to within
 5%), results.csv / results.md (per setting: mean and 95% CI over seeds, best first) and
-curves.png (test-return curves per setting). NOT a jittable function: Python drives.
+curves.png (test-return curves per setting). Over several processes and hosts (`srun
+jaxnaf-sweep ...`, or --coordinator/--num-processes/--process-id): jaxnaf.distributed and
+docs/multihost.md. NOT a jittable function: Python drives.
 """
 
 from __future__ import annotations
