@@ -91,20 +91,30 @@ def main(argv=None) -> int:
       runs["two_processes_one_core_each"].append(
           two_processes(args, os.path.join(tmp, f"two{r}")))
       load.append(os.getloadavg())
+      report(args, runs, load)  # after every pair: a long run stopped early keeps its pairs
+  return 0
+
+
+def report(args, runs: dict, load: list) -> dict:
+  """Writes args.out from the pairs measured so far; returns what it wrote."""
   best = {k: max(r["aggregate_env_steps_per_s"] for r in v) for k, v in runs.items()}
   out = {"benchmark": "multiprocess", "episodes": args.episodes, "members": 16,
          "label": args.label, "loadavg_1_5_15_before_and_after_each_pair": load,
          "best_aggregate_env_steps_per_s": best,
          "two_processes_over_one": best["two_processes_one_core_each"]
          / best["one_process_two_devices"],
+         "pairs": len(runs["one_process_two_devices"]), "repeats_asked": args.repeats,
          "runs": runs, "cpus": os.cpu_count(), "time": time.strftime("%Y-%m-%d %H:%M:%S UTC",
                                                                      time.gmtime())}
   os.makedirs(os.path.dirname(args.out), exist_ok=True)
-  with open(args.out, "w") as f:
+  tmp = args.out + ".tmp"
+  with open(tmp, "w") as f:
     json.dump(out, f, indent=2)
+  os.replace(tmp, args.out)
   print(json.dumps({k: out[k] for k in ("best_aggregate_env_steps_per_s",
-                                        "two_processes_over_one", "label")}, indent=2))
-  return 0
+                                        "two_processes_over_one", "pairs", "label")}, indent=2),
+        flush=True)
+  return out
 
 
 if __name__ == "__main__":
