@@ -403,6 +403,7 @@ def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
   t0 = time.perf_counter()
   state = sw.init() if state is None else state
   compiled = sw.compile(state)  # the step and the test episodes; a no-op if done already
+  distributed.any_process(0)  # every process has compiled: their training clocks start together
   compile_s = time.perf_counter() - t0
 
   def step(state):  # metrics [N] as host numpy, gathered from every process
