@@ -115,6 +115,11 @@ def save(mngr, step: int, state, config: dict, hparams: dict, progress: dict) ->
   except Exception as e:  # tensorstore reports I/O errors as ValueError with the OS code
     import re
 
+    from jaxnaf import distributed
+
+    if (lost := distributed.peer_lost(e)) is not None:  # a barrier with a process gone
+      raise lost from None
+
     _remove_partial(mngr, step)  # the half-written step frees its space
     code = re.search(r"os_error_code='?(\d+)", str(e))
     err = int(code.group(1)) if code else getattr(e, "errno", None)

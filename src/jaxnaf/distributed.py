@@ -186,14 +186,24 @@ def _collective(fn):
   try:
     return fn()
   except Exception as e:  # XlaRuntimeError / ValueError from gloo
-    text = str(e)
-    if "Gloo" in text or "Connection closed" in text or "UNAVAILABLE" in text:
-      if not _ENDING.acquire(blocking=False):  # another thread is reporting it
-        threading.Event().wait()
-      raise PeerLost(f"process {index()}: another process of the run is gone (a collective "
-                     f"failed: {' '.join(text.split())[:160]}); the last checkpoint is "
-                     f"intact: --resume on every process continues") from None
+    if (lost := peer_lost(e)) is not None:
+      raise lost from None
     raise
+
+
+def peer_lost(e: Exception) -> PeerLost | None:
+  """The PeerLost an exception from a collective (or a save's barrier) stands for, or None
+  when it is another error. Only one thread reports a loss: a second one waits here for
+  the first to end the process."""
+  text = str(e)
+  if count() == 1 or not ("Gloo" in text or "Connection closed" in text
+                          or "UNAVAILABLE" in text):
+    return None
+  if not _ENDING.acquire(blocking=False):  # another thread is reporting it
+    threading.Event().wait()
+  return PeerLost(f"process {index()}: another process of the run is gone (a collective "
+                  f"failed: {' '.join(text.split())[:160]}); the last checkpoint is "
+                  f"intact: --resume on every process continues")
 
 
 class AgreedStop:
