@@ -115,6 +115,11 @@ def save(mngr, step: int, state, config: dict, hparams: dict, progress: dict) ->
   except Exception as e:  # tensorstore reports I/O errors as ValueError with the OS code
     import re
 
+    from jaxnaf import distributed
+
+    if (lost := distributed.peer_lost(e)) is not None:  # a barrier with a process gone
+      raise lost from None
+
     _remove_partial(mngr, step)  # the half-written step frees its space
     code = re.search(r"os_error_code='?(\d+)", str(e))
     err = int(code.group(1)) if code else getattr(e, "errno", None)
@@ -276,7 +281,9 @@ def nonfinite(tree, batched: bool = False) -> list[tuple[str, list[int]]]:
   pairs = [(p, x) for p, x in jax.tree_util.tree_leaves_with_path(tree)
            if jnp.issubdtype(x.dtype, jnp.inexact) and np.size(x)]
   fn = _finite_per_member if batched else _finite_per_leaf
-  ok = jax.device_get(fn([x for _, x in pairs]))
+  from jaxnaf import distributed
+
+  ok = distributed.host(fn([x for _, x in pairs]))  # a sweep over processes: gathered
   out = []
   for (p, _), good in zip(pairs, ok):
     good = np.asarray(good)
