@@ -108,6 +108,9 @@ def save(mngr, step: int, state, config: dict, hparams: dict, progress: dict) ->
   arrays = {f"{i:05d}": x for i, x in enumerate(leaves) if np.size(x)}
   meta = {"format": FORMAT, "step": int(step), "config": _jsonable(config),
           "hparams": _jsonable(hparams), "leaves": leaf_table(state), "progress": progress}
+  from jaxnaf import rundir
+
+  rundir.write_point(f"checkpoint {step}")
   try:
     mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(arrays),
                                             meta=ocp.args.JsonSave(meta)), force=True)

@@ -11,6 +11,12 @@ Files the driver rewrites (config.json, summary.json) go through `write_json`: a
 temporary file in the same directory, fsynced, then `os.replace`d over the old one, so a
 crash leaves the old file or the new one, never half of either.
 
+Crash points (`write_point`): every write a command makes to its run directory passes
+one, so that tests/crash_points.py can kill the process (SIGKILL, no clean-up) before
+each of them in turn and check that a resume loses nothing. Off unless
+$JAXNAF_CRASH_AT (kill at the k-th point, from 1) or $JAXNAF_CRASH_LOG (append each
+point's number and name to that file) is set.
+
 Not jittable: host-side I/O.
 """
 
@@ -20,10 +26,32 @@ import errno
 import fcntl
 import json
 import os
+import re
 import shutil
+import signal
 
 LOCK = ".lock"
 _held: dict[str, int] = {}  # abspath -> fd of the locks this process holds
+
+
+CRASH_AT, CRASH_LOG = "JAXNAF_CRASH_AT", "JAXNAF_CRASH_LOG"
+_crash = {"points": 0}
+
+
+def write_point(what: str) -> None:
+  """A point just before a write to the run directory (`what` names it). With
+  $JAXNAF_CRASH_LOG set, logs it; with $JAXNAF_CRASH_AT=k, the k-th point kills the
+  process as a power cut or `kill -9` would: no handler, no flush, no clean-up."""
+  at, log = os.environ.get(CRASH_AT), os.environ.get(CRASH_LOG)
+  if not (at or log):
+    return
+  _crash["points"] += 1
+  k = _crash["points"]
+  if log:
+    with open(log, "a") as f:
+      f.write(f"{k} {what}\n")
+  if at and k == int(at):
+    os.kill(os.getpid(), signal.SIGKILL)
 
 
 class InUse(ValueError):
@@ -98,6 +126,7 @@ def claim(run_dir: str) -> Claim:
   path = os.path.abspath(run_dir)
   if path in _held:
     return Claim(run_dir, created=False, owner=False)
+  write_point(f"claim {os.path.basename(path)}")
   created = not os.path.exists(path)
   try:
     if not created and not os.path.isdir(path):
@@ -118,6 +147,9 @@ def claim(run_dir: str) -> Claim:
   os.ftruncate(fd, 0)
   os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
   _held[path] = fd
+  for name in os.listdir(path):  # a killed writer's unfinished `write_atomically`
+    if re.search(r"\.tmp-\d+$", name) and os.path.isfile(os.path.join(path, name)):
+      os.remove(os.path.join(path, name))
   return Claim(run_dir, created)
 
 
@@ -125,10 +157,13 @@ def write_atomically(path: str, write) -> None:
   """write(tmp) fills a temporary file beside `path`, which is then fsynced and renamed
   over `path`: a crash leaves the old file or the new one, never half of either."""
   tmp = f"{path}.tmp-{os.getpid()}"
+  name = os.path.basename(path)
+  write_point(f"write {name}")
   try:
     write(tmp)
     with open(tmp, "rb+") as f:
       os.fsync(f.fileno())
+    write_point(f"rename {name}")
     os.replace(tmp, path)
   except BaseException:
     if os.path.exists(tmp):

@@ -106,9 +106,8 @@ class RunLogger:
       lines = f.readlines()
     if not lines:
       return
-    if len(lines) > rows + 1:
-      with open(self._csv_path, "w", newline="") as f:
-        f.writelines(lines[:rows + 1])
+    if len(lines) > rows + 1:  # atomically: a crash here must not lose the rows kept
+      rundir.write_text(self._csv_path, "".join(lines[:rows + 1]))
     self._fields = next(csv.reader(lines[:1]))
     self._csv = open(self._csv_path, "a", newline="")
     self._writer = csv.DictWriter(self._csv, fieldnames=self._fields, extrasaction="ignore")
@@ -135,6 +134,7 @@ class RunLogger:
       print(msg, flush=True)
 
   def chunk(self, m: dict) -> None:
+    rundir.write_point("metrics.csv row")
     if self._writer is None:
       self._fields = sorted(set(m) | {"test_return"})
       self._csv = open(self._csv_path, "w", newline="")

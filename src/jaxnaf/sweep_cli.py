@@ -297,8 +297,13 @@ def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:
   print(f"{PROG}: results (best first; mean ± 95% CI over {len(pl.seeds)} seeds):")
   print(markdown(pl, results))
   print(f"{PROG}: wrote {run_dir}", flush=True)
-  healthy = [r for r in rows["summary"] if r["diverged_at_chunk"] == ""]
-  return 0 if healthy else 1  # every member diverged: nothing was trained
+  if not [r for r in rows["summary"] if not diverged(r)]:  # nothing was trained
+    print(f"{PROG}: error: diverged: all {len(rows['summary'])} members diverged (a "
+          f"non-finite state, or more than {100 * cli.DIVERGED_FRACTION:.0f}% of the updates "
+          f"skipped for a non-finite loss or gradient): {run_dir} holds no trained policy",
+          file=runtime.stderr(), flush=True)
+    return 1
+  return 0
 
 
 def _with_bar(ctx: Context) -> Context:
@@ -358,6 +363,12 @@ def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict, tr=None) -> b
     meta = checkpoint.read_meta(mngr, saved[-1])
     checkpoint.check_config(meta, static, hparams, checkpoint.path(mngr, saved[-1]))
   if meta is not None and meta["progress"]["ended"]:  # done in an earlier session
+    if args.save_params and not os.path.exists(_params_path(ctx.run_dir, p_i)):
+      # killed between its final checkpoint and params-P.npz: written from the checkpoint
+      sw = sweep.make(trainer.make(cfg), members, pad_members=args.pad,
+                      member_batch=_member_batch(args.member_batch))
+      state, _ = checkpoint.restore(mngr, saved[-1], jax.eval_shape(sw.init), static, hparams)
+      _save_params(ctx.run_dir, p_i, state, members.n)
     pr = sweep.Progress.from_json(meta["progress"]["sweep"])
     _add_rows(ctx, p_i, static_label, pr.history(), meta["progress"]["record"], rows)
     if ctx.bar is not None:
@@ -458,10 +469,18 @@ def _save_params(run_dir: str, p_i: int, state, n: int) -> None:
   ls = state.learner
   params, stats, obs = jax.device_get((jax.tree.leaves(ls.params), jax.tree.leaves(ls.stats),
                                        jax.tree.leaves(ls.obs)))
-  np.savez(os.path.join(run_dir, f"params-{p_i}.npz"),
-           **{f"leaf{j}": np.asarray(v)[:n] for j, v in enumerate(params)},
-           **{f"stats{j}": np.asarray(v)[:n] for j, v in enumerate(stats)},
-           **{f"obs{j}": np.asarray(v)[:n] for j, v in enumerate(obs)})
+  arrays = {**{f"leaf{j}": np.asarray(v)[:n] for j, v in enumerate(params)},
+            **{f"stats{j}": np.asarray(v)[:n] for j, v in enumerate(stats)},
+            **{f"obs{j}": np.asarray(v)[:n] for j, v in enumerate(obs)}}
+
+  def write(tmp):
+    with open(tmp, "wb") as f:  # a file object: savez would append .npz to a name
+      np.savez(f, **arrays)
+  rundir.write_atomically(_params_path(run_dir, p_i), write)
+
+
+def _params_path(run_dir: str, p_i: int) -> str:
+  return os.path.join(run_dir, f"params-{p_i}.npz")
 
 
 def _add_rows(ctx: Context, p_i: int, static_label: dict, hist, record: dict, rows: dict,
@@ -482,7 +501,8 @@ def _add_rows(ctx: Context, p_i: int, static_label: dict, hist, record: dict, ro
       padded_members=sw.members.n if sw else n, devices=sw.devices if sw else None,
       aggregate_env_steps_per_s=env_steps * n / wall, per_member_env_steps_per_s=env_steps / wall,
       diverged=len(hist.diverged or {})))
-  diverged = hist.diverged or {}
+  nonfinite = hist.diverged or {}
+  done, skipped = hist.metrics["updates"][-1], hist.metrics["nonfinite"][-1]
   for i in range(n):
     ident = {"program": p_i, "member": i, "setting": int(members.setting[i]),
              "seed": int(members.seeds[i]), **{k: _fmt(v) for k, v in static_label.items()},
@@ -500,15 +520,29 @@ def _add_rows(ctx: Context, p_i: int, static_label: dict, hist, record: dict, ro
       rows["evals"].append(dict(ident, episodes=float(hist.eval_episodes[k, i]),
                                 env_steps=float(hist.eval_env_steps[k]),
                                 test_return=float(hist.test_returns[k, i])))
+    total = float(done[i] + skipped[i])
     rows["summary"].append(dict(ident, best_test_return=float(best[i]),
                                 episodes_to_within_5pct_of_best=float(at[i]),
                                 final_test_return=float(hist.test_returns[-1, i]),
-                                diverged_at_chunk=diverged.get(i, "")))
-    if i in diverged:
-      setting = " ".join(f"{k}={_fmt(ident[k])}" for k in _label_keys(pl))
+                                diverged_at_chunk=nonfinite.get(i, ""),
+                                skipped_fraction=float(skipped[i]) / total if total else 0.0))
+    setting = " ".join(f"{k}={_fmt(ident[k])}" for k in _label_keys(pl))
+    if i in nonfinite:
       ctx.say(f"{PROG}: warning: the member with {setting} seed {ident['seed']} diverged "
-              f"after chunk {diverged[i]} (its state went non-finite; its results end "
+              f"after chunk {nonfinite[i]} (its state went non-finite; its results end "
               f"there, the other members trained on)")
+    elif diverged(rows["summary"][-1]):
+      ctx.say(f"{PROG}: warning: the member with {setting} seed {ident['seed']} diverged: "
+              f"{float(skipped[i]):.0f} of {total:.0f} updates "
+              f"({100 * rows['summary'][-1]['skipped_fraction']:.1f}%) were skipped for a "
+              f"non-finite loss or gradient; it holds no trained policy")
+
+
+def diverged(summary_row: dict) -> bool:
+  """A member diverged: its state went non-finite, or (as jaxnaf-train judges a run) more
+  than cli.DIVERGED_FRACTION of its updates were skipped for a non-finite loss."""
+  return (summary_row.get("diverged_at_chunk", "") != ""
+          or summary_row.get("skipped_fraction", 0.0) > cli.DIVERGED_FRACTION)
 
 
 def _label_keys(pl: Plan) -> list[str]:
@@ -527,7 +561,7 @@ def tabulate(pl: Plan, summary_rows: list[dict]) -> list[dict]:
     e, eh = report.mean_ci([r["episodes_to_within_5pct_of_best"] for r in rows])
     res = {k: rows[0][k] for k in _label_keys(pl)}
     res.update(program=p_i, setting=s_i, seeds=len(rows),
-               diverged=sum(r.get("diverged_at_chunk", "") != "" for r in rows),
+               diverged=sum(map(diverged, rows)),
                best_test_return_mean=b,
                best_test_return_ci95=bh, episodes_to_5pct_mean=e, episodes_to_5pct_ci95=eh)
     out.append(res)
@@ -561,12 +595,16 @@ def _record(argv, pl: Plan, programs: list, status: str, vers=None) -> dict:
           "episodes": pl.episodes, "programs": programs, "versions": vers}
 
 
+# What a complete sweep's directory holds beside sweep.json (and params-P.npz for each
+# program with --save-params); a resume of a complete sweep rebuilds whichever is missing.
+OUTPUTS = ("members.csv", "evals.csv", "summary.csv", "results.csv", "results.md",
+           "curves.png")
+
+
 def write(run_dir, argv, pl, rows, results, vers, status: str = "complete"):
-  """Every results file (each written atomically): sweep.json, members.csv, evals.csv,
-  summary.csv, results.csv / results.md and curves.png."""
-  rundir.write_json(os.path.join(run_dir, "sweep.json"),
-                    json.loads(json.dumps(_record(argv, pl, rows["programs"], status, vers),
-                                          default=float)))
+  """Every results file, each written atomically: members.csv, evals.csv, summary.csv,
+  results.csv / results.md, curves.png, and LAST sweep.json with its status, so that
+  "complete" is never on disk before the files it vouches for."""
   for name in ("members", "evals", "summary"):
     report.write_csv(os.path.join(run_dir, f"{name}.csv"), rows[name])
   report.write_csv(os.path.join(run_dir, "results.csv"), results)
@@ -575,6 +613,16 @@ def write(run_dir, argv, pl, rows, results, vers, status: str = "complete"):
                     + markdown(pl, results) + "\n")
   if rows["evals"]:
     plot(os.path.join(run_dir, "curves.png"), pl, rows["evals"], results)
+  rundir.write_json(os.path.join(run_dir, "sweep.json"),
+                    json.loads(json.dumps(_record(argv, pl, rows["programs"], status, vers),
+                                          default=float)))
+
+
+def missing_outputs(run_dir: str, saved_args, n_programs: int) -> list[str]:
+  """The results files a complete sweep in `run_dir` should hold and does not."""
+  names = list(OUTPUTS) + ([f"params-{p}.npz" for p in range(n_programs)]
+                           if saved_args.save_params else [])
+  return [n for n in names if not os.path.isfile(os.path.join(run_dir, n))]
 
 
 def plot(path, pl, eval_rows, results, top: int = 10):
@@ -632,10 +680,14 @@ def resumed(args, argv) -> tuple[argparse.Namespace, list[str]] | None:
     raise UsageError(f"resume: {run_dir} has no sweep.json (not a {PROG} run directory)")
   except (OSError, ValueError, KeyError, TypeError) as e:
     raise UsageError(f"resume: {path} is unreadable ({type(e).__name__}: {e})")
-  if saved.get("status") == "complete":
-    print(f"{PROG}: {run_dir} is complete; its results are in {run_dir}/results.md")
-    return None
   out = p.parse_args(saved_argv)
+  if saved.get("status") == "complete":
+    gone = missing_outputs(run_dir, out, len(saved.get("programs") or [None]))
+    if not gone:
+      print(f"{PROG}: {run_dir} is complete; its results are in {run_dir}/results.md")
+      return None
+    print(f"{PROG}: {run_dir} is complete but lacks {', '.join(gone)}: rebuilding them "
+          f"from its checkpoints", flush=True)
   for n in RESUME_OPTIONS:
     if getattr(now, n) is not unset:
       setattr(out, n, getattr(now, n))
