@@ -157,7 +157,10 @@ def differences(command: str, ref: str, got: str) -> list[str]:
   a, b = np.load(os.path.join(ref, "params-0.npz")), np.load(os.path.join(got, "params-0.npz"))
   if sorted(a) != sorted(b) or any(not np.array_equal(a[k], b[k]) for k in a):
     out.append("params-0.npz")
-  rec = lambda d: _json(os.path.join(d, "sweep.json"), drop=("programs", "versions"))  # noqa: E731
+  def rec(d):  # the command names its run directory; programs hold timings
+    r = _json(os.path.join(d, "sweep.json"), drop=("programs", "versions", "command"))
+    i = r["argv"].index("--run-dir")
+    return dict(r, argv=r["argv"][:i] + r["argv"][i + 2:])
   same("sweep.json", rec(ref), rec(got))
   same("checkpoint steps", checkpoint.steps(os.path.join(ref, "program-0")),
        checkpoint.steps(os.path.join(got, "program-0")))

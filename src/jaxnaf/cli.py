@@ -515,6 +515,10 @@ def _main(argv) -> int:
   compile_cache.enable(disable=not args.compile_cache)
   cfg.validate()
   hp.validate()
+  if args.video_every:  # no OpenGL: one line, before the run directory is made
+    from jaxnaf import render
+
+    render.check_gl()
   return run(args, cfg, hp)
 
 

@@ -136,6 +136,19 @@ class TrainConfig:
     for f in ("buffer_capacity", "fictional_capacity", "model_buffer", "batch_size"):
       if getattr(self, f) > INDEX_MAX:
         bad(f, f"at most {INDEX_MAX} (positions are int32), got {getattr(self, f)}")
+    if self.horizon > INDEX_MAX:
+      bad("horizon", f"at most {INDEX_MAX} steps (the step counters are int32), got "
+          f"{self.horizon}")
+    from jaxnaf.envs import catalog
+
+    T = self.horizon or catalog.CATALOG.get(self.env, (0, 0, 0))[2]
+    episodes = self.episodes or catalog.default_episodes(self.env)
+    chunks = -(-episodes // self.chunk_episodes)  # the run trains whole chunks
+    if T and chunks * self.chunk_episodes * T > INDEX_MAX:
+      most = INDEX_MAX // T // self.chunk_episodes * self.chunk_episodes
+      bad("episodes", f"{episodes} episodes of T={T} steps are "
+          f"{chunks * self.chunk_episodes * T} env steps, more than the int32 step counter "
+          f"holds ({INDEX_MAX}); at most {most} episodes at this horizon")
     if (why := seed_error(self.seed)) is not None:
       bad("seed", why)
     if not self.hidden or any(h < 1 for h in self.hidden):

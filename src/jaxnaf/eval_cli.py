@@ -198,6 +198,19 @@ def run(args) -> dict:
       raise cli.UsageError(f"{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
   if args.member is None and os.path.isfile(os.path.join(args.run_dir, "sweep.json")):
     raise cli.UsageError(f"member: {args.run_dir} is a jaxnaf-sweep run: name a --member")
+  if not os.path.isdir(args.run_dir):
+    raise cli.UsageError(f"run_dir: no run directory {args.run_dir!r}")
+  if args.member is not None and not os.path.isfile(os.path.join(args.run_dir, "sweep.json")):
+    raise cli.UsageError(
+        f"member: {args.run_dir} is not a jaxnaf-sweep run" + (
+            " (it is a jaxnaf-train run: leave out --member and --program)"
+            if os.path.isfile(os.path.join(args.run_dir, "config.json")) else
+            " (no sweep.json)"))
+  if args.video:  # before restoring and testing anything: the two things a video needs
+    from jaxnaf import render
+
+    render.check_path(args.video)
+    render.check_gl()
   tr, state, key, n, what, step = (_member_state if args.member is not None
                                    else _run_state)(args)
   cfg = tr.cfg

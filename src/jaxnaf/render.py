@@ -29,6 +29,30 @@ class RenderError(runtime.CommandError):
   exit_code = 2
 
 
+def _no_gl(e: Exception) -> RenderError:
+  why = " ".join(str(e).split())
+  why = why if len(why) <= 160 else why[:157] + "..."
+  return RenderError(
+      f"cannot render ({type(e).__name__}: {why}); rendering needs OpenGL: "
+      f"MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}, try MUJOCO_GL=egl (libEGL, e.g. "
+      "Mesa) or MUJOCO_GL=osmesa (libOSMesa)")
+
+
+_PROBE = "<mujoco><worldbody><geom size='.1'/></worldbody></mujoco>"
+
+
+def check_gl() -> None:
+  """Raises RenderError (one line) unless MuJoCo can make an OpenGL context: a command
+  that will render checks it before it creates or trains anything. `import mujoco`
+  itself fails on a MUJOCO_GL it does not know, so it is inside the check too."""
+  try:
+    import mujoco
+
+    mujoco.Renderer(mujoco.MjModel.from_xml_string(_PROBE), 8, 8).close()
+  except Exception as e:  # no EGL / OSMesa / display, or a bad MUJOCO_GL
+    raise _no_gl(e) from None
+
+
 def _camera(task, mujoco):
   """Tracking camera for locomotion; else a fixed one square to the plane the hinges move
   in (top view for arms rotating about z, side view for x-z mechanisms)."""
@@ -56,7 +80,10 @@ def frames(task, q: np.ndarray, goal: np.ndarray | None = None, height: int = 24
   goal [T, 3]: where to draw the task's target (a red sphere), for tasks whose target is
   not a body of the model (`Task.target`); None: none. keep_slow: draw the shadows and
   reflections too (benchmarks/render.py measures what they cost)."""
-  import mujoco
+  try:
+    import mujoco
+  except Exception as e:  # a MUJOCO_GL that mujoco does not know
+    raise _no_gl(e) from None
 
   model = task.mj_model
   q = np.asarray(q, np.float64)
@@ -67,10 +94,7 @@ def frames(task, q: np.ndarray, goal: np.ndarray | None = None, height: int = 24
   try:
     renderer = mujoco.Renderer(model, height, width)
   except Exception as e:  # no EGL / OSMesa / display: the one thing to fix, in one line
-    raise RenderError(
-        f"cannot render ({type(e).__name__}: {' '.join(str(e).split())}); rendering needs "
-        f"OpenGL: MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}, try MUJOCO_GL=egl (libEGL, "
-        "e.g. Mesa) or MUJOCO_GL=osmesa (libOSMesa)") from None
+    raise _no_gl(e) from None
   slow = () if keep_slow else (mujoco.mjtRndFlag.mjRND_SHADOW,
                                 mujoco.mjtRndFlag.mjRND_REFLECTION)
   data = mujoco.MjData(model)
@@ -120,6 +144,7 @@ def write_video(path: str, frames_: np.ndarray, fps_: float) -> None:
   written to a temporary name and renamed, so `path` is never a partial file."""
   import imageio.v2 as imageio
 
+  check_path(path)
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
   tmp = os.path.join(os.path.dirname(os.path.abspath(path)), f".{os.getpid()}-" +
                      os.path.basename(path))
@@ -134,6 +159,22 @@ def write_video(path: str, frames_: np.ndarray, fps_: float) -> None:
       for f in frames_:
         w.append_data(f)
   os.replace(tmp, path)
+
+
+def check_path(path: str, what: str = "video") -> None:
+  """Raises NotADirectoryError (one line) when a directory above `path` is a file, which
+  os.makedirs would report as "File exists"; and IsADirectoryError when `path` is one."""
+  import errno
+
+  path = os.path.abspath(path)
+  if os.path.isdir(path):
+    raise IsADirectoryError(errno.EISDIR, f"{what}: cannot write to {path} (a directory)")
+  parent = os.path.dirname(path)
+  while parent and not os.path.exists(parent):
+    parent = os.path.dirname(parent)
+  if parent and not os.path.isdir(parent):
+    raise NotADirectoryError(errno.ENOTDIR, f"{what}: cannot write to {path} ({parent} is "
+                             f"a file, not a directory)")
 
 
 def read_video(path: str) -> np.ndarray:
