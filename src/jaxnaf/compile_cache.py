@@ -11,6 +11,11 @@ Where it lives: `$JAXNAF_COMPILE_CACHE` if set (`off` turns it off), else
 used entries go first past `MAX_BYTES`); deleting the directory clears it. Commands take
 `--no-compile-cache`.
 
+A corrupt entry (a process killed while JAX wrote it: its writes are not atomic) makes
+JAX warn and recompile, but JAX never writes over an existing entry, so every later run
+would warn and recompile again: `enable` has an unreadable entry removed as it is found,
+and the recompiled program takes its place.
+
 `enable` must run before the process's first compilation: JAX decides once per process
 whether the cache is in use and where it is, so the first call in a process wins (the test
 suite's conftest sets one shared directory for the run; commands called in-process keep it).
@@ -80,7 +85,35 @@ def enable(disable: bool = False, path: str | None = None) -> str | None:
   # workers, runs side by side) never read a half-written entry.
   jax.config.update("jax_compilation_cache_max_size", MAX_BYTES)
   _listen()
+  _replace_corrupt(path)
   return path
+
+
+def _replace_corrupt(path: str) -> None:
+  """Wraps JAX's cache read so that an entry it cannot read is removed (its -cache and
+  -atime files) before JAX warns and recompiles; the compile then writes a fresh entry.
+  JAX's private module: if it moved, corrupt entries are merely kept (as before)."""
+  try:
+    from jax._src import compilation_cache as cc
+  except ImportError:
+    return
+  read = getattr(cc, "get_executable_and_time", None)
+  if read is None or getattr(read, "replaces_corrupt", False):
+    return
+
+  def get_executable_and_time(cache_key, *args, **kw):
+    try:
+      return read(cache_key, *args, **kw)
+    except Exception:
+      for suffix in ("-cache", "-atime"):  # jax._src.lru_cache's file names
+        try:
+          os.remove(os.path.join(path, f"{cache_key}{suffix}"))
+        except OSError:
+          pass
+      raise
+
+  get_executable_and_time.replaces_corrupt = True
+  cc.get_executable_and_time = get_executable_and_time
 
 
 def _listen() -> None:
