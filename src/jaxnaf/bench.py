@@ -566,6 +566,9 @@ def main(argv=None) -> int:
   p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
   try:
     args = p.parse_args(argv)
+    for name in ("repeats", "updates"):  # a median of no timings is NaN, not a figure
+      if getattr(args, name) < 1:
+        raise UsageError(f"{name}: must be >= 1, got {getattr(args, name)}")
     ks, precs = num_envs(args.num_envs), precisions(args.precision)
     for k in ks:
       for prec in precs:
