@@ -15,6 +15,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 ALGOS = ("naf", "ddpg")
 EXPLORATIONS = ("gaussian", "ou", "pinv", "boltzmann")
@@ -273,7 +274,14 @@ class HParams(NamedTuple):
         "mu_reg": (lambda v: v >= 0, "must be >= 0"),
         "model_lr": (lambda v: v > 0, "must be > 0"),
     }
+    big = float(np.finfo(np.float32).max)
     for name, (ok, why) in rules.items():
+      # A value beyond float32's range would become inf (and numpy would warn) in the
+      # cast below and in the program: said as such, first.
+      raw = np.asarray(getattr(self, name), np.float64)
+      if np.isfinite(raw).all() and (np.abs(raw) > big).any():
+        raise ValueError(f"{name}: {raw[np.abs(raw) > big].flat[0]:g} is beyond float32's "
+                         f"range (at most {big:.4g}), the precision hyperparameters train in")
       v = jnp.asarray(getattr(self, name))
       if not bool(jnp.all(jnp.isfinite(v))) or not bool(jnp.all(ok(v))):
         raise ValueError(f"{name}: {why}, got {v.tolist()}")

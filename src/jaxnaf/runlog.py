@@ -144,7 +144,9 @@ class RunLogger:
     self._csv.flush()
     step = int(m["env_steps"])
     for k, v in m.items():
-      if v == v:  # NaN: no value this chunk (no test, no update yet)
+      # NaN: no value this chunk (no test, no update yet); inf: a diverged loss, which is
+      # in metrics.csv, and which TensorBoard can't plot (tensorboardX warns at each)
+      if math.isfinite(v):
         self._tb.add_scalar(tb_tag(k), v, step)
     if "test_return" in m:
       self._last_test = f"{m['test_return']:.1f}"
@@ -212,7 +214,9 @@ def finish(run_dir: str, summary: dict, evals, rebuilt: bool = False) -> None:
   skipped = summary["skipped_updates"]
   first = (f"; the first test's (episode {summary['first_test_episode']:.0f}): training "
            f"never beat it" if summary["best_at_first_test"] else "")
-  print(f"done: {summary['env']} {summary['algo']}: best test return "
+  # A run --time-limit stopped is not done: --resume trains it on.
+  done = "stopped at the time limit" if summary.get("stopped_at_time_limit") else "done"
+  print(f"{done}: {summary['env']} {summary['algo']}: best test return "
         f"{summary['best_test_return']:.2f} (within 5% at episode "
         f"{summary['episodes_to_within_5pct_of_best']:.0f}{first}), first "
         f"{summary['first_test_return']:.2f}, final "

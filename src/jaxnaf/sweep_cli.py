@@ -67,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
   r.add_argument("--run-dir", default="", help="output directory (default runs/sweep-ENV-TIME)")
   r.add_argument("--resume", default="", metavar="RUN_DIR",
                  help="continue the sweep in RUN_DIR from its checkpoints, with the command "
-                      "in RUN_DIR/sweep.json (only " + ", ".join(map(options.flag, RESUME_OPTIONS))
+                      "in RUN_DIR/sweep.json (only " + ", ".join(map(_flag, RESUME_OPTIONS))
                       + " may be given beside it)")
   r.add_argument("--checkpoint-every", type=int, default=10, metavar="K",
                  help="checkpoint each program every K chunks (0 = only at its end and on "
@@ -656,6 +656,11 @@ def plot(path, pl, eval_rows, results, top: int = 10):
 RESUME_OPTIONS = ("quiet", "checkpoint_every", "keep_checkpoints", "compile_cache", "time_limit")
 
 
+def _flag(name: str) -> str:
+  """The option a user types for `name` (the cache option is only ever turned off)."""
+  return "--no-compile-cache" if name == "compile_cache" else options.flag(name)
+
+
 def resumed(args, argv) -> tuple[argparse.Namespace, list[str]] | None:
   """The sweep in args.resume: its saved command's (args, argv), with RESUME_OPTIONS as
   given now; None when it is complete already (said on stdout)."""
@@ -664,11 +669,11 @@ def resumed(args, argv) -> tuple[argparse.Namespace, list[str]] | None:
   unset = object()
   names = [a.dest for a in p._actions if a.dest not in ("help", "resume")]
   now = p.parse_args(argv, argparse.Namespace(**dict.fromkeys(names, unset)))
-  extra = [options.flag(n) for n in names if getattr(now, n) is not unset
+  extra = [_flag(n) for n in names if getattr(now, n) is not unset
            and n not in RESUME_OPTIONS]
   if extra:
     raise UsageError(f"resume: {', '.join(extra)}: a resumed sweep keeps the command in "
-                     f"{run_dir}/sweep.json; only {', '.join(map(options.flag, RESUME_OPTIONS))} "
+                     f"{run_dir}/sweep.json; only {', '.join(map(_flag, RESUME_OPTIONS))} "
                      f"may be given")
   rundir.check_free(run_dir)  # before reading what its owner may still be writing
   path = os.path.join(run_dir, "sweep.json")
