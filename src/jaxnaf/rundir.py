@@ -165,9 +165,11 @@ def write_atomically(path: str, write) -> None:
       os.fsync(f.fileno())
     write_point(f"rename {name}")
     os.replace(tmp, path)
-  except BaseException:
+  except BaseException as e:
     if os.path.exists(tmp):
       os.remove(tmp)
+    if isinstance(e, OSError) and e.errno is not None:  # name the file, not its temporary
+      raise type(e)(e.errno, e.strerror, path) from None
     raise
 
 

@@ -134,14 +134,18 @@ class RunLogger:
       print(msg, flush=True)
 
   def chunk(self, m: dict) -> None:
-    rundir.write_point("metrics.csv row")
-    if self._writer is None:
-      self._fields = sorted(set(m) | {"test_return"})
-      self._csv = open(self._csv_path, "w", newline="")
-      self._writer = csv.DictWriter(self._csv, fieldnames=self._fields, extrasaction="ignore")
-      self._writer.writeheader()
-    self._writer.writerow({k: m.get(k, "") for k in self._fields})
-    self._csv.flush()
+    try:
+      rundir.write_point("metrics.csv row")
+      if self._writer is None:
+        self._fields = sorted(set(m) | {"test_return"})
+        self._csv = open(self._csv_path, "w", newline="")
+        self._writer = csv.DictWriter(self._csv, fieldnames=self._fields,
+                                      extrasaction="ignore")
+        self._writer.writeheader()
+      self._writer.writerow({k: m.get(k, "") for k in self._fields})
+      self._csv.flush()
+    except OSError as e:  # a full disk: the error names the file (a write's does not)
+      raise type(e)(e.errno, e.strerror, self._csv_path) from None
     step = int(m["env_steps"])
     for k, v in m.items():
       # NaN: no value this chunk (no test, no update yet); inf: a diverged loss, which is
