@@ -395,3 +395,17 @@ def test_write_csv_failure_names_the_file(tmp_path, monkeypatch):
   assert e.value.filename == str(tmp_path / "summary.csv") and not os.listdir(tmp_path)
   report.write_csv(str(tmp_path / "ok.csv"), [{"a": 1}])
   assert np.loadtxt(tmp_path / "ok.csv", skiprows=1) == 1
+
+
+def test_a_step_half_deleted_by_a_killed_prune_is_removed(tmp_path):
+  """orbax prunes the oldest step file by file; killed in the middle, the step lost its
+  _CHECKPOINT_METADATA and orbax warned (absl) at every later start. The newest step is
+  never removed: restoring a damaged one says so."""
+  ckpt = tmp_path / "checkpoints"
+  for step in (2, 4, 6, 8):
+    (ckpt / str(step) / "state").mkdir(parents=True)
+    if step in (4, 6):
+      (ckpt / str(step) / rundir.STEP_METADATA).write_text("{}")
+  (ckpt / "10.orbax-checkpoint-tmp-3").mkdir()
+  assert rundir.remove_stale_tmp(str(ckpt)) == ["10.orbax-checkpoint-tmp-3", "2"]
+  assert sorted(os.listdir(ckpt)) == ["4", "6", "8"]

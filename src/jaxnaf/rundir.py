@@ -189,13 +189,25 @@ def write_text(path: str, text: str) -> None:
   write_atomically(path, write)
 
 
+# Written into every finalized checkpoint step; a step without it is one a prune (orbax
+# deleting the oldest, file by file) was killed in the middle of.
+STEP_METADATA = "_CHECKPOINT_METADATA"
+
+
 def remove_stale_tmp(checkpoint_dir: str) -> list[str]:
   """Removes the temporary directories that saves killed mid-write left in
-  `checkpoint_dir` (never finalized, never listed as checkpoints); returns their names.
-  Only safe while this process holds the run directory's lock: no save is in flight."""
+  `checkpoint_dir` (never finalized, never listed as checkpoints), and the older steps a
+  prune killed mid-way left half-deleted (orbax would warn at each and list them as
+  checkpoints); returns their names. The newest step is never removed here: if it is
+  damaged, restoring it says so and names the earlier ones. Only safe while this process
+  holds the run directory's lock: no save or prune is in flight."""
   if not os.path.isdir(checkpoint_dir):
     return []
   stale = sorted(d for d in os.listdir(checkpoint_dir) if ".orbax-checkpoint-tmp" in d)
+  numbered = sorted((int(d) for d in os.listdir(checkpoint_dir) if d.isdigit()
+                     and os.path.isdir(os.path.join(checkpoint_dir, d))))
+  stale += [str(s) for s in numbered[:-1]
+            if not os.path.isfile(os.path.join(checkpoint_dir, str(s), STEP_METADATA))]
   for d in stale:
     shutil.rmtree(os.path.join(checkpoint_dir, d), ignore_errors=True)
   return stale

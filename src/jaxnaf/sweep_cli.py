@@ -355,6 +355,7 @@ def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict, tr=None) -> b
   tag = f"program {p_i + 1}/{len(pl.configs)}" + (
       " (" + " ".join(f"{k}={_fmt(v)}" for k, v in static_label.items()) + ")"
       if static_label else "")
+  rundir.remove_stale_tmp(checkpoint.directory(_program_dir(ctx.run_dir, p_i)))
   mngr = checkpoint.LazyManager(_program_dir(ctx.run_dir, p_i), keep=args.keep_checkpoints)
   static, hparams = dataclasses.asdict(cfg), _members_record(pl)
   saved = checkpoint.steps(_program_dir(ctx.run_dir, p_i))
