@@ -24,6 +24,7 @@ import sys
 import time
 import warnings
 
+import bad_inputs
 import crash_points
 import jax
 import numpy as np
@@ -409,3 +410,24 @@ def test_a_step_half_deleted_by_a_killed_prune_is_removed(tmp_path):
   (ckpt / "10.orbax-checkpoint-tmp-3").mkdir()
   assert rundir.remove_stale_tmp(str(ckpt)) == ["10.orbax-checkpoint-tmp-3", "2"]
   assert sorted(os.listdir(ckpt)) == ["4", "6", "8"]
+
+
+# --- bad inputs: a few of tests/bad_inputs.py's cases ------------------------------------
+
+
+def _case(needle: str) -> int:
+  """The first case whose line must contain `needle`."""
+  return next(i for i, c in enumerate(bad_inputs.CASES) if c[3] == needle)
+
+
+@pytest.mark.parametrize("needle", [
+    "horizon: at most 2147483647 steps",  # train; no run directory left
+    "lr: 1e+39 is beyond float32's range",
+    "resume: no checkpoint in",
+    "has no sweep.json (not a jaxnaf-sweep run",
+    "video: cannot write to",
+    "repeats: must be >= 1, got -1",
+])
+def test_bad_inputs_subset(tmp_path, needle):
+  ok, what = bad_inputs.run_case(_case(needle), str(tmp_path))
+  assert ok, what
