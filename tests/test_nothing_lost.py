@@ -126,13 +126,15 @@ def test_sweep_json_is_written_after_every_results_file(tmp_path, monkeypatch):
   assert sorted(os.listdir(tmp_path)) == sorted([*sweep_cli.OUTPUTS, "sweep.json"])
 
 
-def test_a_complete_sweep_rebuilds_its_missing_outputs(references, tmp_path, capsys):
+def test_a_complete_sweep_rebuilds_its_missing_outputs(references, tmp_path, capsys,
+                                                      monkeypatch):
+  monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # the resume's threads
   ref = references["sweep"][0]
   run_dir = tmp_path / "sweep"
   shutil.copytree(ref, run_dir)
   for name in ("summary.csv", "results.md", "curves.png", "params-0.npz"):
     os.remove(run_dir / name)
-  assert sweep_cli.main(["--resume", str(run_dir), "--threads", "auto"]) == 0
+  assert sweep_cli.main(["--resume", str(run_dir)]) == 0
   out = capsys.readouterr().out
   assert (f"is complete but lacks summary.csv, results.md, curves.png, params-0.npz: "
           f"rebuilding them") in out, out
@@ -181,7 +183,8 @@ def test_full_disk_during_a_sweeps_results_is_one_line_and_resumes(references, t
                              f"{run_dir / 'summary.csv'}"], err
   assert json.loads((run_dir / "sweep.json").read_text())["status"] == "running"
   monkeypatch.undo()
-  assert sweep_cli.main(["--resume", str(run_dir), "--threads", "auto"]) == 0
+  monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # the resume's threads
+  assert sweep_cli.main(["--resume", str(run_dir)]) == 0
   assert crash_points.differences("sweep", references["sweep"][0], str(run_dir)) == []
 
 
