@@ -106,7 +106,7 @@ CASES = [
     ("sweep", [*S, "--seeds", "0"], {}, "seeds: needs a count >= 1, got 0"),
     ("sweep", [*S, "--seeds", "a"], {}, "seeds: expected a count or a comma list"),
     ("sweep", [*S, "--seeds", "1,1"], {}, "seeds: repeated seed"),
-    ("sweep", [*S, "--seeds", "-1,2"], {}, "seeds: must be an integer in [0,"),
+    ("sweep", [*S, "--seeds=-1,2"], {}, "seeds: must be an integer in [0,"),
     ("sweep", [*S, "--devices", "x"], {}, "devices: expected 'cores' or a count"),
     ("sweep", [*S, "--devices", "0"], {}, "devices: needs >= 1"),
     ("sweep", [*S, "--devices", "2", "--threads", "1"], {}, "threads: '1' pins the process"),
@@ -220,8 +220,8 @@ def main(argv=None) -> int:
   with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
     results = list(pool.map(lambda i: (i, *run_case(i, root)), chosen))
   if args.markdown:
-    print("| # | command | arguments | exit and the one line |")
-    print("|---|---|---|---|")
+    print("| # | command | exit: the one line on stderr |")
+    print("|---|---|---|")
   for i, ok, what in results:
     command, argv_, env_extra, _ = CASES[i]
     base = next((b for b in (T, S) if argv_[:len(b)] == b), [])
@@ -229,8 +229,9 @@ def main(argv=None) -> int:
     shown += " ".join([PROG[command]] + (["TINY"] if base else []) + argv_[len(base):])
     what = what.replace(os.path.join(root, f"case{i:03d}") + os.sep, "")
     if args.markdown:
-      print(f"| {i + 1} | {command} | `{shown}` | {'' if ok else 'FAILED: '}"
-            f"{what.replace('|', '/')} |")
+      code, _, line = what.replace("|", "/").partition(": ")
+      print(f"| {i + 1} | `{shown}` | " + (f"{code[5:]}: `{line}` |" if ok else
+                                           f"FAILED: {code}: {line} |"))
     else:
       print(f"{i + 1:3d} {'ok  ' if ok else 'FAIL'} {shown}\n      {what}")
   passed = sum(ok for _, ok, _ in results)
