@@ -177,7 +177,10 @@ def test_full_disk_during_a_sweeps_results_is_one_line_and_resumes(references, t
                                                                    monkeypatch, capsys):
   run_dir = tmp_path / "sweep"
   _fill_at(monkeypatch, "write summary.csv")
-  rc = sweep_cli.main([*crash_points.SWEEP, "--threads", "auto", "--run-dir", str(run_dir)])
+  # The reference's command exactly (sweep.json's argv is compared); its --threads flags1
+  # only sets XLA_FLAGS, restored after the test.
+  monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
+  rc = sweep_cli.main([*crash_points.SWEEP, "--run-dir", str(run_dir)])
   err = _lines(capsys.readouterr().err)
   assert rc == 3 and err == [f"jaxnaf-sweep: error: No space left on device: "
                              f"{run_dir / 'summary.csv'}"], err
