@@ -158,8 +158,8 @@ def write_atomically(path: str, write) -> None:
   over `path`: a crash leaves the old file or the new one, never half of either."""
   tmp = f"{path}.tmp-{os.getpid()}"
   name = os.path.basename(path)
-  write_point(f"write {name}")
   try:
+    write_point(f"write {name}")
     write(tmp)
     with open(tmp, "rb+") as f:
       os.fsync(f.fileno())
