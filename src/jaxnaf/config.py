@@ -15,6 +15,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 ALGOS = ("naf", "ddpg")
 EXPLORATIONS = ("gaussian", "ou", "pinv", "boltzmann")
@@ -136,6 +137,19 @@ class TrainConfig:
     for f in ("buffer_capacity", "fictional_capacity", "model_buffer", "batch_size"):
       if getattr(self, f) > INDEX_MAX:
         bad(f, f"at most {INDEX_MAX} (positions are int32), got {getattr(self, f)}")
+    if self.horizon > INDEX_MAX:
+      bad("horizon", f"at most {INDEX_MAX} steps (the step counters are int32), got "
+          f"{self.horizon}")
+    from jaxnaf.envs import catalog
+
+    T = self.horizon or catalog.CATALOG.get(self.env, (0, 0, 0))[2]
+    episodes = self.episodes or catalog.default_episodes(self.env)
+    chunks = -(-episodes // self.chunk_episodes)  # the run trains whole chunks
+    if T and chunks * self.chunk_episodes * T > INDEX_MAX:
+      most = INDEX_MAX // T // self.chunk_episodes * self.chunk_episodes
+      bad("episodes", f"{episodes} episodes of T={T} steps are "
+          f"{chunks * self.chunk_episodes * T} env steps, more than the int32 step counter "
+          f"holds ({INDEX_MAX}); at most {most} episodes at this horizon")
     if (why := seed_error(self.seed)) is not None:
       bad("seed", why)
     if not self.hidden or any(h < 1 for h in self.hidden):
@@ -260,7 +274,14 @@ class HParams(NamedTuple):
         "mu_reg": (lambda v: v >= 0, "must be >= 0"),
         "model_lr": (lambda v: v > 0, "must be > 0"),
     }
+    big = float(np.finfo(np.float32).max)
     for name, (ok, why) in rules.items():
+      # A value beyond float32's range would become inf (and numpy would warn) in the
+      # cast below and in the program: said as such, first.
+      raw = np.asarray(getattr(self, name), np.float64)
+      if np.isfinite(raw).all() and (np.abs(raw) > big).any():
+        raise ValueError(f"{name}: {raw[np.abs(raw) > big].flat[0]:g} is beyond float32's "
+                         f"range (at most {big:.4g}), the precision hyperparameters train in")
       v = jnp.asarray(getattr(self, name))
       if not bool(jnp.all(jnp.isfinite(v))) or not bool(jnp.all(ok(v))):
         raise ValueError(f"{name}: {why}, got {v.tolist()}")

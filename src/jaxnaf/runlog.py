@@ -106,9 +106,8 @@ class RunLogger:
       lines = f.readlines()
     if not lines:
       return
-    if len(lines) > rows + 1:
-      with open(self._csv_path, "w", newline="") as f:
-        f.writelines(lines[:rows + 1])
+    if len(lines) > rows + 1:  # atomically: a crash here must not lose the rows kept
+      rundir.write_text(self._csv_path, "".join(lines[:rows + 1]))
     self._fields = next(csv.reader(lines[:1]))
     self._csv = open(self._csv_path, "a", newline="")
     self._writer = csv.DictWriter(self._csv, fieldnames=self._fields, extrasaction="ignore")
@@ -135,16 +134,23 @@ class RunLogger:
       print(msg, flush=True)
 
   def chunk(self, m: dict) -> None:
-    if self._writer is None:
-      self._fields = sorted(set(m) | {"test_return"})
-      self._csv = open(self._csv_path, "w", newline="")
-      self._writer = csv.DictWriter(self._csv, fieldnames=self._fields, extrasaction="ignore")
-      self._writer.writeheader()
-    self._writer.writerow({k: m.get(k, "") for k in self._fields})
-    self._csv.flush()
+    try:
+      rundir.write_point("metrics.csv row")
+      if self._writer is None:
+        self._fields = sorted(set(m) | {"test_return"})
+        self._csv = open(self._csv_path, "w", newline="")
+        self._writer = csv.DictWriter(self._csv, fieldnames=self._fields,
+                                      extrasaction="ignore")
+        self._writer.writeheader()
+      self._writer.writerow({k: m.get(k, "") for k in self._fields})
+      self._csv.flush()
+    except OSError as e:  # a full disk: the error names the file (a write's does not)
+      raise type(e)(e.errno, e.strerror, self._csv_path) from None
     step = int(m["env_steps"])
     for k, v in m.items():
-      if v == v:  # NaN: no value this chunk (no test, no update yet)
+      # NaN: no value this chunk (no test, no update yet); inf: a diverged loss, which is
+      # in metrics.csv, and which TensorBoard can't plot (tensorboardX warns at each)
+      if math.isfinite(v):
         self._tb.add_scalar(tb_tag(k), v, step)
     if "test_return" in m:
       self._last_test = f"{m['test_return']:.1f}"
@@ -212,7 +218,9 @@ def finish(run_dir: str, summary: dict, evals, rebuilt: bool = False) -> None:
   skipped = summary["skipped_updates"]
   first = (f"; the first test's (episode {summary['first_test_episode']:.0f}): training "
            f"never beat it" if summary["best_at_first_test"] else "")
-  print(f"done: {summary['env']} {summary['algo']}: best test return "
+  # A run --time-limit stopped is not done: --resume trains it on.
+  done = "stopped at the time limit" if summary.get("stopped_at_time_limit") else "done"
+  print(f"{done}: {summary['env']} {summary['algo']}: best test return "
         f"{summary['best_test_return']:.2f} (within 5% at episode "
         f"{summary['episodes_to_within_5pct_of_best']:.0f}{first}), first "
         f"{summary['first_test_return']:.2f}, final "
