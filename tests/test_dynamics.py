@@ -185,3 +185,47 @@ def test_linearise_matches_finite_differences_on_a_nonlinear_system():
     # theta' is linear in (theta, omega): its residual is 0 and the floor (1e-6) holds it up.
     np.testing.assert_allclose(lin.N[t], dynamics.floor_eigenvalues(resid.T @ resid / n, 1e-6),
                                rtol=1e-6, atol=1e-10)
+
+
+def _pendulum_samples(dtype):
+  """A pendulum-like nonlinear step and 5 x 4 samples of (x, u) for it."""
+  def mean_fn(x, u, t):
+    th, om = x[0], x[1]
+    return jnp.stack([th + 0.1 * om, om + 0.1 * (-9.8 * jnp.sin(th) + (1 + 0.1 * t) * u[0])])
+
+  k1, k2 = jax.random.split(jax.random.PRNGKey(8))
+  x = 2.0 * jax.random.normal(k1, (5, 4, 2), dtype)
+  u = jax.random.normal(k2, (5, 4, 1), dtype)
+  return mean_fn, x, u, jnp.ones((5, 4), dtype).at[4, 2:].set(0.0)
+
+
+@pytest.mark.parametrize("dtype, atol", [(jnp.float64, 1e-9), (jnp.float32, 2e-4)])
+def test_linearise_by_differences_matches_jacfwd(dtype, atol):
+  """Central differences (one batched call) against forward mode: F, f and N agree to the
+  differences' truncation and rounding error, ~1e-10 in float64 (step ~6e-6 relative),
+  ~1e-4 in float32 (step ~5e-3), on a model with curvature (sin)."""
+  mean_fn, x, u, w = _pendulum_samples(dtype)
+  lin = {j: jax.jit(lambda x, u, w, j=j: dynamics.linearise(mean_fn, x, u, w, jacobian=j))(
+      x, u, w) for j in ("jacfwd", "fd")}
+  assert lin["fd"].F.dtype == dtype
+  for name in ("F", "f", "N"):
+    a, b = getattr(lin["fd"], name), getattr(lin["jacfwd"], name)
+    np.testing.assert_allclose(a, b, atol=atol * max(1.0, float(jnp.abs(b).max())))
+  # Not vacuous: the Jacobian varies with the state (the samples' F is no constant).
+  assert float(jnp.std(lin["jacfwd"].F[:, 1, 0])) > 0.1
+
+
+def test_fd_jacobian_is_exact_on_a_linear_map_and_returns_the_values():
+  """On a linear map the differences are exact up to rounding; y is fn at the points."""
+  A = jax.random.normal(jax.random.PRNGKey(3), (4, 3), jnp.float64)
+  z = jax.random.normal(jax.random.PRNGKey(4), (7, 3), jnp.float64)
+  t = jnp.arange(7)
+  y, J = dynamics.fd_jacobian(lambda z, t: A @ z + t, z, t)
+  np.testing.assert_allclose(J, np.broadcast_to(A, (7, 4, 3)), atol=1e-9)
+  np.testing.assert_allclose(y, z @ A.T + t[:, None], atol=1e-12)
+
+
+def test_linearise_rejects_an_unknown_jacobian():
+  mean_fn, x, u, w = _pendulum_samples(jnp.float64)
+  with pytest.raises(ValueError, match="jacobian: expected 'jacfwd' or 'fd', got 'bfgs'"):
+    dynamics.linearise(mean_fn, x, u, w, jacobian="bfgs")

@@ -175,6 +175,23 @@ def test_true_model_linearisation_matches_finite_differences(run):
   np.testing.assert_allclose(lin.F, J, atol=2e-3 * max(1.0, np.abs(J).max()))
 
 
+def test_true_model_differences_are_near_its_jacfwd(run):
+  """The true model's Jacobians by central differences (the default) against forward mode
+  through the simulator (jacobian="jacfwd", the old path) at B's samples: F, f within
+  float32 differencing error of the exact derivative."""
+  model, c, _, state, _ = run
+  if model != "true":
+    return
+  task = c.tr.task
+  b = jax.tree.map(lambda a: np.asarray(a)[:, :4], jax.device_get(state.mb.B_old))
+  lin = {j: jax.jit(model_based.true_model(c.tr.cfg, task, j).linear)((), b)
+         for j in ("fd", "jacfwd")}
+  scale = max(1.0, float(np.abs(lin["jacfwd"].F).max()))
+  np.testing.assert_allclose(lin["fd"].F, lin["jacfwd"].F, atol=1e-3 * scale)
+  np.testing.assert_allclose(lin["fd"].f, lin["jacfwd"].f, atol=1e-3 * scale)
+  assert float(np.abs(lin["jacfwd"].F).max()) > 0.5  # not vacuous: the Jacobians are there
+
+
 # The `run` fixture's final state per model, from the code as it was before Algorithm 2
 # became a component of the step (true: see its note): the learner's parameters (sum |w|
 # per leaf), the model (fitted: F, f, N; nn: its parameters), the iLQG controller, and the

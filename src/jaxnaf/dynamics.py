@@ -22,7 +22,8 @@ inside the compiled step and one [D, D] covariance per refit. The weights follow
 m = 1 and n0 = max(N_pool - 2 - D, 1) / N_pool, both times `strength` (1 = one sample).
 
 `linearise` gives the same model form for dynamics known as a function (the simulator,
-an NN): their Jacobians at the buffer's samples, for iLQG on any model.
+an NN): their Jacobians at the buffer's samples (forward mode, or central differences in
+one batched call), for iLQG on any model.
 
 All functions are pure and follow their inputs' dtype (x64-safe).
 """
@@ -150,7 +151,7 @@ def sample(model: LinearGaussian, key: jax.Array, x: jax.Array, u: jax.Array,
 
 
 def linearise(mean_fn: Callable, x: jax.Array, u: jax.Array, w: jax.Array,
-              reg: float = 1e-6) -> LinearGaussian:
+              reg: float = 1e-6, jacobian: str = "jacfwd") -> LinearGaussian:
   """A time-varying linear-Gaussian model of a known mean dynamics x' = mean_fn(x, u, t)
   (the simulator, an NN), for iLQG on models that are not linear. At each t: the
   Jacobian J_i = d mean_fn / d[x; u] at every sample i of the buffer, averaged over the
@@ -158,19 +159,47 @@ def linearise(mean_fn: Callable, x: jax.Array, u: jax.Array, w: jax.Array,
   f_t = mean_i (x'_i - J_i [x_i; u_i]) with x'_i = mean_fn(x_i, u_i, t), so the model is
   exact wherever mean_fn is linear; N_t is the scatter of the x'_i around F_t, f_t (what
   the linearisation misses), floored as the fit's is.
+  jacobian: "jacfwd" (forward mode, exact) or "fd" (central differences, `fd_jacobian`:
+  one vmapped call of mean_fn, a program the size of the primal's).
   x: [N, T, dx]; u: [N, T, du]; w: [N, T] in {0, 1}."""
   T, dx = x.shape[1], x.shape[-1]
   xu = jnp.concatenate([x, u], -1)  # [N, T, dx + du]
-
-  def at(xu_i, t):
-    fn = lambda z: mean_fn(z[:dx], z[dx:], t)  # noqa: E731
-    return fn(xu_i), jax.jacfwd(fn)(xu_i)
-
   ts = jnp.broadcast_to(jnp.arange(T)[None], w.shape)
-  y, J = jax.vmap(jax.vmap(at))(xu, ts)  # [N, T, dx], [N, T, dx, dx + du]
+  if jacobian == "fd":
+    fn = lambda z, t: mean_fn(z[:dx], z[dx:], t)  # noqa: E731
+    y, J = fd_jacobian(fn, xu.reshape(-1, xu.shape[-1]), ts.reshape(-1))
+    y, J = y.reshape(xu.shape[:2] + y.shape[1:]), J.reshape(xu.shape[:2] + J.shape[1:])
+  elif jacobian == "jacfwd":
+    def at(xu_i, t):
+      fn = lambda z: mean_fn(z[:dx], z[dx:], t)  # noqa: E731
+      return fn(xu_i), jax.jacfwd(fn)(xu_i)
+
+    y, J = jax.vmap(jax.vmap(at))(xu, ts)  # [N, T, dx], [N, T, dx, dx + du]
+  else:
+    raise ValueError(f"jacobian: expected 'jacfwd' or 'fd', got {jacobian!r}")
   count = jnp.maximum(jnp.sum(w, 0), 1.0)  # [T]
   F = jnp.einsum("nt,ntij->tij", w, J) / count[:, None, None]
   f = jnp.einsum("nt,nti->ti", w, y - jnp.einsum("ntij,ntj->nti", J, xu)) / count[:, None]
   resid = (y - jnp.einsum("tij,ntj->nti", F, xu) - f[None]) * w[..., None]
   N = floor_eigenvalues(jnp.einsum("nti,ntj->tij", resid, resid) / count[:, None, None], reg)
   return LinearGaussian(F, f, N, jnp.linalg.cholesky(N), *initial_state(x, w))
+
+
+def fd_jacobian(fn: Callable, z: jax.Array, t: jax.Array):
+  """fn and its Jacobian by central differences at M points, in one vmapped call of fn
+  over the M (1 + 2 d) evaluations: (y [M, do], J [M, do, d]).
+
+  fn: (z [d], t [] int) -> [do]; z: [M, d]; t: [M]. The step per coordinate is
+  h_j = eps^(1/3) (1 + |z_j|) (eps of z's dtype: ~5e-3 relative in float32, ~6e-6 in
+  float64), which balances rounding (eps / h) against truncation (h^2 times fn's third
+  derivative) where fn is smooth; across a kink (a contact starting) it gives the
+  secant, where jacfwd gives one side's slope.
+  """
+  M, d = z.shape
+  h = jnp.finfo(z.dtype).eps ** (1.0 / 3.0) * (1.0 + jnp.abs(z))  # [M, d]
+  steps = h[:, None, :] * jnp.eye(d, dtype=z.dtype)[None]  # [M, d, d]
+  pts = jnp.concatenate([z[:, None], z[:, None] + steps, z[:, None] - steps], 1)  # [M, 1+2d, d]
+  out = jax.vmap(fn)(pts.reshape(-1, d), jnp.repeat(t, 1 + 2 * d))
+  out = out.reshape(M, 1 + 2 * d, -1)
+  J = (out[:, 1:1 + d] - out[:, 1 + d:]) / (2.0 * h[:, :, None])  # [M, d, do]
+  return out[:, 0], jnp.swapaxes(J, 1, 2)

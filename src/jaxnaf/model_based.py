@@ -294,20 +294,25 @@ def fitted_model(cfg, task) -> Model:
                metrics=_no_metrics)
 
 
-def _linearised(mean_fn: Callable) -> Callable:
+def _linearised(mean_fn: Callable, jacobian: str = "jacfwd") -> Callable:
   """Model.linear for a model with a known mean step (M, x, u, t) -> x': its Jacobians at
-  B's samples, averaged per t (`dynamics.linearise`)."""
+  B's samples, averaged per t (`dynamics.linearise`, by `jacobian`)."""
   return lambda dyn, b: dynamics.linearise(lambda x, u, t: mean_fn(dyn, x, u, t), b.x, b.u,
-                                           b.w)
+                                           b.w, jacobian=jacobian)
 
 
-def true_model(cfg, task) -> Model:
-  """The best case (Table 2): the simulator restarted from x. Exact, so unbounded."""
+def true_model(cfg, task, jacobian: str = "fd") -> Model:
+  """The best case (Table 2): the simulator restarted from x. Exact, so unbounded.
+
+  iLQG plans on its Jacobians by central differences (`dynamics.fd_jacobian`): one
+  vmapped simulator call, where forward mode through MJX's step (jacobian="jacfwd", the
+  exact derivative) compiles to a program several times the step's size and runs slower.
+  """
   spec = task.model
   mean = lambda dyn, x, u, t: spec.simulate(x, task.to_env(u))  # noqa: E731
   return Model(init=lambda key: (), step=lambda dyn, key, x, u, t: mean(dyn, x, u, t),
-               observe=_keep, refit=_keep, linear=_linearised(mean), bounded=False,
-               metrics=_no_metrics)
+               observe=_keep, refit=_keep, linear=_linearised(mean, jacobian),
+               bounded=False, metrics=_no_metrics)
 
 
 def nn_model(cfg, task) -> Model:
