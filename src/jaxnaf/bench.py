@@ -505,6 +505,105 @@ def _sweep_main(args, argv) -> int:
   return 0
 
 
+# --- Algorithm 2's parts, timed in isolation ---------------------------------------------
+
+
+def model_based_parts(cfg, variants: dict, repeats: int = 5) -> dict:
+  """Algorithm 2's step in parts, each a jitted function at the run's shapes, timed side by
+  side in this process for each variant: {name: {part: {compile_s, call_ms,
+  per_env_step_ms}}, plus the sum per env step and the env-steps/s it bounds}.
+
+  variants: {name: (Model, task)}, the same model kind built different ways (e.g. the
+  true model's Jacobians by jacfwd or by differences). B and B_old are n episodes of
+  uniform random actions in the real env; R_f holds 1,000 zero transitions (an update's
+  cost does not depend on the values). Parts and how often a run pays them:
+  env_step (the real env step, every env step); imagine (one round of m rollouts of l
+  steps, every m env steps); refit (M <- fit(B)), linear (M's linear form: the Jacobians
+  for iLQG) and ilqg (one iLQG step on it), each every n episodes; updates_I (I updates
+  from R) and updates_Il (I * l from R_f), every env step. The step's other work (the
+  scan, stores, conds) is not in the sum.
+  """
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+
+  from jaxnaf import imagination, model_based, replay, trainer
+  from jaxnaf.config import HParams
+  from jaxnaf.learner import minibatch_updates
+
+  tr = trainer.make(cfg)
+  task, learner, hp = tr.task, tr.learner, HParams()
+  T, du, n, m = task.horizon, task.action_size, cfg.refit_episodes, cfg.rollouts
+  I, Il = cfg.updates_per_step, cfg.updates_per_step * cfg.rollout_length
+  ls = jax.jit(tr.init)(jax.random.PRNGKey(0), hp).learner
+
+  def timed(fn, *a):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*a))
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+      t0 = time.perf_counter()
+      jax.block_until_ready(fn(*a))
+      times.append(time.perf_counter() - t0)
+    return first, float(np.median(times))
+
+  def episode(key):
+    def f(s, k):
+      u = jax.random.uniform(k, (du,), minval=-1.0, maxval=1.0)
+      nxt = task.step(s, task.to_env(u))
+      return nxt, (task.model.state(s), u, task.model.state(nxt))
+    return jax.lax.scan(f, task.reset(key), jax.random.split(key, T))[1]
+
+  with jax.numpy_rank_promotion("allow"):
+    x, u, xn = jax.jit(jax.vmap(episode))(jax.random.split(jax.random.PRNGKey(1), n))
+  b = imagination.EpisodeBuffer(x, u, xn, jnp.ones((n, T)))
+  zero = replay.zero_transition(task.obs_size, du)
+  buf = replay.add_batch(replay.init(1000, zero),
+                         jax.tree.map(lambda a: jnp.broadcast_to(a, (1000,) + a.shape), zero))
+  per = {"env_step": 1.0, "imagine": 1.0 / m, "refit": 1.0 / (n * T), "linear": 1.0 / (n * T),
+         "ilqg": 1.0 / (n * T), "updates_I": 1.0, "updates_Il": 1.0}
+  env_state = task.reset(jax.random.PRNGKey(2))
+  out = {}
+  for name, (model, vtask) in variants.items():
+    parts = {}
+
+    def put(part, fn, *a):
+      first, call = timed(jax.jit(fn), *a)
+      parts[part] = {"compile_s": first - call, "call_ms": 1e3 * call,
+                     "per_env_step_ms": 1e3 * call * per[part]}
+      print(f"  {name} {part}: compile {first - call:.1f} s, call {1e3 * call:.2f} ms",
+            file=sys.stderr, flush=True)
+
+    put("env_step", lambda s: vtask.step(s, vtask.to_env(jnp.zeros(du))), env_state)
+    dyn = jax.jit(lambda k: model.refit(model.init(k), k, b, b))(jax.random.PRNGKey(3))
+    put("refit", lambda k: model.refit(model.init(k), k, b, b), jax.random.PRNGKey(3))
+
+    def imagine(ls, key):
+      x0, t0 = imagination.sample_starts(b, key, m)
+      return imagination.rollout(
+          lambda k, x, u, t: model.step(dyn, k, x, u, t), lambda o: learner.policy(ls, o),
+          vtask, x0, t0, key, length=cfg.rollout_length, noise_std=0.1,
+          box=imagination.data_box(b) if model.bounded else None)
+
+    put("imagine", imagine, ls, jax.random.PRNGKey(4))
+    put("linear", lambda d: model.linear(d, b), dyn)
+    if cfg.ilqg_mix > 0:
+      guide = model_based.ilqg_guide(cfg, vtask, learner)
+      mb = model_based._init(cfg, vtask, model, guide, jax.random.PRNGKey(5))
+      lin = jax.jit(lambda d: model.linear(d, b))(dyn)
+      put("ilqg", lambda mb, ls: guide.plan(mb, lambda: lin, b, ls, hp), mb, ls)
+    for part, k in (("updates_I", I), ("updates_Il", Il)):
+      put(part, lambda ls, key, k=k: minibatch_updates(learner, ls, buf, key, hp, k,
+                                                       cfg.batch_size)[0],
+          ls, jax.random.PRNGKey(6))
+    total = sum(p["per_env_step_ms"] for p in parts.values())
+    out[name] = {"parts": parts, "sum_per_env_step_ms": total,
+                 "parts_bound_env_steps_per_s": 1e3 / total,
+                 "compile_sum_s": sum(p["compile_s"] for p in parts.values())}
+  return out
+
+
 def _print_result(res: dict, label: str) -> None:
   """One worker's figures, two lines."""
   print(f"{label}: train {res['train_env_steps_per_s']:.0f} env-steps/s "

@@ -1,0 +1,151 @@
+"""Algorithm 2's step before and after its speed-ups, side by side in one run, pinned to
+one core: the true model on reacher3_single with iLQG (Table 2's imr+ilqg-1) and the
+fitted model on gripper_single (Figure 2c, l = 5). For each, `jaxnaf.bench.model_based_parts`
+(every part jitted alone at the run's shapes) and the full training step: its first
+compile and env-steps/s over whole chunks after the first refit.
+
+"before" is the step as it was: the true model's Jacobians by jax.jacfwd through MJX, its
+simulator restarted through Brax's pipeline (init's forward pass, then the step);
+"after" is the default now. Each variant runs in its own process, one after the other.
+Writes benchmarks/results/cpu_algorithm2.json.
+
+    taskset -c 0 python benchmarks/algorithm2.py [--parts-only] [--cases true,fitted]
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+CASES = {  # name: (env, TrainConfig fields)
+    "true": ("reacher3_single", {"model": "true", "ilqg_mix": 1.0}),
+    "fitted": ("gripper_single", {"model": "fitted", "rollout_length": 5}),
+}
+VARIANTS = ("before", "after")
+
+
+def build(case: str, variant: str):
+  """(cfg, {variant: (Model, task)}) with `variant`'s code paths installed."""
+  import dataclasses
+
+  from jaxnaf import envs, model_based
+  from jaxnaf.config import TrainConfig
+  from jaxnaf.envs.suite import env as suite_env
+
+  env, fields = CASES[case]
+  cfg = TrainConfig(env=env, **fields).validate()
+  if variant == "before":
+    # The old paths, for every Trainer this process builds.
+    model_based.MODELS["true"] = lambda cfg, task: model_based.true_model(cfg, task, "jacfwd")
+    make_spec = suite_env.make_suite_spec
+
+    def old_spec(e):
+      return dataclasses.replace(make_spec(e),
+                                 simulate=lambda x, u: suite_env.restart_brax(e, x, u))
+    suite_env.make_suite_spec = old_spec
+  task = envs.make(cfg.env, cfg.backend, cfg.horizon)
+  return cfg, {variant: (model_based.MODELS[cfg.model](cfg, task), task)}
+
+
+def full_step(cfg, chunks: int = 2) -> dict:
+  """The training step's first compile and env-steps/s over `chunks` chunks timed after the
+  first refit (so each imagines and, with iLQG, acts on a plan)."""
+  import jax
+
+  from jaxnaf import trainer
+  from jaxnaf.config import HParams
+
+  tr = trainer.make(cfg)
+  state = jax.jit(tr.init)(jax.random.PRNGKey(0), HParams())
+  t0 = time.perf_counter()
+  step = jax.jit(tr.train_step, donate_argnums=0).lower(state).compile()
+  compile_s = time.perf_counter() - t0
+  warm = -(-cfg.refit_episodes * tr.task.horizon // tr.steps_per_chunk) + 1
+  t0 = time.perf_counter()
+  for _ in range(warm):
+    state, _ = step(state)
+  jax.block_until_ready(state)
+  warm_s = time.perf_counter() - t0
+  laps = []
+  for _ in range(chunks):
+    t0 = time.perf_counter()
+    state, m = step(state)
+    jax.block_until_ready(m)
+    laps.append(time.perf_counter() - t0)
+  lap = sorted(laps)[len(laps) // 2]
+  return {"compile_s": compile_s, "warm_chunks": warm, "warm_s": warm_s, "chunk_s": laps,
+          "env_steps_per_s": tr.steps_per_chunk / lap, "refits": int(state.mb.refits),
+          "imagined": int(state.mb.imagined)}
+
+
+def worker(case: str, variant: str, parts_only: bool) -> dict:
+  from jaxnaf import runtime
+
+  runtime.configure_threads("1")
+  import jax
+
+  from jaxnaf import bench
+
+  cfg, variants = build(case, variant)
+  with jax.numpy_rank_promotion("allow"):
+    out = {"parts": bench.model_based_parts(cfg, variants)[variant]}
+    if not parts_only:
+      out["full_step"] = full_step(cfg)
+  return out
+
+
+def main() -> int:
+  p = argparse.ArgumentParser(description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--cases", default="true,fitted")
+  p.add_argument("--parts-only", action="store_true")
+  p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
+                                               "cpu_algorithm2.json"))
+  p.add_argument("--worker", nargs=2, help=argparse.SUPPRESS)
+  args = p.parse_args()
+  if args.worker:
+    print("JSON " + json.dumps(worker(*args.worker, args.parts_only)), flush=True)
+    return 0
+  from jaxnaf import bench
+
+  cases = args.cases.split(",")
+  for c in cases:
+    if c not in CASES:
+      print(f"algorithm2: error: --cases: unknown case {c!r} (expected {', '.join(CASES)})",
+            file=sys.stderr)
+      return 2
+  report = {"command": "taskset -c 0 python benchmarks/algorithm2.py " + " ".join(sys.argv[1:]),
+            "machine": bench.machine(threads="1, pinned by taskset"),
+            "affinity": sorted(os.sched_getaffinity(0)), "results": {}}
+  for case in cases:
+    env, fields = CASES[case]
+    report["results"][case] = {"env": env, "config": fields}
+    for variant in VARIANTS:
+      t0 = time.perf_counter()
+      # The worker's progress goes to stderr, which passes through.
+      proc = subprocess.run([sys.executable, __file__, "--worker", case, variant]
+                            + (["--parts-only"] if args.parts_only else []),
+                            stdout=subprocess.PIPE, text=True)
+      line = [ln for ln in proc.stdout.splitlines() if ln.startswith("JSON ")]
+      if proc.returncode or not line:
+        return proc.returncode or 1
+      res = json.loads(line[-1][5:])
+      res["wall_s"] = time.perf_counter() - t0
+      report["results"][case][variant] = res
+      fs = res.get("full_step", {})
+      print(f"{case} {variant}: parts sum {res['parts']['sum_per_env_step_ms']:.1f} ms/env step, "
+            f"parts compile {res['parts']['compile_sum_s']:.0f} s"
+            + (f"; full step compile {fs['compile_s']:.0f} s, {fs['env_steps_per_s']:.2f} "
+               "env-steps/s" if fs else ""), flush=True)
+    r = report["results"][case]
+    if "full_step" in r["after"]:
+      r["speedup"] = r["after"]["full_step"]["env_steps_per_s"] / r["before"]["full_step"][
+          "env_steps_per_s"]
+    bench.write_report(args.out, report)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
