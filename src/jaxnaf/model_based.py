@@ -212,7 +212,8 @@ def _make_end_episode(cfg, model: Model, guide: Guide) -> Callable:
     B <- empty."""
     b = mb.B
     dyn = model.refit(mb.dynamics, key, b, mb.B_old)
-    # A thunk: only a guide that plans traces the model's linearisation (an MJX jacfwd).
+    # A thunk: only a guide that plans traces the model's linearisation (for the true
+    # model, 1 + 2 (dx + du) simulator calls per sample of B).
     mb = guide.plan(mb, lambda: model.linear(dyn, b), b, learner_state, hp)
     return mb._replace(B=imagination.buffer_clear(b), B_old=b, dynamics=dyn,
                        ready=jnp.ones((), bool), refits=mb.refits + 1)
