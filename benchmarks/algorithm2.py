@@ -4,9 +4,8 @@ fitted model on gripper_single (Figure 2c, l = 5). For each, `jaxnaf.bench.model
 (every part jitted alone at the run's shapes) and the full training step: its first
 compile and env-steps/s over whole chunks after the first refit.
 
-"before" is the step as it was: the true model's Jacobians by jax.jacfwd through MJX, its
-simulator restarted through Brax's pipeline (init's forward pass, then the step);
-"after" is the default now. Each variant runs in its own process, one after the other.
+"before" is the step as it was: the true model's Jacobians by jax.jacfwd through MJX;
+"after" is the default now (central differences, one batched simulator call). Each variant runs in its own process, one after the other.
 Writes benchmarks/results/cpu_algorithm2.json.
 
     taskset -c 0 python benchmarks/algorithm2.py [--parts-only] [--cases true,fitted]
@@ -28,23 +27,14 @@ VARIANTS = ("before", "after")
 
 def build(case: str, variant: str):
   """(cfg, {variant: (Model, task)}) with `variant`'s code paths installed."""
-  import dataclasses
-
   from jaxnaf import envs, model_based
   from jaxnaf.config import TrainConfig
-  from jaxnaf.envs.suite import env as suite_env
 
   env, fields = CASES[case]
   cfg = TrainConfig(env=env, **fields).validate()
   if variant == "before":
     # The old paths, for every Trainer this process builds.
     model_based.MODELS["true"] = lambda cfg, task: model_based.true_model(cfg, task, "jacfwd")
-    make_spec = suite_env.make_suite_spec
-
-    def old_spec(e):
-      return dataclasses.replace(make_spec(e),
-                                 simulate=lambda x, u: suite_env.restart_brax(e, x, u))
-    suite_env.make_suite_spec = old_spec
   task = envs.make(cfg.env, cfg.backend, cfg.horizon)
   return cfg, {variant: (model_based.MODELS[cfg.model](cfg, task), task)}
 

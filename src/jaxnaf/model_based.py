@@ -306,8 +306,8 @@ def true_model(cfg, task, jacobian: str = "fd") -> Model:
   """The best case (Table 2): the simulator restarted from x. Exact, so unbounded.
 
   iLQG plans on its Jacobians by central differences (`dynamics.fd_jacobian`): one
-  vmapped simulator call, where forward mode through MJX's step (jacobian="jacfwd", the
-  exact derivative) compiles to a program several times the step's size and runs slower.
+  vmapped simulator call. Forward mode through MJX's step (jacobian="jacfwd", the exact
+  derivative) was the step's largest compile (benchmarks/algorithm2.py compares the two).
   """
   spec = task.model
   mean = lambda dyn, x, u, t: spec.simulate(x, task.to_env(u))  # noqa: E731

@@ -6,11 +6,9 @@ every command validates against, load without brax and MJX.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 from brax.envs.base import PipelineEnv, State
 from brax.io import mjcf
-from mujoco import mjx
 
 from jaxnaf.envs.models import ModelSpec
 from jaxnaf.envs.suite.base import TaskDef
@@ -49,32 +47,11 @@ def make_suite_spec(env: SuiteEnv) -> ModelSpec:
   nq, nqd = env.sys.q_size(), env.sys.qd_size()
 
   def simulate(x, u):
-    return restart(env, x, u)
+    ps = env.pipeline_step(env.pipeline_init(x[:nq], x[nq:nq + nqd]), u)
+    return jnp.concatenate([ps.q, ps.qd, x[nq + nqd:]])
 
   return ModelSpec(
       state_size=nq + nqd + env.task.nc,
       state=env.state_vector,
       obs=env.task.obs, reward=env.task.reward,
       terminal=lambda x: jnp.zeros((), x.dtype), simulate=simulate)
-
-
-def restart(env: SuiteEnv, x, u):
-  """One env step of MJX restarted at x = [q, qd, c] with u (env units): x_next [dx].
-
-  The same physics as `env.pipeline_step(env.pipeline_init(q, qd), u)`, without what
-  only the Brax state needs: pipeline_init's forward pass (each mjx.step begins with its
-  own, from qpos, qvel and ctrl alone; the warm start it reads is zero either way) and
-  the Brax transforms after every frame. A third less work per restart, and a smaller
-  program under jacfwd / vmap.
-  """
-  nq, nqd = env.sys.q_size(), env.sys.qd_size()
-  d = mjx.make_data(env.sys).replace(qpos=x[:nq], qvel=x[nq:nq + nqd], ctrl=u)
-  d = jax.lax.scan(lambda d, _: (mjx.step(env.sys, d), None), d, (), env._n_frames)[0]
-  return jnp.concatenate([d.qpos, d.qvel, x[nq + nqd:]])
-
-
-def restart_brax(env: SuiteEnv, x, u):
-  """`restart` through Brax's pipeline (init, then step): the reference it matches."""
-  nq, nqd = env.sys.q_size(), env.sys.qd_size()
-  ps = env.pipeline_step(env.pipeline_init(x[:nq], x[nq:nq + nqd]), u)
-  return jnp.concatenate([ps.q, ps.qd, x[nq + nqd:]])
