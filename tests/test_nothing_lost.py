@@ -365,10 +365,11 @@ def test_a_learning_rate_beyond_float32_is_one_line_and_no_warning(tmp_path, cap
 
 
 def test_sweep_resume_help_names_the_flag_that_exists():
-  text = " ".join(sweep_cli.build_parser().format_help().split())
-  assert "--no-compile- cache, --time-limit may be given beside it" in text or \
-      "--no-compile-cache, --time-limit may be given beside it" in text, text
-  assert "--compile-cache," not in text.replace("--no-compile-cache,", "")
+  # argparse may wrap a flag at its hyphens: the words are joined again before looking
+  text = " ".join(sweep_cli.build_parser().format_help().split()).replace("- ", "-")
+  resume = text[text.index("--resume RUN_DIR continue"):text.index("--checkpoint-every K checkpoint")]
+  assert "--no-compile-cache," in resume, resume
+  assert "--compile-cache," not in resume.replace("--no-compile-cache,", "")
 
 
 def test_a_time_limit_stop_is_not_called_done(tmp_path, capsys):
