@@ -13,6 +13,12 @@ For each configuration, in a fresh temporary compile cache (JAXNAF_COMPILE_CACHE
     python benchmarks/startup.py                       # ant (the main command) and the full
                                                        # Algorithm-2 step, ~5 min on 2 cores
     python benchmarks/startup.py --out benchmarks/results/cpu_startup.json
+    python benchmarks/startup.py --help-only           # seconds to --help and to a usage
+                                                       # error, per command (a few seconds)
+
+`--help-only` times each command's `--help`, a mistyped flag and a mistyped task (exit
+2) as subprocesses, `--repeats` times each (median, min, max): the commands parse before
+jax is imported, so none of these waits for it.
 
 Timings are this machine's, with nothing else running; the JSON records the machine.
 """
@@ -37,6 +43,38 @@ CONFIGS = {
                                    "--eval-episodes", "1"],
 }
 WALL = ("wall_s", "env_steps_per_s")
+# name: (module, argv, expected exit code) of the --help-only timings
+HELP_CASES = {
+    "python -c pass": (None, ["-c", "pass"], 0),  # the interpreter's own start: the floor
+    "jaxnaf-train --help": ("jaxnaf.cli", ["--help"], 0),
+    "jaxnaf-train --hiden 8": ("jaxnaf.cli", ["--hiden", "8"], 2),
+    "jaxnaf-train --env antt": ("jaxnaf.cli", ["--env", "antt"], 2),
+    "jaxnaf-sweep --help": ("jaxnaf.sweep_cli", ["--help"], 0),
+    "jaxnaf-sweep --lr": ("jaxnaf.sweep_cli", ["--lr"], 2),
+    "jaxnaf-eval --help": ("jaxnaf.eval_cli", ["--help"], 0),
+}
+
+
+def help_times(repeats: int) -> dict:
+  """Seconds from launch to exit of each HELP_CASES command (a fresh interpreter each)."""
+  import statistics
+
+  out = {}
+  for name, (module, argv, code) in HELP_CASES.items():
+    times = []
+    for _ in range(repeats):
+      t0 = time.perf_counter()
+      cmd = [sys.executable, *(["-m", module] if module else []), *argv]
+      p = subprocess.run(cmd, capture_output=True, text=True)
+      times.append(time.perf_counter() - t0)
+      if p.returncode != code:
+        raise SystemExit(f"startup: {name} exited {p.returncode}, expected {code}:\n"
+                         f"{p.stderr[-2000:]}")
+    out[name] = {"median_s": statistics.median(times), "min_s": min(times),
+                 "max_s": max(times), "repeats": repeats}
+    print(f"{name}: {out[name]['median_s']:.2f} s (median of {repeats}; "
+          f"{min(times):.2f}-{max(times):.2f})", flush=True)
+  return out
 
 
 def breakdown(argv: list[str]) -> dict:
@@ -134,8 +172,19 @@ def main(argv=None) -> int:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--configs", default=",".join(CONFIGS), help="of: " + ", ".join(CONFIGS))
   p.add_argument("--out", default="", help="JSON file to write")
+  p.add_argument("--help-only", action="store_true",
+                 help="time --help and usage errors only (HELP_CASES)")
+  p.add_argument("--repeats", type=int, default=5, help="--help-only: runs per command")
   p.add_argument("--worker", default="", help=argparse.SUPPRESS)
   args = p.parse_args(argv)
+  if args.help_only:
+    from jaxnaf.bench import machine, write_report
+
+    write_report(args.out, {"machine": machine(), "loadavg_1_5_15": os.getloadavg(),
+                            "command": "python benchmarks/startup.py " + " ".join(
+                                argv or sys.argv[1:]),
+                            "help": help_times(args.repeats)})
+    return 0
   if args.worker:  # the breakdown, in a process of its own
     print("JSON " + json.dumps(breakdown(CONFIGS[args.worker])), flush=True)
     return 0

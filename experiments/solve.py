@@ -28,13 +28,19 @@ def main(argv=None) -> int:
   p.add_argument("--env", required=True)
   p.add_argument("--algos", default="naf,ddpg")
   p.add_argument("--seeds", default="0,1,2")
-  p.add_argument("--episodes", type=int, default=40)
+  p.add_argument("--episodes", type=int, default=40,
+                 help="each run's length in blocks of T env steps (passed to jaxnaf-train as "
+                      "--env-steps: where episodes end early, --episodes counts episodes)")
   p.add_argument("--parallel", type=int, default=os.cpu_count() or 1)
   p.add_argument("--out", required=True)
   p.add_argument("extra", nargs="*", help="more jaxnaf-train options, after --")
   args = p.parse_args(argv)
   from jaxnaf.report import write_csv
 
+  from jaxnaf.envs.catalog import CATALOG
+
+  horizon = int(args.extra[args.extra.index("--horizon") + 1]) if "--horizon" in args.extra \
+      else CATALOG[args.env][2]
   os.makedirs(args.out, exist_ok=True)
   jobs = [(a, int(s)) for a in args.algos.split(",") for s in args.seeds.split(",")]
   running, done = [], []
@@ -43,7 +49,8 @@ def main(argv=None) -> int:
       algo, seed = jobs.pop(0)
       run_dir = os.path.join(args.out, f"{algo}-seed{seed}")
       cmd = [sys.executable, "-m", "jaxnaf.cli", "--env", args.env, "--algo", algo,
-             "--seed", str(seed), "--episodes", str(args.episodes), "--run-dir", run_dir,
+             "--seed", str(seed), "--env-steps", str(args.episodes * horizon),
+             "--run-dir", run_dir,
              "--quiet"] + args.extra
       log = open(os.path.join(args.out, f"{algo}-seed{seed}.log"), "w")
       running.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT),

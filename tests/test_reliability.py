@@ -433,8 +433,8 @@ def test_a_best_at_the_first_test_is_flagged(tmp_path, capsys):
   the end."""
   summary, done = _summary(tmp_path, capsys, [975.5, 40.0, 180.0, 381.9])
   assert summary["best_at_first_test"] and summary["first_test_return"] == 975.5
-  assert "best test return 975.50 (within 5% at episode 1; the first test's (episode 1): " \
-         "training never beat it), first 975.50, final 381.90" in done
+  assert "best test return 975.50 (within 5% at episode 1; training never beat the first " \
+         "test, at episode 1), first 975.50, final 381.90" in done
   summary, done = _summary(tmp_path, capsys, [10.0, 40.0, 980.0, 381.9], skipped=20)
   assert not summary["best_at_first_test"] and "never beat" not in done
   assert "20 of 100 updates skipped (20.0%, DIVERGED)" in done and summary["diverged"]

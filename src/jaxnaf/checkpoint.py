@@ -37,7 +37,7 @@ from jaxnaf import runtime
 FORMAT = 1
 SUBDIR = "checkpoints"
 # Static fields a resumed run may change without changing the program (see cli --resume).
-EXTENDABLE = ("episodes",)
+EXTENDABLE = ("episodes", "env_steps")
 
 
 class CheckpointError(ValueError):

@@ -26,12 +26,13 @@ import dataclasses
 import json
 import math
 import os
+import re
 import shlex
 import signal
 import sys
 import time
 
-from jaxnaf import compile_cache, driver, options, report, runtime, videos
+from jaxnaf import compile_cache, driver, options, report, runlog, runtime, videos
 from jaxnaf.config import MODELS, HParams, TrainConfig
 
 UsageError = runtime.UsageError
@@ -39,34 +40,56 @@ UsageError = runtime.UsageError
 
 class Parser(argparse.ArgumentParser):
   """argparse for every command: an error is one line (UsageError, exit 2, not 30 lines of
-  usage first) and options are never abbreviated (`--hid` is no `--hidden`)."""
+  usage first), naming the closest option or choice to a mistyped one, and options are
+  never abbreviated (`--hid` is no `--hidden`). Nothing here imports jax: --help and a
+  usage error return before it starts."""
 
   def __init__(self, **kw):
+    kw.setdefault("formatter_class", options.HelpFormatter)
     super().__init__(allow_abbrev=False, **kw)
 
   def error(self, message):
-    raise UsageError(f"{message} (see {self.prog} --help)")
+    hint = ""
+    if message.startswith("unrecognized arguments:"):
+      flags = [o for a in self._actions for o in a.option_strings]
+      words = [w.split("=")[0] for w in message.split(":", 1)[1].split() if w.startswith("-")]
+      hint = next((h for w in words if (h := options.suggest(w, flags))), "")
+    elif m := re.match(r"argument (\S+): invalid choice: '([^']*)' \(choose from (.*)\)$",
+                       message):
+      hint = options.suggest(m[2], re.findall(r"'([^']*)'", m[3]))
+    raise UsageError(f"{message}{hint} (see {self.prog} --help)")
 
 
 # Run options (not part of the program), recorded in config.json and kept by --resume.
 RUN_OPTIONS = ("checkpoint_every", "keep_checkpoints", "video_every", "time_limit")
 
 
+TRAIN_EXAMPLES = """examples:
+  jaxnaf-train --env lqr                      # a linear-quadratic task: learns in ~2 min on CPU
+  jaxnaf-train --env ant                      # the main run (~20 min on a 2-core CPU)
+  jaxnaf-train --env reacher --model fitted --ilqg-mix 0.5   # Algorithm 2 with iLQG
+  jaxnaf-train --env halfcheetah --env-steps 200000 --num-envs 8
+  nohup jaxnaf-train --env ant > ant.log &    # one plain line per chunk in the log
+  jaxnaf-train --resume runs/ant-naf-20260101-120000 --episodes 400
+  tensorboard --logdir runs                   # every run's curves (pip install jaxnaf[viewers])
+
+exit codes: 0 done; 1 diverged; 2 bad input; 3 an operating-system error; 130/143 stopped
+by SIGINT/SIGTERM (resumable with --resume)."""
+
+
 def build_parser() -> argparse.ArgumentParser:
   p = Parser(
-      prog="jaxnaf-train",
-      description="Train NAF (or the DDPG baseline) on an MJX/Brax task as one compiled "
-                  "JAX program. Defaults follow the paper (2x200 nets, I = 5, batch 64, "
-                  "Adam) and DDPG where the paper is silent (tau 1e-3, gamma 0.99, OU noise).",
-      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-  cfg_group = p.add_argument_group("static configuration (fixes the compiled program)")
-  for name in options.STATIC:
-    options.add_single(cfg_group, name)
-  hp_group = p.add_argument_group("hyperparameters (traced: one program serves any value)")
-  for name in options.TRACED:
-    options.add_single(hp_group, name)
-  run = p.add_argument_group("run")
-  run.add_argument("--run-dir", default="", help="output directory (default runs/ENV-ALGO-TIME)")
+      prog="jaxnaf-train", usage="%(prog)s [--env ENV] [OPTION ...]",
+      description="Train NAF (or the DDPG baseline) on an MJX/Brax task as one compiled JAX\n"
+                  "program. Defaults follow the paper (2x200 nets, I = 5, batch 64, Adam) and\n"
+                  "DDPG where the paper is silent (tau 1e-3, gamma 0.99, OU noise).",
+      epilog=TRAIN_EXAMPLES)
+  for title, names in options.GROUPS:
+    g = p.add_argument_group(title)
+    for name in names:
+      options.add_single(g, name)
+  run = p.add_argument_group("run and logging")
+  run.add_argument("--run-dir", default="", help="output directory (default: runs/ENV-ALGO-TIME)")
   run.add_argument("--resume", default="", metavar="RUN_DIR",
                    help="continue the run in RUN_DIR from its latest checkpoint, with the "
                         "configuration in RUN_DIR/config.json (only --episodes may differ: "
@@ -90,13 +113,17 @@ def build_parser() -> argparse.ArgumentParser:
                         "auto = XLA's default, N = pin to N cores")
   run.add_argument("--no-compile-cache", dest="compile_cache", action="store_false",
                    help=compile_cache.FLAG_HELP)
-  run.add_argument("--quiet", action="store_true", help="no progress bar")
+  run.add_argument("--log-format", default="auto", choices=runlog.LOG_FORMATS,
+                   help=runlog.LOG_FORMAT_HELP)
+  run.add_argument("--wandb", action="store_true", help=runlog.WANDB_HELP)
+  run.add_argument("--quiet", action="store_true", help="no progress bar or chunk lines")
   run.add_argument("--list-envs", action="store_true", help="print the tasks and exit")
   return p
 
 
 def parse(argv) -> tuple[argparse.Namespace, TrainConfig, HParams]:
   args = build_parser().parse_args(argv)
+  options.check_env(args.env)  # before jax starts: a mistyped name is answered at once
   cfg_kw = {name: getattr(args, name) for name in options.STATIC}
   for name in options.STATIC:
     if options.kind(name) == "widths" and isinstance(cfg_kw[name], str):  # the default
@@ -157,6 +184,8 @@ def resumed_config(args, argv, cfg: TrainConfig, hp: HParams) -> tuple[TrainConf
     raise UsageError(f"resume: {', '.join(differ)}: a resumed run keeps the configuration "
                      f"in {path}; only --episodes may change")
   extended = {k: getattr(cfg, k) for k in explicit & set(EXTENDABLE)}  # e.g. more episodes
+  if len(extended) == 1:  # a length in the other unit replaces the run's
+    extended[({"episodes", "env_steps"} - set(extended)).pop()] = 0
   for name in set(RUN_OPTIONS) - explicit:  # the run's own, unless given again
     if isinstance(run_options.get(name), (int, float)):
       setattr(args, name, run_options[name])
@@ -224,7 +253,6 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: driver.StopSignals,
   """Checks the run directory (and with --resume the checkpoint, before building
   anything: a mismatch or a finished run is quick), then trains the run's chunks."""
   from jaxnaf import checkpoint, rundir
-  from jaxnaf.envs import catalog
 
   resume = bool(args.resume)
   rundir.remove_stale_tmp(checkpoint.directory(run_dir))  # saves a killed process left
@@ -234,18 +262,23 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: driver.StopSignals,
                      f"with --resume {shlex.quote(run_dir)} or choose another --run-dir")
   if resume and not saved_steps:
     raise UsageError(f"resume: no checkpoint in {checkpoint.directory(run_dir)}")
-  episodes = cfg.episodes or catalog.default_episodes(cfg.env)
-  n_chunks = math.ceil(episodes / cfg.chunk_episodes)
+  T = cfg.horizon_t()
+  n_chunks = cfg.n_chunks(T)
   session = _Session(args, cfg, hp, stop, run_dir, n_chunks, on_chunk)
   if resume:
     meta = _resume_meta(session.mngr, saved_steps[-1], session.static, session.hparams,
                         session.progress)
-    done = meta["progress"]["chunk"]
-    if done > n_chunks:
-      raise UsageError(f"episodes: {run_dir} has trained {done * cfg.chunk_episodes} "
-                       f"episodes; --episodes {episodes} is fewer (a resumed run can only "
-                       f"be extended)")
-    if done == n_chunks:
+    done, target = meta["progress"]["chunk"], cfg.episode_target()
+    # Real episodes done (older checkpoints lack them: T-step blocks).
+    episodes_done = meta["progress"].get("episodes", done * cfg.chunk_episodes)
+    if done > n_chunks or (target and episodes_done > target):
+      if cfg.env_steps:
+        raise UsageError(f"env_steps: {run_dir} has trained {done * cfg.chunk_episodes * T} "
+                         f"env steps; --env-steps {cfg.env_steps} is fewer (a resumed run "
+                         f"can only be extended)")
+      raise UsageError(f"episodes: {run_dir} has trained {episodes_done:.0f} episodes; "
+                       f"--episodes {target} is fewer (a resumed run can only be extended)")
+    if done == n_chunks or (target and episodes_done >= target):
       return _complete(cfg, run_dir, meta["progress"])
   return session.run(saved_steps[-1] if resume else None)
 
@@ -266,7 +299,8 @@ class _Session:
     self.n_chunks = n_chunks
     self.static = dataclasses.asdict(cfg)
     self.hparams = {k: float(v) for k, v in hp._asdict().items()}
-    self.progress = {"chunk": 0, "next_eval": 0, "evals": [], "wall_s": 0.0}
+    # "episodes" (real episodes done) is absent from older checkpoints: not required.
+    self.progress = {"chunk": 0, "next_eval": 0, "evals": [], "wall_s": 0.0, "episodes": 0.0}
     self.mngr = checkpoint.LazyManager(run_dir, keep=args.keep_checkpoints)
     self.m = None  # the last chunk's metrics
 
@@ -294,13 +328,27 @@ class _Session:
                          total_steps=self.n_chunks * tr.steps_per_chunk,
                          resume_rows=chunk if state is not None else None,
                          completed_steps=chunk * tr.steps_per_chunk,
-                         run_options={k: getattr(args, k) for k in RUN_OPTIONS})
+                         run_options={k: getattr(args, k) for k in RUN_OPTIONS},
+                         log_format=args.log_format, n_chunks=self.n_chunks,
+                         tracker=runlog.Tracker(self.run_dir, os.path.basename(
+                             os.path.abspath(self.run_dir)), {**self.static, **self.hparams})
+                         if args.wandb else None)
     self.log.info(f"{cfg.env} ({tr.task.backend}, T={T}, obs {tr.task.obs_size}, act "
-                  f"{tr.task.action_size}) {cfg.algo}: {self.n_chunks * cfg.chunk_episodes}"
-                  f" episodes of {T} steps -> {self.run_dir}"
+                  f"{tr.task.action_size}) {cfg.algo}: {self._length(tr)} -> {self.run_dir}"
                   + (f" (resumed at chunk {chunk})" if state is not None else ""))
     state = self._compile(key, state)
     return self._chunks(state)
+
+  def _length(self, tr) -> str:
+    """The run's length as the start line gives it."""
+    steps = self.n_chunks * tr.steps_per_chunk
+    if self.cfg.env_steps:
+      return f"{steps} env steps ({self.n_chunks} chunks of {tr.steps_per_chunk})"
+    n, T = self.cfg.episode_target(), tr.task.horizon
+    if tr.task.terminates:
+      return (f"{n} episodes of up to {T} steps (ends with the chunk of {tr.steps_per_chunk} "
+              f"env steps in which the {n}th ends; at most {steps} env steps)")
+    return f"{n} episodes of {T} steps"
 
   def _compile(self, key, state):
     """init (a fresh run) and the step; the test episodes compile in the background."""
@@ -324,10 +372,11 @@ class _Session:
     self.evaluate = None
     self.evals = [tuple(e) for e in self.progress["evals"]]  # (episodes, env_steps, return)
     pr = driver.Progress(self.progress["chunk"], self.progress["next_eval"],
-                         self.progress["wall_s"])
+                         self.progress["wall_s"], self.progress.get("episodes", 0.0))
     self.clock = driver.Clock(pr.wall_s)  # this session's training, and every session's
     plan = driver.Plan(self.n_chunks, self.cfg.chunk_episodes, self.cfg.eval_every,
-                       60 * self.args.time_limit or None, self.args.checkpoint_every)
+                       60 * self.args.time_limit or None, self.args.checkpoint_every,
+                       episodes=self.cfg.episode_target())
     state, out = driver.run(self.step, state, pr, plan, test=self._test,
                             on_chunk=self._log_chunk, guard=self._guard, stop=self.stop,
                             save=lambda st, final: self._save(st, pr), clock=self.clock)
@@ -398,7 +447,7 @@ class _Session:
     with runtime.quiet_stderr(stay_on=(OSError,)):
       checkpoint.save(self.mngr, pr.chunk, state, self.static, self.hparams, {
           "chunk": pr.chunk, "next_eval": pr.next_eval, "evals": self.evals,
-          "wall_s": pr.wall_s})
+          "wall_s": pr.wall_s, "episodes": pr.episodes})
     self.stop.hint = _resume_hint(self.mngr, pr.chunk, self.run_dir)
 
 
@@ -417,7 +466,8 @@ def _resume_meta(mngr, step: int, static: dict, hparams: dict, progress: dict) -
   where = checkpoint.path(mngr, step)
   meta = checkpoint.read_meta(mngr, step)
   checkpoint.check_config(meta, static, hparams, where)
-  if not isinstance(meta.get("progress"), dict) or set(progress) - set(meta["progress"]):
+  if not isinstance(meta.get("progress"), dict) or (
+      set(progress) - set(meta["progress"]) - {"episodes"}):
     raise checkpoint.CheckpointError(f"checkpoint {where} lacks the driver's progress "
                                      f"({', '.join(progress)})")
   return meta
@@ -450,6 +500,7 @@ def summarize(cfg: TrainConfig, m: dict, evals, run_dir: str,
       "skipped_fraction": m["nonfinite"] / total if total else 0.0,
       "diverged": bool(total and m["nonfinite"] > DIVERGED_FRACTION * total),
       "run_dir": run_dir, "model": cfg.model, "stopped_at_time_limit": stopped_at_time_limit,
+      "seed": cfg.seed,
   }
   if cfg.model != "none":
     summary.update(imagined=m["imagined"], fictional_updates=m["fictional_updates"],

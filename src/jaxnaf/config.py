@@ -11,11 +11,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+if TYPE_CHECKING:  # jax itself is imported where it is used: the commands parse first
+  import jax
 
 ALGOS = ("naf", "ddpg")
 EXPLORATIONS = ("gaussian", "ou", "pinv", "boltzmann")
@@ -44,7 +43,10 @@ class TrainConfig:
   env: str = "ant"
   backend: str = "mjx"
   horizon: int = 0  # T; 0 = the task's default
-  episodes: int = 0  # training length in episodes of T steps; 0 = the task's default
+  # Training length: `episodes` real episodes (0 = the task's default) or, when given,
+  # `env_steps` env steps (counted over all K envs); see `n_chunks`.
+  episodes: int = 0
+  env_steps: int = 0
   episodes_per_chunk: int = 1  # one compiled train_step runs this many * T vector steps
   num_envs: int = 1  # K environments stepped in parallel (vmapped); 1 = the paper
   buffer_capacity: int = 1_000_000  # replay R (DDPG's 1e6)
@@ -127,7 +129,10 @@ class TrainConfig:
       bad("noise_spread", f"is a fraction of noise_scale, in [0, 1]; got {self.noise_spread}")
     if self.noise_spread > 0 and self.num_envs < 2:
       bad("noise_spread", "spreads the noise scale over K envs: needs --num-envs >= 2")
-    for f in ("horizon", "episodes", "min_replay", "pinv_start_step"):
+    if self.episodes and self.env_steps:
+      bad("env_steps", "gives the training length in env steps; --episodes gives it in "
+          "episodes: give one of them")
+    for f in ("horizon", "episodes", "env_steps", "min_replay", "pinv_start_step"):
       if getattr(self, f) < 0:
         bad(f, f"must be >= 0, got {getattr(self, f)}")
     for f in ("episodes_per_chunk", "num_envs", "buffer_capacity", "batch_size",
@@ -224,12 +229,41 @@ class TrainConfig:
   @property
   def dot_dtype(self):
     """The nets' matmul input dtype: None (f32 throughout) or jnp.bfloat16."""
+    import jax.numpy as jnp
+
     return jnp.bfloat16 if self.precision == "bf16" else None
 
   @property
   def chunk_episodes(self) -> int:
     """Episodes of T steps one train_step runs: episodes_per_chunk per env, K envs."""
     return self.episodes_per_chunk * self.num_envs
+
+  def n_chunks(self, horizon: int) -> int:
+    """The run's length in chunks (`chunk_episodes` episodes of T = `horizon` steps, i.e.
+    chunk_episodes * T env steps each): --env-steps N: ceil(N / (chunk_episodes * T));
+    --episodes N: ceil(N / chunk_episodes), which is exact where every episode lasts T
+    steps and an upper bound where episodes end early (a chunk then holds at least
+    chunk_episodes of them: `episode_target` ends the run sooner)."""
+    if self.env_steps:
+      return -(-self.env_steps // (self.chunk_episodes * horizon))
+    return -(-self.episode_target() // self.chunk_episodes)
+
+  def horizon_t(self) -> int:
+    """T: --horizon, or the task's default (a user's task is built to read it)."""
+    from jaxnaf import envs
+    from jaxnaf.envs import catalog
+
+    if self.horizon or self.env in catalog.CATALOG:
+      return self.horizon or catalog.CATALOG[self.env][2]
+    return envs.make(self.env, self.backend, self.horizon).horizon
+
+  def episode_target(self) -> int:
+    """Episodes to train (`episodes`, or the task's default); 0 with --env-steps."""
+    if self.env_steps:
+      return 0
+    from jaxnaf.envs import catalog
+
+    return self.episodes or catalog.default_episodes(self.env)
 
   @property
   def rollouts(self) -> int:
@@ -261,6 +295,9 @@ class HParams(NamedTuple):
 
   def validate(self) -> HParams:
     """Raises ValueError naming the first impossible hyperparameter; returns self."""
+    import jax.numpy as jnp
+    import numpy as np
+
     rules = {
         "lr": (lambda v: v > 0, "must be > 0"),
         "actor_lr": (lambda v: v > 0, "must be > 0"),
@@ -287,5 +324,8 @@ class HParams(NamedTuple):
         raise ValueError(f"{name}: {why}, got {v.tolist()}")
     return self
 
-  def as_arrays(self, dtype=jnp.float32) -> HParams:
-    return HParams(*(jnp.asarray(v, dtype) for v in self))
+  def as_arrays(self, dtype=None) -> HParams:
+    """Every field as an array of `dtype` (float32 when None)."""
+    import jax.numpy as jnp
+
+    return HParams(*(jnp.asarray(v, dtype or jnp.float32) for v in self))

@@ -4,8 +4,11 @@ one non-finite guard hook, one time limit, one stop rule and one checkpoint cade
 
     state, outcome = run(step, state, progress, plan, test=..., on_chunk=..., ...)
 
-Python only: nothing here is traced. A chunk is cfg.chunk_episodes episodes (in every
-env); after chunk c (from 0) a run has trained (c + 1) * chunk_episodes of them.
+Python only: nothing here is traced. A chunk is cfg.chunk_episodes episodes of T steps
+(in every env); after chunk c (from 0) a run has trained (c + 1) * chunk_episodes of them
+where every episode lasts T steps. Where episodes end early a chunk holds more (the
+chunk's steps are fixed), so a run asked for `Plan.episodes` real episodes ends after the
+chunk in which its count (the metrics' `episodes`; in a sweep every member's) reaches it.
 
 - **Tests** (`due`): after the chunk whose episodes reach `next_eval` (which then moves
   eval_every past them), after the run's last chunk, and after a chunk that ends past the
@@ -51,6 +54,7 @@ class Progress:
   chunk: int = 0  # chunks done
   next_eval: int = 0  # the episode count whose chunk is tested next
   wall_s: float = 0.0  # training time of every session so far (compiles excluded)
+  episodes: float = 0.0  # real episodes done (in a sweep: the fewest of any member)
 
 
 class Plan(NamedTuple):
@@ -61,6 +65,11 @@ class Plan(NamedTuple):
   eval_every: int  # episodes between scheduled tests
   time_limit_s: float | None = None  # this session's training (None: no limit)
   checkpoint_every: int = 0  # chunks between checkpoints (0: only when the loop ends)
+  episodes: int = 0  # real episodes: the run ends once this many have (0: n_chunks alone)
+
+  def reached(self, pr: Progress) -> bool:
+    """The run has trained its length: n_chunks, or `episodes` real episodes."""
+    return pr.chunk >= self.n_chunks or bool(self.episodes and pr.episodes >= self.episodes)
 
 
 class Outcome(NamedTuple):
@@ -95,10 +104,13 @@ class Clock:
       self.t0 += time.perf_counter() - t
 
 
-def due(plan: Plan, pr: Progress, chunk: int, out_of_time: bool) -> tuple[bool, bool]:
-  """(test after chunk `chunk`?, is it the scheduled one, which moves next_eval?)."""
+def due(plan: Plan, pr: Progress, chunk: int, out_of_time: bool,
+        last: bool | None = None) -> tuple[bool, bool]:
+  """(test after chunk `chunk`?, is it the scheduled one, which moves next_eval?).
+  last: the chunk ends the run (default: it is chunk n_chunks - 1)."""
   scheduled = (chunk + 1) * plan.chunk_episodes >= pr.next_eval
-  return scheduled or chunk == plan.n_chunks - 1 or out_of_time, scheduled
+  last = chunk == plan.n_chunks - 1 if last is None else last
+  return scheduled or last or out_of_time, scheduled
 
 
 def run(step: Callable, state, pr: Progress, plan: Plan, *, test: Callable | None,
@@ -119,11 +131,12 @@ def run(step: Callable, state, pr: Progress, plan: Plan, *, test: Callable | Non
   clock: the session's training clock (a caller excludes its waits from it).
   """
   import jax
+  import numpy as np
 
   clock = Clock(pr.wall_s) if clock is None else clock
   limit = plan.time_limit_s
   m, out_of_time, saved_at = None, False, None
-  while pr.chunk < plan.n_chunks and not out_of_time and not stop():
+  while not plan.reached(pr) and not out_of_time and not stop():
     chunk = pr.chunk
     state, m = step(state)
     if guard is not None:
@@ -131,20 +144,22 @@ def run(step: Callable, state, pr: Progress, plan: Plan, *, test: Callable | Non
     m = jax.device_get(m)
     out_of_time = limit is not None and clock.session() >= limit
     tested = None
-    go, scheduled = due(plan, pr, chunk, out_of_time)
+    episodes = float(np.min(m["episodes"])) if "episodes" in m else pr.episodes
+    last = plan.reached(Progress(chunk + 1, episodes=episodes))
+    go, scheduled = due(plan, pr, chunk, out_of_time, last)
     if go and test is not None:
       tested = test(state, chunk)
     if scheduled:
       pr.next_eval = (chunk + 1) * plan.chunk_episodes + plan.eval_every
-    pr.chunk, pr.wall_s = chunk + 1, clock.total()
+    pr.chunk, pr.wall_s, pr.episodes = chunk + 1, clock.total(), episodes
     on_chunk(chunk, m, tested)
     every = plan.checkpoint_every
-    if save is not None and every and pr.chunk % every == 0 and pr.chunk < plan.n_chunks:
+    if save is not None and every and pr.chunk % every == 0 and not last:
       save(state, False)
       saved_at = pr.chunk
   if save is not None and saved_at != pr.chunk:
     save(state, True)
-  left = pr.chunk < plan.n_chunks
+  left = not plan.reached(pr)
   return state, Outcome(m, out_of_time and left, left and not out_of_time)
 
 

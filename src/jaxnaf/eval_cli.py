@@ -31,8 +31,7 @@ PROG = "jaxnaf-eval"
 
 
 def build_parser() -> argparse.ArgumentParser:
-  p = cli.Parser(prog=PROG, description=__doc__,
-                 formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = cli.Parser(prog=PROG, description=__doc__)
   p.add_argument("run_dir", metavar="RUN_DIR", help="a jaxnaf-train run directory")
   p.add_argument("--checkpoint", type=int, default=None, metavar="N",
                  help="the checkpoint after N chunks (default: the latest)")

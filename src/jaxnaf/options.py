@@ -38,8 +38,13 @@ OPTIONS: dict[str, Option] = {
                   "your own (docs/api.md)"),
     "backend": Option("Brax physics backend", BACKENDS),
     "horizon": Option("episode length T in env steps (0 = the task's default)"),
-    "episodes": Option("training length in episodes of T env steps (0 = a per-task "
-                       "default)"),
+    "episodes": Option("training length in episodes (0 = a per-task default); where "
+                       "episodes end early (--list-envs: terminates) jaxnaf-train ends with "
+                       "the chunk in which the N-th ends, jaxnaf-sweep counts blocks of T "
+                       "steps"),
+    "env_steps": Option("training length in env steps, over all K envs (instead of "
+                        "--episodes; rounded up to whole chunks of episodes-per-chunk x K x T "
+                        "steps)"),
     "episodes_per_chunk": Option("episodes per env per compiled train_step call "
                                  "(progress/logging grain)"),
     "num_envs": Option("K: environments stepped in parallel (vmapped) inside the compiled "
@@ -192,7 +197,8 @@ def parse(name: str, text: str):
            "bool": "expected on/off"}.get(k)
     raise ValueError(f"{name}: {why}, got {v!r}" if why else f"{name}: {e}") from None
   if OPTIONS[name].choices and v not in OPTIONS[name].choices:
-    raise ValueError(f"{name}: expected one of {', '.join(OPTIONS[name].choices)}, got {v!r}")
+    raise ValueError(f"{name}: expected one of {', '.join(OPTIONS[name].choices)}, got {v!r}"
+                     + suggest(v, OPTIONS[name].choices))
   return v
 
 
@@ -237,7 +243,7 @@ def add_single(group, name: str) -> None:
 def add_list(group, name: str) -> None:
   """`name` as a jaxnaf-sweep option: text kept for `parse_list`; None when not given."""
   o, k = OPTIONS[name], kind(name)
-  helptext = f"{o.help} (default: {show(default(name))})"
+  helptext = f"{'* ' if name in TRACED else ''}{o.help} (default: {show(default(name))})"
   if k == "bool":
     group.add_argument(flag(name), dest=name, nargs="?", const="on", default=None,
                        metavar="on,off", help=helptext)
@@ -253,3 +259,84 @@ def from_saved(config: dict) -> dict:
   """config.json's "config" record -> TrainConfig keywords (JSON lists back to tuples)."""
   return {k: tuple(v) if kind(k) == "widths" and isinstance(v, list) else v
           for k, v in config.items()}
+
+
+# --help's groups: every option in OPTIONS is in exactly one (tests/test_options.py).
+GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("task and budget", ("env", "backend", "horizon", "episodes", "env_steps",
+                         "episodes_per_chunk", "num_envs", "eval_every", "eval_episodes",
+                         "seed")),
+    ("algorithm", ("algo", "hidden", "batch_norm", "shared_trunk", "obs_norm", "twin_q",
+                   "alpha", "precision", "l_diag_bound", "buffer_capacity", "batch_size",
+                   "updates_per_step", "min_replay", "lr", "actor_lr", "tau", "gamma",
+                   "weight_decay", "mu_reg")),
+    ("exploration", ("exploration", "noise_scale", "noise_spread", "ou_theta", "ou_sigma",
+                     "pinv_start_step", "pinv_temperature")),
+    ("model-based acceleration (Algorithm 2)", (
+        "model", "rollout_length", "rollout_every", "refit_episodes", "imagination_episodes",
+        "fictional_capacity", "prior_strength", "prior", "prior_clusters", "model_hidden",
+        "model_buffer", "model_lr", "imagine", "ilqg_mix", "kl_step")),
+)
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+  """--help with a default beside an option only where it says something: none for a
+  plain flag (--quiet), for an empty default or None; booleans as on/off, widths as
+  200,200. Descriptions and epilogs keep their line breaks (the examples)."""
+
+  def __init__(self, prog):
+    super().__init__(prog, max_help_position=30)
+
+  def _split_lines(self, text, width):
+    import textwrap
+
+    # A flag such as --no-imagine is never split at its hyphens.
+    return textwrap.wrap(self._whitespace_matcher.sub(" ", text).strip(), width,
+                         break_on_hyphens=False)
+
+  def _get_help_string(self, action):
+    text = action.help or ""
+    d = action.default
+    if "%(default)" in text or d in (None, "", argparse.SUPPRESS) or (
+        action.nargs == 0 and not isinstance(action, argparse.BooleanOptionalAction)):
+      return text
+    return f"{text} (default: {show(d)})".replace("%", "%%")
+
+
+def suggest(word: str, candidates) -> str:
+  """'; did you mean X?' for the closest of `candidates` to a mistyped `word`, or ''."""
+  import difflib
+
+  candidates = list(candidates)
+  close = [c for c in candidates if len(word) > 3 and c.startswith(word)][:1] or \
+      difflib.get_close_matches(word, candidates, n=1, cutoff=0.7)
+  return f"; did you mean {close[0]}?" if close else ""
+
+
+def env_names() -> tuple[str, ...]:
+  """The task names (envs/catalog.py), read without importing jaxnaf.envs: its package
+  imports jax (seconds), and a mistyped --env is answered before jax starts."""
+  import importlib.util
+  import os
+  import sys
+
+  mod = sys.modules.get("jaxnaf.envs.catalog")
+  if mod is None:
+    path = os.path.join(os.path.dirname(__file__), "envs", "catalog.py")
+    spec = importlib.util.spec_from_file_location("_jaxnaf_env_catalog", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+  return tuple(sorted(mod.CATALOG))
+
+
+def check_env(name: str) -> None:
+  """ValueError 'env: unknown ... did you mean ...' for a name that is no task (a
+  'module:factory' name, or one registered in this process, is left to the task builder)."""
+  import sys
+
+  reg = sys.modules.get("jaxnaf.envs.registry")  # loaded wherever a name was registered
+  if ":" in name or name in env_names() or (reg is not None and reg.is_user(name)):
+    return
+  hint = suggest(name, env_names())
+  raise ValueError(f"env: unknown environment {name!r}{hint}{' ' if hint else '; '}valid: "
+                   f"{', '.join(env_names())}")

@@ -10,8 +10,10 @@ freedom): with 3 to 5 seeds the normal 1.96 would be 54% to 29% narrower.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
-import numpy as np
+if TYPE_CHECKING:  # numpy is imported where used: the commands' --help starts fast
+  import numpy as np
 
 
 def paper_metric(episodes, test_returns, tolerance: float = 0.05):
@@ -20,6 +22,8 @@ def paper_metric(episodes, test_returns, tolerance: float = 0.05):
   "Within 5%" means a return >= best - 0.05 |best| (sign-safe for negative rewards).
   episodes, test_returns: [K] sequences in evaluation order.
   """
+  import numpy as np
+
   ep = np.asarray(episodes, float)
   ret = np.asarray(test_returns, float)
   ok = np.isfinite(ret)
@@ -33,6 +37,8 @@ def paper_metric(episodes, test_returns, tolerance: float = 0.05):
 def mean_ci(x, confidence: float = 0.95) -> tuple[float, float]:
   """(mean, half-width of its Student-t confidence interval over the finite values of x):
   the interval every table reports (nan half-width for one value)."""
+  import numpy as np
+
   x = np.asarray(x, float)
   x = x[np.isfinite(x)]
   if x.size == 0:
@@ -48,6 +54,8 @@ def mean_ci(x, confidence: float = 0.95) -> tuple[float, float]:
 def curve_band(y, confidence: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
   """y: test returns [K evaluations, seeds] -> (mean [K], half-width [K]) of the same
   Student-t interval as `mean_ci`, per evaluation (zeros for one seed: no band)."""
+  import numpy as np
+
   y = np.asarray(y, float)
   mean = y.mean(1)
   if y.shape[1] < 2:
@@ -62,6 +70,8 @@ def aligned_curve(runs) -> tuple[np.ndarray, np.ndarray]:
   """runs: per seed, its [(episodes, test return)] in evaluation order -> (episodes [K], the
   seeds' mean; test returns [K, seeds]) over the K evaluations every seed has. Seeds are
   tested at the same env steps, but where episodes end early their episode counts differ."""
+  import numpy as np
+
   k = min(len(v) for v in runs)
   a = np.array([[v[j] for v in runs] for j in range(k)], float)  # [K, seeds, 2]
   return a[..., 0].mean(1), a[..., 1]

@@ -42,18 +42,28 @@ DEFAULT_THREADS = "flags1"
 UsageError = runtime.UsageError
 
 
+SWEEP_EXAMPLES = """examples:
+  jaxnaf-sweep --env lqr --lr 1e-3,3e-3 --seeds 3       # 2 settings x 3 seeds, one program
+  jaxnaf-sweep --env reacher --random 16 --lr 1e-4:1e-2 --seeds 2
+  jaxnaf-sweep --env lqr --hidden 64,64:200,200 --seeds 3   # two programs, one after another
+  nohup jaxnaf-sweep --env lqr --lr 1e-3,3e-3 > sweep.log &  # one plain line per chunk
+  jaxnaf-sweep --resume runs/sweep-lqr-20260101-120000
+
+results: RUN_DIR/results.md and results.csv rank the settings by the mean over seeds of
+each member's best test return, beside its final return; see the table's notes."""
+
+
 def build_parser() -> argparse.ArgumentParser:
-  p = cli.Parser(
-      prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  g = p.add_argument_group(
-      "static configuration (comma lists: one compiled program per combination; "
-      "--hidden alternatives are separated by ':')")
-  for name in options.STATIC:
-    if name != "seed":
-      options.add_list(g, name)
-  h = p.add_argument_group("hyperparameters (comma lists: their grid is one program)")
-  for name in options.TRACED:
-    options.add_list(h, name)
+  p = cli.Parser(prog=PROG, usage="%(prog)s --env ENV [OPTION ...]", description=__doc__,
+                 epilog=SWEEP_EXAMPLES)
+  for title, names in options.GROUPS:
+    g = p.add_argument_group(
+        title, "comma lists: a hyperparameter's (*) values are a grid within one compiled\n"
+        "program; any other option's values are one program each" if title == "task and "
+        "budget" else None)
+    for name in names:
+      if name != "seed":
+        options.add_list(g, name)
   s = p.add_argument_group("sweep")
   s.add_argument("--seeds", default="3",
                  help="a count S (seeds seed..seed+S-1) or a comma list of seeds")
@@ -97,7 +107,12 @@ def build_parser() -> argparse.ArgumentParser:
                       "params-P.npz (leaf order: jax.tree.leaves)")
   r.add_argument("--no-compile-cache", dest="compile_cache", action="store_false",
                  help=compile_cache.FLAG_HELP)
-  r.add_argument("--quiet", action="store_true", help="no progress bar")
+  r.add_argument("--log-format", default="auto", choices=runlog.LOG_FORMATS,
+                 help=runlog.LOG_FORMAT_HELP)
+  r.add_argument("--wandb", action="store_true",
+                 help=runlog.WANDB_HELP.replace("the TensorBoard scalars", "every member's "
+                                                "TensorBoard scalars (MEMBER/tag)"))
+  r.add_argument("--quiet", action="store_true", help="no progress bar or chunk lines")
   distributed.add_options(p)
   return p
 
@@ -232,6 +247,8 @@ class Context(NamedTuple):
   say: Callable
   bar: Any  # (rich Progress, its task) or None
   stop: driver.StopSignals
+  mode: str = "bar"  # runlog.log_mode: bar, plain, jsonl or none
+  tracker: Any = None  # runlog.Tracker (--wandb) or None
 
 
 def default_run_dir(pl: Plan) -> str:
@@ -270,19 +287,28 @@ def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:
   if not args.resume and distributed.primary():
     rundir.write_json(os.path.join(run_dir, "sweep.json"), _record(argv, pl, [], "running"))
   cfg0 = pl.configs[0]
-  n_chunks = math.ceil(pl.episodes / cfg0.chunk_episodes)
+  # --episodes: blocks of T steps, also where episodes end early; --env-steps: env steps.
+  n_chunks = (cfg0.n_chunks(cfg0.horizon_t()) if cfg0.env_steps
+              else math.ceil(pl.episodes / cfg0.chunk_episodes))
   devs = jax.devices()
   procs = f" of {jax.process_count()} processes" if jax.process_count() > 1 else ""
-  print(f"{PROG}: {len(pl.settings)} settings x {len(pl.seeds)} seeds = {members.n} members "
-        f"per program, {n_chunks * cfg0.chunk_episodes} episodes each, on {len(devs)} "
-        f"{devs[0].platform} device(s){procs}", flush=True)
+  mode = runlog.log_mode(args.log_format, args.quiet)
+  say = (lambda msg: print(runlog.event(mode, "info", message=msg), flush=True)) \
+      if mode == "jsonl" else (lambda msg: print(msg, flush=True))
+  say(f"{PROG}: {len(pl.settings)} settings x {len(pl.seeds)} seeds = {members.n} members "
+      f"per program, " + (f"{cfg0.env_steps} env steps" if cfg0.env_steps else
+                           f"{n_chunks * cfg0.chunk_episodes} episodes")
+      + f" each, on {len(devs)} {devs[0].platform} device(s){procs}")
   if jax.process_count() > 1:
     stop = distributed.AgreedStop(stop)
   if len(pl.configs) > 1:
-    print(f"{PROG}: {len(pl.configs)} compiled programs, run one after another (static "
-          f"choices that change shapes: {', '.join(pl.static_swept)})", flush=True)
-  ctx = Context(args, pl, run_dir, members, n_chunks, print, None, stop)
-  if not args.quiet:
+    say(f"{PROG}: {len(pl.configs)} compiled programs, run one after another (static "
+        f"choices that change shapes: {', '.join(pl.static_swept)})")
+  tracker = runlog.Tracker(run_dir, os.path.basename(os.path.abspath(run_dir)),
+                           {"command": f"{PROG} " + " ".join(map(shlex.quote, argv))}) \
+      if args.wandb else None
+  ctx = Context(args, pl, run_dir, members, n_chunks, say, None, stop, mode, tracker)
+  if mode == "bar":
     ctx = _with_bar(ctx)
   rows = {"members": [], "evals": [], "summary": [], "programs": []}
   stopped = False
@@ -294,6 +320,8 @@ def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:
   finally:
     if ctx.bar is not None:
       ctx.bar[0].stop()
+    if tracker is not None:
+      tracker.finish()
   results = tabulate(pl, rows["summary"])
   limited = any(r["stopped_at_time_limit"] for r in rows["programs"])
   if distributed.primary():  # the others hold the same rows
@@ -304,9 +332,13 @@ def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:
     print(f"{PROG}: stopped by {signal.Signals(stop.signum).name}; wrote the results so far "
           f"to {run_dir}{stop.hint}", file=sys.stderr, flush=True)
     return 128 + stop.signum
-  print(f"{PROG}: results (best first; mean ± 95% CI over {len(pl.seeds)} seeds):")
-  print(markdown(pl, results))
-  print(f"{PROG}: wrote {run_dir}", flush=True)
+  if mode == "jsonl":
+    print(runlog.event(mode, "done", run_dir=run_dir, ranking=RANKING, results=results,
+                       notes=notes(pl, results)[1:]), flush=True)
+  else:
+    print(f"{PROG}: results (best first; mean ± 95% CI over {len(pl.seeds)} seeds):")
+    print(markdown(pl, results))
+    print(f"{PROG}: wrote {run_dir}", flush=True)
   if not [r for r in rows["summary"] if not diverged(r)]:  # nothing was trained
     print(f"{PROG}: error: diverged: all {len(rows['summary'])} members diverged (a "
           f"non-finite state, or more than {100 * cli.DIVERGED_FRACTION:.0f}% of the updates "
@@ -463,13 +495,36 @@ def _progress_bar(ctx: Context, tag: str, board):
 
   def on_chunk(chunk, m, test):
     board.chunk(m, test)
+    if ctx.tracker is not None:
+      ctx.tracker.log(board.scalars(m, test), int(m["env_steps"][0]))
     if test is not None and np.isfinite(test).any():
       best_seen[0] = max(best_seen[0], float(np.nanmax(test)))
+    steps = float(m["env_steps"][0]) * ctx.members.n
+    rate = steps / max(time.perf_counter() - t_run[0], 1e-9)
     if ctx.bar is not None:
-      steps = float(m["env_steps"][0]) * ctx.members.n
       ctx.bar[0].update(ctx.bar[1], advance=1, prog=tag, best=f"{best_seen[0]:.1f}",
-                        rate=steps / max(time.perf_counter() - t_run[0], 1e-9))
+                        rate=rate)
+    elif ctx.mode in ("plain", "jsonl"):
+      line = _chunk_summary(m, test, rate)
+      if ctx.mode == "plain":
+        t = line.pop("test_return")
+        ctx.say(runlog.chunk_line(chunk, ctx.n_chunks, line, t, prefix=f"{tag}: ")
+                + f" (mean over members; best test {best_seen[0]:.2f})")
+      else:
+        print(runlog.event(ctx.mode, "chunk", program=tag, chunk=chunk + 1,
+                           chunks=ctx.n_chunks, best_test_return=best_seen[0], **line),
+              flush=True)
   return on_chunk
+
+
+def _chunk_summary(m: dict, test, rate: float) -> dict:
+  """A sweep chunk's line (members' means; env steps per member, env-steps/s over all)."""
+  import numpy as np
+
+  mean = lambda v: float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")  # noqa: E731
+  return {"episodes": mean(m["episodes"]), "env_steps": float(m["env_steps"][0]),
+          "env_steps_per_s": rate, "train_return": mean(m["train_return"]),
+          "test_return": None if test is None else mean(np.asarray(test, float))}
 
 
 def _save_params(run_dir: str, p_i: int, state, n: int) -> None:
@@ -501,6 +556,8 @@ def _add_rows(ctx: Context, p_i: int, static_label: dict, hist, record: dict, ro
               sw=None) -> None:
   """Program p_i's rows: per member and chunk (members), per test (evals), per member
   (summary), and its record in sweep.json (programs)."""
+  import numpy as np
+
   from jaxnaf import sweep
 
   pl, members, n = ctx.pl, ctx.members, ctx.members.n
@@ -535,9 +592,14 @@ def _add_rows(ctx: Context, p_i: int, static_label: dict, hist, record: dict, ro
                                 env_steps=float(hist.eval_env_steps[k]),
                                 test_return=float(hist.test_returns[k, i])))
     total = float(done[i] + skipped[i])
+    rets = hist.test_returns[:, i]
     rows["summary"].append(dict(ident, best_test_return=float(best[i]),
                                 episodes_to_within_5pct_of_best=float(at[i]),
-                                final_test_return=float(hist.test_returns[-1, i]),
+                                final_test_return=float(rets[-1]),
+                                first_test_return=float(rets[0]),
+                                # as jaxnaf-train's: training never beat its first test
+                                best_at_first_test=bool(len(rets) > 1
+                                                        and rets[0] >= np.nanmax(rets[1:])),
                                 diverged_at_chunk=nonfinite.get(i, ""),
                                 skipped_fraction=float(skipped[i]) / total if total else 0.0))
     setting = " ".join(f"{k}={_fmt(ident[k])}" for k in _label_keys(pl))
@@ -563,8 +625,17 @@ def _label_keys(pl: Plan) -> list[str]:
   return pl.static_swept + (pl.hp_swept or ["lr", "noise_scale"])
 
 
+# How results.md, results.csv and the printed table order the settings.
+RANKING = ("ranked by the mean over seeds of each member's best test return (the paper's "
+           "metric), beside the mean of its final test return; ± is the 95% Student-t "
+           "interval over seeds")
+FEW_SEEDS = 3  # below this many seeds a setting's interval and rank get a warning
+
+
 def tabulate(pl: Plan, summary_rows: list[dict]) -> list[dict]:
-  """Per (program, setting): mean and 95% CI over seeds, best mean test return first."""
+  """Per (program, setting): mean and 95% CI over seeds of the best and the final test
+  return, the members whose best was their first test, the diverged members' seeds;
+  ranked by the best test return's mean (RANKING)."""
 
   groups: dict = {}
   for r in summary_rows:
@@ -572,12 +643,16 @@ def tabulate(pl: Plan, summary_rows: list[dict]) -> list[dict]:
   out = []
   for (p_i, s_i), rows in groups.items():
     b, bh = report.mean_ci([r["best_test_return"] for r in rows])
+    f, fh = report.mean_ci([r["final_test_return"] for r in rows])
     e, eh = report.mean_ci([r["episodes_to_within_5pct_of_best"] for r in rows])
+    bad = [r for r in rows if diverged(r)]
     res = {k: rows[0][k] for k in _label_keys(pl)}
-    res.update(program=p_i, setting=s_i, seeds=len(rows),
-               diverged=sum(map(diverged, rows)),
-               best_test_return_mean=b,
-               best_test_return_ci95=bh, episodes_to_5pct_mean=e, episodes_to_5pct_ci95=eh)
+    res.update(program=p_i, setting=s_i, seeds=len(rows), diverged=len(bad),
+               diverged_seeds=" ".join(str(r["seed"]) for r in bad),
+               best_at_first_test=sum(bool(r.get("best_at_first_test")) for r in rows),
+               best_test_return_mean=b, best_test_return_ci95=bh,
+               final_test_return_mean=f, final_test_return_ci95=fh,
+               episodes_to_5pct_mean=e, episodes_to_5pct_ci95=eh)
     out.append(res)
   out.sort(key=lambda r: (-r["best_test_return_mean"] if r["best_test_return_mean"] ==
                           r["best_test_return_mean"] else math.inf, r["episodes_to_5pct_mean"]))
@@ -589,14 +664,44 @@ def _pm(m, h) -> str:
 
 
 def markdown(pl: Plan, results: list[dict]) -> str:
+  """The results table, then its notes (`notes`): the ranking and every warning."""
   keys = _label_keys(pl)
-  head = ["rank"] + keys + ["seeds", "best test return", "episodes to 5%"]
-  return "\n".join(report.markdown_table(head, [
+  head = ["rank"] + keys + ["seeds", "best test return", "final test return",
+                            "episodes to 5%", "best at first test", "diverged"]
+  table = report.markdown_table(head, [
       [str(i + 1)] + [_fmt(r[k]) for k in keys] + [
-          str(r["seeds"]) + (f" ({r['diverged']} diverged)" if r.get("diverged") else ""),
+          str(r["seeds"]),
           _pm(r["best_test_return_mean"], r["best_test_return_ci95"]),
-          _pm(r["episodes_to_5pct_mean"], r["episodes_to_5pct_ci95"])]
-      for i, r in enumerate(results)]))
+          _pm(r["final_test_return_mean"], r["final_test_return_ci95"]),
+          _pm(r["episodes_to_5pct_mean"], r["episodes_to_5pct_ci95"]),
+          f"{r['best_at_first_test']} of {r['seeds']}" if r["best_at_first_test"] else "-",
+          f"seed {r['diverged_seeds'].replace(' ', ', ')}" if r["diverged"] else "-"]
+      for i, r in enumerate(results)])
+  return "\n".join(table + [""] + notes(pl, results))
+
+
+def notes(pl: Plan, results: list[dict]) -> list[str]:
+  """The table's notes: the ranking statistic, and a line for each thing that makes a
+  row mean less than it seems (few seeds, a best at the first test, diverged members)."""
+  keys = _label_keys(pl)
+  name = lambda r: " ".join(f"{k}={_fmt(r[k])}" for k in keys)  # noqa: E731
+  out = [f"Settings are {RANKING}. \"best at first test\": members whose best test was "
+         f"their first, after the first chunk (training never beat a barely trained policy)."]
+  few = [r for r in results if r["seeds"] < FEW_SEEDS]
+  if few:
+    out.append(f"Warning: {len(few)} of {len(results)} settings have fewer than "
+               f"{FEW_SEEDS} seeds ({', '.join(sorted({str(r['seeds']) for r in few}))}): "
+               f"their intervals rest on so few values that the ranks are not reliable.")
+  first = [r for r in results if r["best_at_first_test"]]
+  if first:
+    out.append("Warning: training never beat the first test in " + "; ".join(
+        f"{name(r)} ({r['best_at_first_test']} of {r['seeds']} seeds)" for r in first) + ".")
+  bad = [r for r in results if r["diverged"]]
+  if bad:
+    out.append("Warning: diverged members (their results end where their state went "
+               "non-finite): " + "; ".join(f"{name(r)} seed {r['diverged_seeds']}"
+                                           for r in bad) + ".")
+  return out
 
 
 def _record(argv, pl: Plan, programs: list, status: str, vers=None) -> dict:
@@ -722,6 +827,8 @@ def main(argv=None) -> int:
 
 def _main(argv) -> int:
   args = build_parser().parse_args(argv)
+  for env in options.split("env", args.env) if args.env is not None else ():
+    options.check_env(env)  # before jax starts: a mistyped name is answered at once
   for name in ("checkpoint_every", "keep_checkpoints"):
     if getattr(args, name) < 0:
       raise UsageError(f"{name}: must be >= 0, got {getattr(args, name)}")
