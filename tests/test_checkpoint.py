@@ -318,7 +318,8 @@ def _toy_trainer(cfg):
                    episodes=s.episodes.astype(jnp.float32),
                    env_steps=s.env_steps.astype(jnp.float32))
 
-  task = types.SimpleNamespace(horizon=T, backend="toy", obs_size=1, action_size=1)
+  task = types.SimpleNamespace(horizon=T, backend="toy", obs_size=1, action_size=1,
+                               terminates=False)
   return trainer.Trainer(cfg, task, None, init, train_step,
                          lambda s, key: jnp.ones(cfg.eval_episodes), T)
 
