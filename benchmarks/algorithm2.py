@@ -1,6 +1,6 @@
 """Algorithm 2's step before and after its speed-ups, side by side in one run, pinned to
 one core: the true model on reacher3_single with iLQG (Table 2's imr+ilqg-1) and the
-fitted model on gripper_single (Figure 2c, l = 5). For each, `jaxnaf.bench.model_based_parts`
+fitted model on gripper_single (Figure 2c, l = 5). For each, `jaxnaf.cli.bench.model_based_parts`
 (every part jitted alone at the run's shapes) and the full training step: its first
 compile and env-steps/s over whole chunks after the first refit.
 
@@ -44,8 +44,8 @@ def full_step(cfg, chunks: int = 2) -> dict:
   first refit (so each imagines and, with iLQG, acts on a plan)."""
   import jax
 
-  from jaxnaf import trainer
   from jaxnaf.config import HParams
+  from jaxnaf.training import trainer
 
   tr = trainer.make(cfg)
   state = jax.jit(tr.init)(jax.random.PRNGKey(0), HParams())
@@ -71,12 +71,12 @@ def full_step(cfg, chunks: int = 2) -> dict:
 
 
 def worker(case: str, variant: str, parts_only: bool) -> dict:
-  from jaxnaf import runtime
+  from jaxnaf.infra import runtime
 
   runtime.configure_threads("1")
   import jax
 
-  from jaxnaf import bench
+  from jaxnaf.cli import bench
 
   cfg, variants = build(case, variant)
   with jax.numpy_rank_promotion("allow"):
@@ -98,7 +98,7 @@ def main() -> int:
   if args.worker:
     print("JSON " + json.dumps(worker(*args.worker, args.parts_only)), flush=True)
     return 0
-  from jaxnaf import bench
+  from jaxnaf.cli import bench
 
   cases = args.cases.split(",")
   for c in cases:

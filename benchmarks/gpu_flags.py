@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
       run_dir = os.path.join(tmp, name)
       env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " +
                                         VARIANTS[name]).strip())
-      subprocess.run([sys.executable, "-m", "jaxnaf.sweep_cli",
+      subprocess.run([sys.executable, "-m", "jaxnaf.cli.sweep",
                       *sweep_argv(args.env, args.episodes, run_dir)], env=env, check=True)
       with open(os.path.join(run_dir, "sweep.json")) as f:
         runs[name] = json.load(f)

@@ -12,7 +12,7 @@ import platform
 import sys
 import time
 
-from jaxnaf import runtime
+from jaxnaf.infra import runtime
 
 runtime.configure_threads("1")
 
@@ -20,7 +20,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxnaf import dynamics, envs, ilqg  # noqa: E402
+from jaxnaf import envs  # noqa: E402
+from jaxnaf.model_based import dynamics, ilqg  # noqa: E402
 
 
 def main() -> int:

@@ -18,7 +18,7 @@ if __name__ == "__main__":
   report = {"command": "python benchmarks/model_based.py", "results": {}}
   for model in MODELS:
     part = out + f".{model}.tmp"
-    cmd = [sys.executable, "-m", "jaxnaf.bench", "--env", "reacher_single", "--horizon", "50",
+    cmd = [sys.executable, "-m", "jaxnaf.cli.bench", "--env", "reacher_single", "--horizon", "50",
            "--threads", "1", "--repeats", "3", "--model", model, "--out", part] + sys.argv[1:]
     subprocess.run(cmd, check=True)
     with open(part) as f:

@@ -41,7 +41,7 @@ def _env():
 
 
 def _cmd(*args):
-  return [sys.executable, "-m", "jaxnaf.sweep_cli", *args]
+  return [sys.executable, "-m", "jaxnaf.cli.sweep", *args]
 
 
 def _rate(run_dir: str) -> dict:

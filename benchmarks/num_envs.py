@@ -9,7 +9,7 @@ benchmarks/results/cpu_ant_num_envs.json.
 import os
 import sys
 
-from jaxnaf import bench
+from jaxnaf.cli import bench
 
 if __name__ == "__main__":
   out = os.path.join(os.path.dirname(__file__), "results", "cpu_ant_num_envs.json")

@@ -33,8 +33,9 @@ def main(argv=None) -> int:
 
   import jax
 
-  from jaxnaf import envs, render
-  from jaxnaf.bench import machine, write_report
+  from jaxnaf import envs
+  from jaxnaf.cli.bench import machine, write_report
+  from jaxnaf.infra import render
 
   rows = []
   for name in args.envs.split(","):

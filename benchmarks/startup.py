@@ -46,12 +46,12 @@ WALL = ("wall_s", "env_steps_per_s")
 # name: (module, argv, expected exit code) of the --help-only timings
 HELP_CASES = {
     "python -c pass": (None, ["-c", "pass"], 0),  # the interpreter's own start: the floor
-    "jaxnaf-train --help": ("jaxnaf.cli", ["--help"], 0),
-    "jaxnaf-train --hiden 8": ("jaxnaf.cli", ["--hiden", "8"], 2),
-    "jaxnaf-train --env antt": ("jaxnaf.cli", ["--env", "antt"], 2),
-    "jaxnaf-sweep --help": ("jaxnaf.sweep_cli", ["--help"], 0),
-    "jaxnaf-sweep --lr": ("jaxnaf.sweep_cli", ["--lr"], 2),
-    "jaxnaf-eval --help": ("jaxnaf.eval_cli", ["--help"], 0),
+    "jaxnaf-train --help": ("jaxnaf.cli.train", ["--help"], 0),
+    "jaxnaf-train --hiden 8": ("jaxnaf.cli.train", ["--hiden", "8"], 2),
+    "jaxnaf-train --env antt": ("jaxnaf.cli.train", ["--env", "antt"], 2),
+    "jaxnaf-sweep --help": ("jaxnaf.cli.sweep", ["--help"], 0),
+    "jaxnaf-sweep --lr": ("jaxnaf.cli.sweep", ["--lr"], 2),
+    "jaxnaf-eval --help": ("jaxnaf.cli.eval", ["--help"], 0),
 }
 
 
@@ -79,14 +79,15 @@ def help_times(repeats: int) -> dict:
 
 def breakdown(argv: list[str]) -> dict:
   """Compile seconds of each program jaxnaf-train builds (in this process, cache off)."""
-  from jaxnaf import cli, compile_cache, runtime
+  from jaxnaf.cli import train as cli
+  from jaxnaf.infra import compile_cache, runtime
 
   args, cfg, hp = cli.parse(argv)
   runtime.configure_threads(args.threads)
   compile_cache.enable(disable=True)
   import jax
 
-  from jaxnaf import trainer
+  from jaxnaf.training import trainer
 
   out = {}
   t = time.perf_counter()
@@ -117,7 +118,7 @@ def timed_run(argv: list[str], run_dir: str, cache: str) -> dict:
   chunk (its "compiled in" line, printed right before the first call of the compiled
   step) and to the first metrics.csv row (that chunk done)."""
   env = dict(os.environ, JAXNAF_COMPILE_CACHE=cache, PYTHONUNBUFFERED="1")
-  cmd = [sys.executable, "-m", "jaxnaf.cli", *argv, "--run-dir", run_dir, "--quiet"]
+  cmd = [sys.executable, "-m", "jaxnaf.cli.train", *argv, "--run-dir", run_dir, "--quiet"]
   metrics = os.path.join(run_dir, "metrics.csv")
   t0 = time.perf_counter()
   proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -153,7 +154,7 @@ def same_results(a: str, b: str) -> dict:
   """metrics.csv (wall-clock columns aside) and the final state, compared bit for bit."""
   import numpy as np
 
-  from jaxnaf import checkpoint
+  from jaxnaf.training import checkpoint
 
   def rows(d):
     with open(os.path.join(d, "metrics.csv"), newline="") as f:
@@ -178,7 +179,7 @@ def main(argv=None) -> int:
   p.add_argument("--worker", default="", help=argparse.SUPPRESS)
   args = p.parse_args(argv)
   if args.help_only:
-    from jaxnaf.bench import machine, write_report
+    from jaxnaf.cli.bench import machine, write_report
 
     write_report(args.out, {"machine": machine(), "loadavg_1_5_15": os.getloadavg(),
                             "command": "python benchmarks/startup.py " + " ".join(
@@ -217,7 +218,7 @@ def main(argv=None) -> int:
           f"{res['cached']['first_chunk_start_s']:.1f} s cached; identical: "
           f"{res['compare']['metrics_equal'] and res['compare']['state_equal']}", flush=True)
     results[name] = res
-  from jaxnaf.bench import machine, write_report
+  from jaxnaf.cli.bench import machine, write_report
 
   write_report(args.out, {
       "machine": machine(),

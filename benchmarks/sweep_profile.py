@@ -3,7 +3,7 @@
 For each size N (the paper's settings: three 2x200 nets, batch 64, I = 5, one env per
 member; ant by default), one process:
 
-- the whole compiled sweep step (`jaxnaf.sweep`, all members vmapped): seconds per chunk
+- the whole compiled sweep step (`jaxnaf.training.sweep`, all members vmapped): seconds per chunk
   and aggregate env-steps/s, median of --repeats chunks after a warm-up chunk;
 - its parts alone, vmapped over the same N: the MJX env step (a scan of T steps of random
   actions), and the I updates of one env step on a filled buffer (replay sampling, the
@@ -99,8 +99,9 @@ def measure(args, n: int) -> dict:
   import jax
   import numpy as np
 
-  from jaxnaf import memory, replay, sweep, trainer
+  from jaxnaf.algos import replay
   from jaxnaf.config import HParams, TrainConfig
+  from jaxnaf.training import memory, sweep, trainer
 
   cfg = TrainConfig(env=args.env, algo="naf", horizon=args.horizon,
                     buffer_capacity=args.buffer, batch_size=64, updates_per_step=5,

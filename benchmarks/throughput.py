@@ -8,7 +8,7 @@ threading, side by side in one run. Writes benchmarks/results/cpu_ant_naf.json.
 import os
 import sys
 
-from jaxnaf import bench
+from jaxnaf.cli import bench
 
 if __name__ == "__main__":
   out = os.path.join(os.path.dirname(__file__), "results", "cpu_ant_naf.json")

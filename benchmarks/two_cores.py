@@ -40,10 +40,11 @@ from jax import shard_map  # noqa: E402
 from jax.sharding import Mesh, NamedSharding  # noqa: E402
 from jax.sharding import PartitionSpec as P  # noqa: E402
 
-from jaxnaf import bench, naf, networks  # noqa: E402
+from jaxnaf.algos import naf, networks  # noqa: E402
+from jaxnaf.cli import bench  # noqa: E402
 from jaxnaf import config as jcfg  # noqa: E402
-from jaxnaf import learner as lrn  # noqa: E402
-from jaxnaf.replay import Transition  # noqa: E402
+from jaxnaf.algos import learner as lrn  # noqa: E402
+from jaxnaf.algos.replay import Transition  # noqa: E402
 
 DX, DU, BATCH, DATA = 27, 8, 64, 4096
 N_L = DU * (DU + 1) // 2  # L's entries: the widest head

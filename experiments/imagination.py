@@ -5,7 +5,7 @@ mixing with and without imagination.
 
 The seeds of one variant run as one compiled program (one chunk = one episode for all
 seeds at once), on whatever device JAX has: `vmap`ped on a GPU, looped on a CPU
-(`--member-batch`, as in `jaxnaf.sweep`: under vmap each `lax.cond` runs both branches,
+(`--member-batch`, as in `jaxnaf.training.sweep`: under vmap each `lax.cond` runs both branches,
 so every step would pay for the imagination rollouts that are due every m-th step). Every
 `--eval-every` episodes each seed runs test episodes with its deterministic mu(x). Writes,
 into --out:
@@ -55,15 +55,15 @@ PAPER = {
 
 def run_variant(env, label, seeds, episodes, eval_every, extra,
                 member_batch="auto") -> tuple[list, float]:
-  """The seeds of one variant as one sweep (`jaxnaf.sweep.run`, so tested on the schedule
+  """The seeds of one variant as one sweep (`jaxnaf.training.sweep.run`, so tested on the schedule
   and test keys jaxnaf-train and jaxnaf-sweep use). -> (rows, meta)."""
   import math
 
   import jax
   import numpy as np
 
-  from jaxnaf import sweep, trainer
   from jaxnaf.config import HParams, TrainConfig
+  from jaxnaf.training import sweep, trainer
 
   cfg = TrainConfig(env=env, eval_every=eval_every, **extra).validate()
   tr = trainer.make(cfg)
@@ -131,7 +131,7 @@ def summarise(rows_by_variant, out, args, command=None) -> None:
   names (default: this script's own command line)."""
   import numpy as np
 
-  from jaxnaf.report import curve_band, markdown_table, mean_ci, paper_metric, write_csv
+  from jaxnaf.infra.report import curve_band, markdown_table, mean_ci, paper_metric, write_csv
 
   os.makedirs(os.path.join(out, "runs"), exist_ok=True)
   table = []
@@ -238,7 +238,8 @@ def main(argv=None) -> int:
                  help="seeds trained at once, vmapped (the rest looped): auto (all on a GPU, "
                       "1 on a CPU), all, or N")
   p.add_argument("--threads", default="auto",
-                 help="CPU threading (jaxnaf.runtime): 1 pins this process to the idlest core")
+                 help="CPU threading (jaxnaf.infra.runtime): 1 pins this process to the idlest "
+                      "core")
   p.add_argument("--summarise-only", action="store_true",
                  help="rebuild results.* and curves.png from --out/runs (after variants ran "
                       "in separate processes into the same --out)")
@@ -248,7 +249,7 @@ def main(argv=None) -> int:
     summarise(load_runs(args.out, args.variants.split(",")), args.out, args)
     print(open(os.path.join(args.out, "results.md")).read())
     return 0
-  from jaxnaf import runtime
+  from jaxnaf.infra import runtime
 
   runtime.configure_threads(args.threads)
 

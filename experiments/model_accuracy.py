@@ -41,8 +41,10 @@ def main(argv=None) -> int:
   import jax.numpy as jnp
   import numpy as np
 
-  from jaxnaf import dynamics, envs, exploration, imagination, model_based
+  from jaxnaf import envs, model_based
+  from jaxnaf.algos import exploration
   from jaxnaf.config import HParams, TrainConfig
+  from jaxnaf.model_based import dynamics, imagination
 
   task = envs.make(args.env)
   spec = task.model

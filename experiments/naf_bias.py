@@ -4,7 +4,7 @@ A continuing probe whose answer is known. The observation x ~ U[-1, 1]^dx says n
 is drawn afresh each step) and the reward depends on the action alone, at most 1, at u = 0,
 so V*(x) = 1 / (1 - gamma) = 100 at gamma = 0.99 for every x. The behaviour is fixed,
 u = clip(sigma n, -1, 1), n ~ N(0, I_du), du = 8 (ant's), and NAF learns from a replay of
-its transitions with its own update (`jaxnaf.naf`; targets r + gamma (1 - terminal) V'(x')).
+its transitions with its own update (`jaxnaf.algos.naf`; targets r + gamma (1 - terminal) V'(x')).
 Three rewards:
 
 - `quadratic`: r = 1 - mean_i u_i^2, never terminal. NAF's Q can be exact.
@@ -106,9 +106,9 @@ def train_naf(kind: str, sigma: float, updates: int, du: int = DU, hidden=(64, 6
   import jax.numpy as jnp
 
   from jaxnaf import config as jcfg
-  from jaxnaf import naf
-  from jaxnaf.learner import minibatch_updates
-  from jaxnaf.replay import ReplayState, Transition
+  from jaxnaf.algos import naf
+  from jaxnaf.algos.learner import minibatch_updates
+  from jaxnaf.algos.replay import ReplayState, Transition
 
   task = types.SimpleNamespace(obs_size=DX, action_size=du,
                                action_low=-np.ones(du, np.float32),
@@ -154,8 +154,8 @@ def main(argv=None) -> int:
   args = p.parse_args(argv)
   if args.updates < 20 or args.updates % 20:
     p.error(f"--updates: {args.updates} must be a positive multiple of 20")
-  from jaxnaf import report as rep
-  from jaxnaf import rundir
+  from jaxnaf.infra import report as rep
+  from jaxnaf.infra import rundir
 
   os.makedirs(args.out, exist_ok=True)
   cells, t0 = [], time.perf_counter()

@@ -163,7 +163,7 @@ def print_status(plan=PLAN) -> None:
 
 def command(run: Run, limit_s: float, core: int | None) -> list[str]:
   """The slice's command: a resume where the run has started, else its start."""
-  sweep = [sys.executable, "-m", "jaxnaf.sweep_cli"]
+  sweep = [sys.executable, "-m", "jaxnaf.cli.sweep"]
   limit = ["--time-limit", str(int(limit_s))]
   pin = ["taskset", "-c", str(core)] if core is not None and shutil.which("taskset") else []
   if state(run) == "not started":

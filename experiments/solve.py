@@ -35,7 +35,7 @@ def main(argv=None) -> int:
   p.add_argument("--out", required=True)
   p.add_argument("extra", nargs="*", help="more jaxnaf-train options, after --")
   args = p.parse_args(argv)
-  from jaxnaf.report import write_csv
+  from jaxnaf.infra.report import write_csv
 
   from jaxnaf.envs.catalog import CATALOG
 
@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     while jobs and len(running) < args.parallel:
       algo, seed = jobs.pop(0)
       run_dir = os.path.join(args.out, f"{algo}-seed{seed}")
-      cmd = [sys.executable, "-m", "jaxnaf.cli", "--env", args.env, "--algo", algo,
+      cmd = [sys.executable, "-m", "jaxnaf.cli.train", "--env", args.env, "--algo", algo,
              "--seed", str(seed), "--env-steps", str(args.episodes * horizon),
              "--run-dir", run_dir,
              "--quiet"] + args.extra
@@ -84,7 +84,7 @@ def main(argv=None) -> int:
 def write_markdown(args, rows) -> None:
   import numpy as np
 
-  from jaxnaf.report import markdown_table
+  from jaxnaf.infra.report import markdown_table
 
   table = [[r["algo"], r["seed"], f"{r['best_test_return']:.1f}",
             f"{r['episodes_to_within_5pct']:.0f}", f"{r['final_test_return']:.1f}",

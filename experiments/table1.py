@@ -77,7 +77,7 @@ def load(dirs, budget: float | None = None):
   """
   import numpy as np
 
-  from jaxnaf.report import aligned_curve, mean_ci, paper_metric
+  from jaxnaf.infra.report import aligned_curve, mean_ci, paper_metric
 
   sweeps = []
   for d in dirs:
@@ -156,7 +156,7 @@ def per_seed_section(tasks, loaded) -> list[str]:
   """Per task and algorithm (its chosen setting): best and final test return per seed, the
   mean final return (how far runs drift from their bests), episodes to within 5%, and the
   throughput its sweep achieved."""
-  from jaxnaf.report import markdown_table
+  from jaxnaf.infra.report import markdown_table
 
   def nums(xs):
     return ", ".join(f"{x:.3g}" if abs(x) < 1000 else f"{x:.0f}" for x in xs)
@@ -187,7 +187,7 @@ def plot_curves(path, tasks, loaded) -> None:
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
-  from jaxnaf.report import curve_band
+  from jaxnaf.infra.report import curve_band
 
   cols = min(3, len(tasks))
   rows = -(-len(tasks) // cols)
@@ -227,7 +227,7 @@ def main(argv=None) -> int:
   for d in args.include:
     if not os.path.isdir(d):
       p.error(f"--include: no such directory: {d}")
-  from jaxnaf.report import markdown_table
+  from jaxnaf.infra.report import markdown_table
 
   sources = [args.out, *args.include]
   # task -> the directory its sweeps are read from: the first of sources that has them

@@ -11,7 +11,7 @@ OUT=${OUT:-experiments/results/table1}
 mkdir -p "$OUT/logs"
 for T in ${TASKS:-cartpole_swingup reacher3 peg halfcheetah swimmer6 gripper_mobile}; do
   for A in naf ddpg; do
-    python -m jaxnaf.sweep_cli --env $T --algo $A --seeds 5 --lr 1e-4,1e-3 --noise 0.1,0.3 \
+    python -m jaxnaf.cli.sweep --env $T --algo $A --seeds 5 --lr 1e-4,1e-3 --noise 0.1,0.3 \
       --episodes ${EPISODES:-2000} --eval-every 5 --buffer-capacity 200000 \
       --time-limit ${LIMIT:-1800} --run-dir $OUT/$T-$A --quiet > $OUT/logs/$T-$A.log 2>&1 &
   done

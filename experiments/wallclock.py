@@ -29,7 +29,7 @@ import subprocess
 import sys
 import time
 
-from jaxnaf import bench
+from jaxnaf.cli import bench
 
 K32 = ["--num-envs", "32", "--updates-per-step", "8", "--batch-size", "128"]  # I = 8, batch 128
 # K = 128 at K32's replay ratio, as K1024's: I x batch / K = 32 samples drawn per env step
@@ -157,9 +157,9 @@ def ours_command(env, name, seed, minutes, where) -> list[str]:
   every = max(1, EVAL_EVERY_STEPS // 1000)  # episodes of T = 1000 steps (all three tasks)
   if os.path.exists(os.path.join(where, "checkpoints")):
     rest = max(minutes - trained_minutes(where), 0.01)
-    return [sys.executable, "-m", "jaxnaf.cli", "--resume", where, "--quiet",
+    return [sys.executable, "-m", "jaxnaf.cli.train", "--resume", where, "--quiet",
             "--time-limit", f"{rest:.3f}"]
-  return [sys.executable, "-m", "jaxnaf.cli", "--env", env, "--algo", algo, *flags,
+  return [sys.executable, "-m", "jaxnaf.cli.train", "--env", env, "--algo", algo, *flags,
           "--seed", str(seed), "--episodes", str(100_000 * k), "--time-limit", str(minutes),
           "--eval-every", str(every), "--eval-episodes", str(EVAL_EPISODES), "--quiet",
           "--checkpoint-every", "20", "--run-dir", where]
@@ -228,7 +228,7 @@ class _TimeUp(Exception):
 def peer_worker(args) -> int:
   """brax SAC for --minutes on one pinned core; evals.csv gets (wall_s, env_steps,
   test_return) at every evaluation, summary.json at the end."""
-  from jaxnaf import runtime
+  from jaxnaf.infra import runtime
 
   runtime.configure_threads("1")
   import jax
@@ -329,7 +329,7 @@ def reach_minute(c, level) -> float:
 def report(args, names, seeds) -> str:
   import numpy as np
 
-  from jaxnaf import report as rep
+  from jaxnaf.infra import report as rep
 
   curves = {n: [until(c, args.minutes) for s in seeds
                 if (c := curve(run_dir(args.out, args.env, n, s)))] for n in names}
@@ -383,7 +383,7 @@ def _plot(args, curves):
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
-  from jaxnaf import rundir
+  from jaxnaf.infra import rundir
 
   fig, axes = plt.subplots(1, 2, figsize=(11, 4))
   for i, (n, cs) in enumerate(curves.items()):

@@ -154,8 +154,8 @@ CASES = [
     ("bench", ["--env", "nosuch"], {}, "env: unknown environment 'nosuch'"),
     ("bench", ["--no-such"], {}, "unrecognized arguments: --no-such"),
 ]
-MODULE = {"train": "jaxnaf.cli", "sweep": "jaxnaf.sweep_cli", "eval": "jaxnaf.eval_cli",
-          "bench": "jaxnaf.bench"}
+MODULE = {"train": "jaxnaf.cli.train", "sweep": "jaxnaf.cli.sweep", "eval": "jaxnaf.cli.eval",
+          "bench": "jaxnaf.cli.bench"}
 PROG = {"train": "jaxnaf-train", "sweep": "jaxnaf-sweep", "eval": "jaxnaf-eval",
         "bench": "jaxnaf-bench"}
 

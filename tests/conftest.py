@@ -34,9 +34,9 @@ import pytest  # noqa: E402
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 from jaxnaf import config as jcfg  # noqa: E402
-from jaxnaf import ddpg, naf  # noqa: E402
-from jaxnaf.learner import Learner  # noqa: E402
-from jaxnaf.replay import Transition  # noqa: E402
+from jaxnaf.algos import ddpg, naf  # noqa: E402
+from jaxnaf.algos.learner import Learner  # noqa: E402
+from jaxnaf.algos.replay import Transition  # noqa: E402
 
 
 @pytest.hookimpl(trylast=True)  # after pytest's tmp_path plugin has configured
@@ -46,7 +46,7 @@ def pytest_configure(config):
   that several tests build (the same task, config and shapes) compiles once per run. It
   lives in this run's pytest temporary directory (the parent of a worker's basetemp), so
   every run starts with an empty cache and pytest's rotation of old runs removes it."""
-  from jaxnaf import compile_cache
+  from jaxnaf.infra import compile_cache
 
   base = config.option.basetemp
   if os.environ.get("PYTEST_XDIST_WORKER") and base:

@@ -38,7 +38,9 @@ sys.path[:0] = [HERE, SRC]
 
 from tiny import TINY  # noqa: E402
 
-from jaxnaf import checkpoint, rundir, sweep_cli  # noqa: E402
+from jaxnaf.cli import sweep as sweep_cli  # noqa: E402
+from jaxnaf.infra import rundir  # noqa: E402
+from jaxnaf.training import checkpoint  # noqa: E402
 
 # 6 chunks, a checkpoint every 2 and 2 kept: the third save prunes the first.
 TRAIN = [*TINY, "--episodes", "6", "--checkpoint-every", "2", "--keep-checkpoints", "2"]
@@ -47,7 +49,7 @@ SWEEP = ["--env", "lqr", "--horizon", "20", "--buffer-capacity", "300", "--batch
          "--hidden", "16,16", "--updates-per-step", "1", "--eval-episodes", "2",
          "--eval-every", "2", "--episodes", "4", "--seeds", "1", "--lr", "1e-3,3e-3",
          "--checkpoint-every", "2", "--save-params", "--quiet", "--devices", "1"]
-MODULE = {"train": "jaxnaf.cli", "sweep": "jaxnaf.sweep_cli"}
+MODULE = {"train": "jaxnaf.cli.train", "sweep": "jaxnaf.cli.sweep"}
 ARGV = {"train": TRAIN, "sweep": SWEEP}
 # Columns that time the run: they differ between any two runs.
 TIMED = {"wall_s", "env_steps_per_s", "run_dir"}

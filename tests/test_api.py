@@ -36,7 +36,7 @@ def _allow_broadcasting():
 
 
 def _train_cmd(*args, env=None, timeout=600):
-  return subprocess.run([sys.executable, "-m", "jaxnaf.cli", *args], capture_output=True,
+  return subprocess.run([sys.executable, "-m", "jaxnaf.cli.train", *args], capture_output=True,
                         text=True, timeout=timeout, env=env)
 
 
@@ -88,7 +88,7 @@ def test_docs_session_runs_and_trains_what_jaxnaf_train_trains(tmp_path, monkeyp
   assert rows(run) == rows(cli_run)
   # The policy the Run gives is the one the tests ran: its returns are jaxnaf-eval's.
   ours = jaxnaf.evaluate(run, episodes=3, seed=5)
-  from jaxnaf import eval_cli
+  from jaxnaf.cli import eval as eval_cli
 
   assert eval_cli.main([str(tmp_path / "cli"), "--episodes", "3", "--seed", "5",
                         "--threads", "auto"]) == 0
@@ -247,11 +247,12 @@ def test_import_is_cheap():
   assert p.returncode == 0 and p.stdout.split()[0] == "False", p.stderr
 
 
-def test_sweep_is_the_module_and_the_call():
-  """`jaxnaf.sweep` is jaxnaf/sweep.py (as the package imports it) and the API call."""
-  from jaxnaf import api, sweep
+def test_sweep_is_the_call():
+  """`jaxnaf.sweep` is the API call; the vmapped program is jaxnaf.training.sweep."""
+  from jaxnaf import api
+  from jaxnaf.training import sweep
 
-  assert jaxnaf.sweep is sweep and callable(sweep) and sweep.grid is not None
+  assert jaxnaf.sweep is api.sweep and jaxnaf.sweep is not sweep and sweep.grid is not None
   with pytest.raises(ValueError, match=r"^no_such: not an option of jaxnaf-sweep"):
     jaxnaf.sweep(no_such=1)
   assert api.sweep.__doc__ and "jaxnaf-sweep" in api.sweep.__doc__

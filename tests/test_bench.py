@@ -3,7 +3,8 @@ and the update profile's parts and XLA's FLOP count are consistent with the upda
 
 import json
 
-from jaxnaf import bench, envs
+from jaxnaf import envs
+from jaxnaf.cli import bench
 from jaxnaf.config import TrainConfig
 
 ARGS = ["--worker", "--env", "lqr", "--horizon", "10", "--hidden", "16", "16", "--buffer",
@@ -50,7 +51,7 @@ def test_gpu_flags_summary_and_its_committed_report():
   are to the default's throughput, and the committed report is its own summary."""
   import os
 
-  from jaxnaf import sweep_cli
+  from jaxnaf.cli import sweep as sweep_cli
 
   gf, path = _gpu_flags()
   args = sweep_cli.build_parser().parse_args(gf.sweep_argv("gripper_mobile", 30, "/tmp/x"))

@@ -3,7 +3,8 @@ pays it (a tiny lqr run with the true model and iLQG)."""
 
 import pytest
 
-from jaxnaf import bench, envs, model_based
+from jaxnaf import envs, model_based
+from jaxnaf.cli import bench
 from jaxnaf.config import TrainConfig
 
 

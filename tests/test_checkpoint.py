@@ -24,8 +24,9 @@ import numpy as np
 import pytest
 import tiny
 
-from jaxnaf import checkpoint, cli
+from jaxnaf.cli import train as cli
 from jaxnaf.config import HParams, TrainConfig
+from jaxnaf.training import checkpoint
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -47,7 +48,7 @@ def env():
 
 
 def _cli(env, *args, timeout=600):
-  return subprocess.run([sys.executable, "-m", "jaxnaf.cli", *args], capture_output=True,
+  return subprocess.run([sys.executable, "-m", "jaxnaf.cli.train", *args], capture_output=True,
                         text=True, env=env, timeout=timeout)
 
 
@@ -86,7 +87,7 @@ def test_sigterm_then_resume_in_fresh_process_is_bit_identical(reference, env, t
   M = 150
   run_dir = tmp_path / "term"
   proc = subprocess.Popen(
-      [sys.executable, "-m", "jaxnaf.cli", *TINY, "--episodes", str(M), "--run-dir",
+      [sys.executable, "-m", "jaxnaf.cli.train", *TINY, "--episodes", str(M), "--run-dir",
        str(run_dir)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
   metrics = run_dir / "metrics.csv"
   deadline = time.monotonic() + 500
@@ -111,7 +112,7 @@ def test_sigterm_then_resume_in_fresh_process_is_bit_identical(reference, env, t
 
   # The resume restores into a template; one that differs from the saved state (zeros)
   # must come back as the saved state, with the real TrainState's structure and types.
-  from jaxnaf import trainer
+  from jaxnaf.training import trainer
 
   cfg = json.loads((run_dir / "config.json").read_text())["config"]
   tr = trainer.make(TrainConfig(**dict(cfg, hidden=tuple(cfg["hidden"]))))
@@ -301,7 +302,7 @@ class Toy(NamedTuple):
 
 def _toy_trainer(cfg):
   """A physics-free Trainer whose params turn NaN in chunk 4 where lr > 2e-3 (diverging)."""
-  from jaxnaf import trainer
+  from jaxnaf.training import trainer
 
   T = cfg.horizon
 
@@ -325,7 +326,7 @@ def _toy_trainer(cfg):
 
 
 def test_nonfinite_state_stops_naming_the_leaf(tmp_path, capsys, monkeypatch):
-  from jaxnaf import trainer
+  from jaxnaf.training import trainer
 
   monkeypatch.setattr(trainer, "make", _toy_trainer)
   run_dir = tmp_path / "nan"
@@ -341,7 +342,7 @@ def test_nonfinite_state_stops_naming_the_leaf(tmp_path, capsys, monkeypatch):
 
 
 def test_nonfinite_sweep_member_is_named():
-  from jaxnaf import sweep
+  from jaxnaf.training import sweep
 
   cfg = TrainConfig(env="inverted_pendulum", horizon=20)
   members = sweep.members(sweep.grid(lr=[1e-3, 1e-2, 1e-4]), seeds=[0])

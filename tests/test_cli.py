@@ -13,12 +13,13 @@ import pytest
 from tbevents import scalars
 from tiny import TINY
 
-from jaxnaf import cli, runlog
+from jaxnaf.cli import train as cli
 from jaxnaf.config import HParams, TrainConfig
+from jaxnaf.infra import runlog
 
 
 def _run(*args, timeout=600):
-  return subprocess.run([sys.executable, "-m", "jaxnaf.cli", *args], capture_output=True,
+  return subprocess.run([sys.executable, "-m", "jaxnaf.cli.train", *args], capture_output=True,
                         text=True, timeout=timeout)
 
 
@@ -98,7 +99,7 @@ def test_num_envs_and_time_limit_runs_resume_bit_for_bit(tmp_path, capsys):
   --time-limit stops after its first chunk (tested there, said so), resumed without the
   limit, ends where the uninterrupted run ends, bit for bit, with the same metrics.csv.
   With --obs-norm on, so its observation moments resume exactly too."""
-  from jaxnaf import checkpoint
+  from jaxnaf.training import checkpoint
 
   args = [*TINY, "--num-envs", "2", "--episodes", "8", "--threads", "auto", "--obs-norm"]
   ref, part = tmp_path / "ref", tmp_path / "part"

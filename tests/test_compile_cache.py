@@ -12,7 +12,9 @@ import sys
 import numpy as np
 import pytest
 
-from jaxnaf import checkpoint, cli, compile_cache
+from jaxnaf.cli import train as cli
+from jaxnaf.infra import compile_cache
+from jaxnaf.training import checkpoint
 
 RUN = ["--env", "lqr", "--horizon", "20", "--hidden", "16,16",
        "--buffer-capacity", "1000", "--batch-size", "8", "--updates-per-step", "1",
@@ -39,7 +41,9 @@ def test_directory_follows_the_environment(monkeypatch, tmp_path):
 def test_flag_parses_and_every_command_documents_it(capsys):
   assert cli.parse(["--no-compile-cache"])[0].compile_cache is False
   assert cli.parse([])[0].compile_cache is True
-  from jaxnaf import bench, eval_cli, sweep_cli
+  from jaxnaf.cli import bench
+  from jaxnaf.cli import eval as eval_cli
+  from jaxnaf.cli import sweep as sweep_cli
 
   assert sweep_cli.build_parser().parse_args(["--no-compile-cache"]).compile_cache is False
   for main in (cli.main, sweep_cli.main, bench.main, eval_cli.main):
@@ -59,7 +63,7 @@ def _train(tmp_path, name, cache, *extra, default_emitters=False):
   env[compile_cache.ENV] = str(cache)
   if default_emitters:
     env["XLA_FLAGS"] = env.get("XLA_FLAGS", "").replace(TEST_XLA_FLAGS, "").strip()
-  p = subprocess.run([sys.executable, "-m", "jaxnaf.cli", *RUN, *extra, "--run-dir",
+  p = subprocess.run([sys.executable, "-m", "jaxnaf.cli.train", *RUN, *extra, "--run-dir",
                       str(tmp_path / name)], capture_output=True, text=True, env=env,
                      timeout=600)
   assert p.returncode == 0, p.stderr[-3000:]

@@ -21,7 +21,7 @@ from conftest import (
   tree_equal,
 )
 
-from jaxnaf import networks
+from jaxnaf.algos import networks
 
 DX, DU = 3, 2
 ddpg_actor = networks.ddpg_actor
@@ -247,8 +247,8 @@ def test_twin_q_trains_each_critic_on_the_smaller_target_q(batch_norm):
 def test_twin_q_trains_in_the_compiled_step():
   """The twin pair through the whole training step (acting, storing, updates, tests) on
   lqr, the pure-JAX task: counts, finite metrics, both critics moved and still distinct."""
-  from jaxnaf import trainer
   from jaxnaf.config import HParams, TrainConfig
+  from jaxnaf.training import trainer
 
   cfg = TrainConfig(env="lqr", horizon=20, hidden=(16, 16), buffer_capacity=1000,
                     batch_size=8, updates_per_step=2, eval_episodes=2, algo="ddpg",

@@ -1,4 +1,4 @@
-"""The one chunk loop (`jaxnaf.driver`): its test schedule, time limit, stop rule and
+"""The one chunk loop (`jaxnaf.training.driver`): its test schedule, time limit, stop rule and
 checkpoint cadence, on a stand-in step (nothing compiles), and the shared test keys."""
 
 import time
@@ -6,8 +6,8 @@ import time
 import jax
 import numpy as np
 
-from jaxnaf import driver
 from jaxnaf.config import EVAL_KEY_OFFSET
+from jaxnaf.training import driver
 
 
 def step(state):

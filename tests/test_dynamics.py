@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnaf import dynamics
+from jaxnaf.model_based import dynamics
 
 DX, DU, T = 3, 2, 6
 
@@ -129,7 +129,7 @@ def test_linearise_is_exact_on_a_linear_system_and_ilqg_on_it_is_ilqg_on_F():
   """iLQG on a known model linearised at B's samples: on linear dynamics the Jacobians
   are F_t, the offsets f_t, nothing is left for N_t, and the iLQG step equals the step on
   the exact F_t, f_t."""
-  from jaxnaf import ilqg
+  from jaxnaf.model_based import ilqg
 
   F, f, _ = true_system(jax.random.PRNGKey(100))
   x, u, _ = rollouts(jax.random.PRNGKey(7), true_system(jax.random.PRNGKey(100)), 6)

@@ -12,8 +12,10 @@ import numpy as np
 import pytest
 from tiny import TINY
 
-from jaxnaf import eval_cli, render, trainer
+from jaxnaf.cli import eval as eval_cli
 from jaxnaf.config import HParams, TrainConfig
+from jaxnaf.infra import render
+from jaxnaf.training import trainer
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -28,7 +30,7 @@ def _allow_brax_broadcasting():
 def run_dir(tmp_path_factory):
   """3 episodes, a checkpoint after each; tests after chunks 1 and 3."""
   d = tmp_path_factory.mktemp("eval") / "run"
-  p = subprocess.run([sys.executable, "-m", "jaxnaf.cli", *TINY, "--episodes", "3",
+  p = subprocess.run([sys.executable, "-m", "jaxnaf.cli.train", *TINY, "--episodes", "3",
                       "--checkpoint-every", "1", "--run-dir", str(d)], capture_output=True,
                      text=True, timeout=600)
   assert p.returncode == 0, p.stderr[-3000:]
@@ -41,7 +43,7 @@ def _frames_differ(frames):
 
 def test_eval_replays_the_last_test_and_renders_it(run_dir, tmp_path):
   video = tmp_path / "v.mp4"
-  p = subprocess.run([sys.executable, "-m", "jaxnaf.eval_cli", str(run_dir), "--last-test",
+  p = subprocess.run([sys.executable, "-m", "jaxnaf.cli.eval", str(run_dir), "--last-test",
                       "--video", str(video)], capture_output=True, text=True, timeout=600)
   assert p.returncode == 0, p.stderr[-3000:]
   assert not p.stderr.strip(), p.stderr  # no library warnings either
@@ -127,7 +129,7 @@ def test_bad_positions_are_refused(reacher3):
 def test_train_video_every_writes_every_kth_test(tmp_path):
   """Tests after chunks 1, 4, 7; --video-every 2: the first and the third."""
   run_dir = tmp_path / "run"
-  p = subprocess.run([sys.executable, "-m", "jaxnaf.cli", *TINY, "--episodes", "7",
+  p = subprocess.run([sys.executable, "-m", "jaxnaf.cli.train", *TINY, "--episodes", "7",
                       "--video-every", "2", "--run-dir", str(run_dir)], capture_output=True,
                      text=True, timeout=600)
   assert p.returncode == 0, p.stderr[-3000:]

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnaf import exploration
+from jaxnaf.algos import exploration
 from jaxnaf.config import HParams
 
 N_CHAINS = 4096

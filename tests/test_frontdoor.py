@@ -17,8 +17,12 @@ import numpy as np
 import pytest
 from tiny import TINY
 
-from jaxnaf import cli, driver, options, runlog, sweep_cli
+from jaxnaf import options
+from jaxnaf.cli import sweep as sweep_cli
+from jaxnaf.cli import train as cli
 from jaxnaf.config import TrainConfig
+from jaxnaf.infra import runlog
+from jaxnaf.training import driver
 
 QUIET_TINY = [a for a in TINY if a != "--quiet"]
 
@@ -138,7 +142,7 @@ def test_chunk_lines_in_a_file_and_jsonl(tmp_path, monkeypatch):
   log = tmp_path / "log"
   run = tmp_path / "run"
   with open(log, "w") as f:
-    p = subprocess.run([sys.executable, "-m", "jaxnaf.cli", *QUIET_TINY, "--episodes", "4",
+    p = subprocess.run([sys.executable, "-m", "jaxnaf.cli.train", *QUIET_TINY, "--episodes", "4",
                         "--run-dir", str(run), "--wandb"], stdout=f,
                        stderr=subprocess.PIPE, text=True, timeout=600, env=env)
   assert p.returncode == 0, p.stderr
@@ -157,7 +161,7 @@ def test_chunk_lines_in_a_file_and_jsonl(tmp_path, monkeypatch):
   del wandb
 
   run2 = tmp_path / "run2"
-  p = subprocess.run([sys.executable, "-m", "jaxnaf.cli", *QUIET_TINY, "--episodes", "4",
+  p = subprocess.run([sys.executable, "-m", "jaxnaf.cli.train", *QUIET_TINY, "--episodes", "4",
                       "--run-dir", str(run2), "--log-format", "jsonl"], capture_output=True,
                      text=True, timeout=600)
   assert p.returncode == 0, p.stderr

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnaf import dynamics, gmm
+from jaxnaf.model_based import dynamics, gmm
 
 DX, DU, T, SWITCH = 2, 1, 30, 15  # regime 1 for t < SWITCH, regime 2 after
 D = 2 * DX + DU
@@ -147,7 +147,7 @@ def test_the_fitted_model_refits_with_either_prior(clusters):
 
   from jaxnaf import model_based
   from jaxnaf.config import TrainConfig
-  from jaxnaf.imagination import EpisodeBuffer
+  from jaxnaf.model_based.imagination import EpisodeBuffer
 
   task = types.SimpleNamespace(model=types.SimpleNamespace(state_size=DX), action_size=DU,
                                horizon=T)

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnaf import dynamics, ilqg
+from jaxnaf.model_based import dynamics, ilqg
 
 DX, DU, T = 3, 2, 12
 

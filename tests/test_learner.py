@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxnaf import learner
+from jaxnaf.algos import learner
 
 
 def _tree(key):

@@ -1,4 +1,4 @@
-"""Memory planning (`jaxnaf.memory`): a program's bytes against the device's, before
+"""Memory planning (`jaxnaf.training.memory`): a program's bytes against the device's, before
 anything is allocated. jaxnaf-sweep, the sweep benchmark and jaxnaf-train refuse what does
 not fit in one line naming the size and what would fit, tested here with a forced small
 limit (JAXNAF_MEMORY_LIMIT)."""
@@ -7,8 +7,11 @@ import os
 
 import pytest
 
-from jaxnaf import bench, cli, memory, sweep_cli
-from jaxnaf.runtime import UsageError
+from jaxnaf.cli import bench
+from jaxnaf.cli import sweep as sweep_cli
+from jaxnaf.cli import train as cli
+from jaxnaf.infra.runtime import UsageError
+from jaxnaf.training import memory
 
 # lqr, 16x16 nets, R of 300: a member's state is ~34 KiB (R ~15 KiB of it) and its
 # compiled step (the state included) ~75 KiB; 8 members ~270 KiB and ~600 KiB.
@@ -78,7 +81,7 @@ def test_sweep_state_too_large_is_refused_before_anything_is_written(tmp_path, m
 def test_sweep_step_too_large_is_refused_before_the_state_is_allocated(tmp_path,
                                                                       monkeypatch, capsys):
   """The states fit; the compiled step's memory (compiled from the shapes) does not."""
-  from jaxnaf import sweep
+  from jaxnaf.training import sweep
 
   monkeypatch.setenv(memory.LIMIT_ENV, "400K")
   allocated = []

@@ -14,8 +14,10 @@ import numpy as np
 import pytest
 from conftest import assert_pinned, fingerprint
 
-from jaxnaf import envs, imagination, model_based, trainer
+from jaxnaf import envs, model_based
 from jaxnaf.config import MODELS, HParams, TrainConfig
+from jaxnaf.model_based import imagination
+from jaxnaf.training import trainer
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -415,7 +417,7 @@ def test_k_envs_imagination_rounds():
 
 def test_k_envs_buffers_take_k_transitions_as_k_single_adds():
   """B's and the nn model's batched adds equal K single adds (the K = 1 functions)."""
-  from jaxnaf import nn_dynamics
+  from jaxnaf.model_based import nn_dynamics
   keys = jax.random.split(jax.random.PRNGKey(0), 3)
   x, u, x_next = (jax.random.normal(k, (3, d)) for k, d in zip(keys, (4, 2, 4)))
   slots, t = jnp.array([5, 6, 7]), jnp.array([2, 2, 2])

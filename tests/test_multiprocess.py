@@ -18,7 +18,9 @@ import types
 
 import pytest
 
-from jaxnaf import distributed, runtime, sweep_cli
+from jaxnaf.cli import sweep as sweep_cli
+from jaxnaf.infra import runtime
+from jaxnaf.training import distributed
 
 SRC = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "src")
 ARGS = ["--env", "lqr", "--horizon", "20", "--buffer-capacity", "300", "--batch-size", "16",
@@ -38,7 +40,7 @@ def _port() -> int:
 
 def _start(*args):
   env = dict(os.environ, PYTHONPATH=SRC + os.pathsep + os.environ.get("PYTHONPATH", ""))
-  return subprocess.Popen([sys.executable, "-m", "jaxnaf.sweep_cli", *args],
+  return subprocess.Popen([sys.executable, "-m", "jaxnaf.cli.sweep", *args],
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 

@@ -20,7 +20,7 @@ from conftest import (
   tree_equal,
 )
 
-from jaxnaf import naf, networks
+from jaxnaf.algos import naf, networks
 
 DX, DU = 3, 2
 naf_apply = networks.naf_apply

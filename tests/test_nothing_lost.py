@@ -31,8 +31,12 @@ import numpy as np
 import pytest
 from tiny import TINY
 
-from jaxnaf import bench, cli, eval_cli, report, rundir, runlog, sweep_cli
+from jaxnaf.cli import bench
+from jaxnaf.cli import eval as eval_cli
+from jaxnaf.cli import sweep as sweep_cli
+from jaxnaf.cli import train as cli
 from jaxnaf.config import HParams, TrainConfig
+from jaxnaf.infra import report, rundir, runlog
 
 SRC = crash_points.SRC
 
@@ -201,7 +205,7 @@ def test_a_sweep_of_two_programs_stopped_in_the_second_resumes_exactly(tmp_path)
   argv[argv.index("--hidden") + 1] = "16,16:8,8"
 
   def start(name, *extra):
-    return subprocess.Popen([sys.executable, "-m", "jaxnaf.sweep_cli", *argv, *extra,
+    return subprocess.Popen([sys.executable, "-m", "jaxnaf.cli.sweep", *argv, *extra,
                              "--run-dir", str(tmp_path / name)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=_env())
   full = start("full")
@@ -214,7 +218,7 @@ def test_a_sweep_of_two_programs_stopped_in_the_second_resumes_exactly(tmp_path)
   _, err = stopped.communicate(timeout=600)
   assert stopped.returncode == 128 + signal.SIGTERM, err[-3000:]
   assert json.loads((tmp_path / "stopped" / "sweep.json").read_text())["status"] == "stopped"
-  p = subprocess.run([sys.executable, "-m", "jaxnaf.sweep_cli", "--resume",
+  p = subprocess.run([sys.executable, "-m", "jaxnaf.cli.sweep", "--resume",
                       str(tmp_path / "stopped")], capture_output=True, text=True, env=_env(),
                      timeout=600)
   assert p.returncode == 0, p.stderr[-3000:]
@@ -262,7 +266,7 @@ def test_no_opengl_is_one_line_before_anything_is_made(tmp_path, gl):
   at all. jaxnaf-train --video-every and jaxnaf-eval --video: one line, exit 2, and no
   run directory (train) or eval.json (eval)."""
   run_dir = tmp_path / "run"
-  p = subprocess.run([sys.executable, "-m", "jaxnaf.cli", *TINY, "--episodes", "1",
+  p = subprocess.run([sys.executable, "-m", "jaxnaf.cli.train", *TINY, "--episodes", "1",
                       "--video-every", "1", "--run-dir", str(run_dir)], capture_output=True,
                      text=True, env=_env(MUJOCO_GL=gl), timeout=300)
   (line,) = _lines(p.stderr)
@@ -270,7 +274,7 @@ def test_no_opengl_is_one_line_before_anything_is_made(tmp_path, gl):
   assert f"MUJOCO_GL='{gl}'" in line and not run_dir.exists()
   run_dir.mkdir()
   (run_dir / "config.json").write_text("{}")
-  p = subprocess.run([sys.executable, "-m", "jaxnaf.eval_cli", str(run_dir), "--video",
+  p = subprocess.run([sys.executable, "-m", "jaxnaf.cli.eval", str(run_dir), "--video",
                       str(tmp_path / "v.mp4")], capture_output=True, text=True,
                      env=_env(MUJOCO_GL=gl), timeout=300)
   (line,) = _lines(p.stderr)

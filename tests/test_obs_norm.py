@@ -10,8 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnaf import obs_norm, replay, trainer
+from jaxnaf.algos import obs_norm, replay
 from jaxnaf.config import HParams, TrainConfig
+from jaxnaf.training import trainer
 
 
 @pytest.fixture(autouse=True, scope="module")

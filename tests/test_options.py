@@ -7,7 +7,9 @@ import json
 
 import pytest
 
-from jaxnaf import cli, options, sweep_cli
+from jaxnaf import options
+from jaxnaf.cli import sweep as sweep_cli
+from jaxnaf.cli import train as cli
 from jaxnaf.config import HParams, TrainConfig
 
 

@@ -6,7 +6,7 @@ import os
 import pytest
 
 from conftest import load_experiment
-from jaxnaf import sweep_cli
+from jaxnaf.cli import sweep as sweep_cli
 
 pending = load_experiment("pending")
 

@@ -21,7 +21,7 @@ from conftest import (
   train_on_dataset,
 )
 
-from jaxnaf import naf, networks
+from jaxnaf.algos import naf, networks
 
 DX, DU = 3, 2
 

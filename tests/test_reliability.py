@@ -25,8 +25,12 @@ import numpy as np
 import pytest
 from tiny import TINY
 
-from jaxnaf import bench, checkpoint, cli, rundir, runtime, sweep_cli
+from jaxnaf.cli import bench
+from jaxnaf.cli import sweep as sweep_cli
+from jaxnaf.cli import train as cli
 from jaxnaf.config import SEED_MAX
+from jaxnaf.infra import rundir, runtime
+from jaxnaf.training import checkpoint
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -41,12 +45,12 @@ def _allow_brax_broadcasting():
 
 
 def _cli(*args, env=None, timeout=600):
-  return subprocess.run([sys.executable, "-m", "jaxnaf.cli", *args], capture_output=True,
+  return subprocess.run([sys.executable, "-m", "jaxnaf.cli.train", *args], capture_output=True,
                         text=True, env=env, timeout=timeout)
 
 
 def _popen(*args, env=None):
-  return subprocess.Popen([sys.executable, "-m", "jaxnaf.cli", *args],
+  return subprocess.Popen([sys.executable, "-m", "jaxnaf.cli.train", *args],
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 
@@ -421,7 +425,7 @@ def _summary(tmp_path, capsys, rets, skipped=0):
   evals = [(1 + 3 * i, 20 + 60 * i, r) for i, r in enumerate(rets)]
   cfg = cli.parse(["--env", "ant"])[1]
   summary = cli.summarize(cfg, m, evals, str(tmp_path))
-  from jaxnaf import runlog
+  from jaxnaf.infra import runlog
 
   runlog.finish(str(tmp_path), summary, evals)
   (done,) = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("done:")]

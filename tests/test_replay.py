@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from conftest import tree_equal
 
-from jaxnaf import replay
-from jaxnaf.replay import Transition
+from jaxnaf.algos import replay
+from jaxnaf.algos.replay import Transition
 
 
 def item(i):

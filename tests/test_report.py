@@ -6,7 +6,7 @@ import csv
 import numpy as np
 import pytest
 
-from jaxnaf import report
+from jaxnaf.infra import report
 
 
 def test_curve_band_is_mean_ci_per_evaluation():

@@ -19,8 +19,9 @@ import numpy as np
 import pytest
 from tbevents import scalars
 
-from jaxnaf import report, sweep, trainer
 from jaxnaf.config import EVAL_KEY_OFFSET, HParams, TrainConfig
+from jaxnaf.infra import report
+from jaxnaf.training import sweep, trainer
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -76,7 +77,7 @@ def background(tmp_path_factory):
                       ("limit", ["--run-dir", str(d / "limit"), "--devices", "1",
                                  "--time-limit", "0"])):
     procs[name] = (subprocess.Popen(
-        [sys.executable, "-m", "jaxnaf.sweep_cli", *CLI_ARGS, *extra], stdout=subprocess.PIPE,
+        [sys.executable, "-m", "jaxnaf.cli.sweep", *CLI_ARGS, *extra], stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT, text=True, env=two), str(d / name))
   yield procs
   for p, _ in procs.values():
@@ -181,7 +182,7 @@ def test_cli_sharded_padded_run_matches_unsharded(background, swept):
   assert len(list(csv.DictReader(open(os.path.join(run_dir, "members.csv"))))) == 3 * CHUNKS
   assert "best first" in text and "| 0.01 |" in text, text[-2000:]
   # jaxnaf-eval --member: a member's saved policy replays the sweep's last test of it.
-  from jaxnaf import eval_cli
+  from jaxnaf.cli import eval as eval_cli
 
   for m in (0, 1):
     assert eval_cli.main([run_dir, "--member", str(m), "--last-test", "--threads", "auto"]) == 0
@@ -247,7 +248,7 @@ def test_cli_time_limit_writes_the_episodes_done_and_resume_trains_on(background
   evals = list(csv.DictReader(open(os.path.join(run_dir, "evals.csv"))))
   assert len(evals) == 3 and {float(e["episodes"]) for e in evals} == {1.0}
 
-  out = subprocess.run([sys.executable, "-m", "jaxnaf.sweep_cli", "--resume", run_dir,
+  out = subprocess.run([sys.executable, "-m", "jaxnaf.cli.sweep", "--resume", run_dir,
                         "--time-limit", "1e9"], capture_output=True, text=True, timeout=600,
                        env=_env(XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
                                 + " --xla_force_host_platform_device_count=2"))
@@ -275,7 +276,7 @@ def test_cli_time_limit_writes_the_episodes_done_and_resume_trains_on(background
     (["--devices", "2", "--threads", "1"], "threads: '1' pins the process to one core"),
 ])
 def test_cli_bad_input_one_line_exit_2(args, needle, capsys):
-  from jaxnaf import sweep_cli
+  from jaxnaf.cli import sweep as sweep_cli
 
   base = [] if "--devices" in args else ["--devices", "1", "--threads", "auto"]
   assert sweep_cli.main(base + args) == 2
@@ -285,7 +286,7 @@ def test_cli_bad_input_one_line_exit_2(args, needle, capsys):
 
 def test_cli_plan_static_programs_and_random():
   """Static comma lists become separate programs; --random draws settings; --noise aliases."""
-  from jaxnaf import sweep_cli
+  from jaxnaf.cli import sweep as sweep_cli
 
   p = sweep_cli.build_parser()
   pl = sweep_cli.plan(p.parse_args(["--env", "inverted_pendulum", "--batch-norm", "on,off",
@@ -421,7 +422,7 @@ def test_each_member_is_tested_on_its_own_episode_count():
 
 def test_cli_plot_takes_members_with_their_own_episode_counts(tmp_path):
   """curves.png where two members tested at the same steps had done 2 and 7 episodes."""
-  from jaxnaf import sweep_cli
+  from jaxnaf.cli import sweep as sweep_cli
 
   pl = types.SimpleNamespace(static_swept=[], hp_swept=["lr"], seeds=[0, 1])
   rows = [dict(program=0, setting=0, member=m, episodes=float(e), test_return=float(y))

@@ -19,7 +19,7 @@ import time
 
 import pytest
 
-from jaxnaf import sweep_cli
+from jaxnaf.cli import sweep as sweep_cli
 
 SRC = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "src")
 CHUNKS = 24
@@ -35,7 +35,7 @@ RESULTS = ("members.csv", "evals.csv", "summary.csv", "results.csv")
 
 def _start(*args):
   env = dict(os.environ, PYTHONPATH=SRC + os.pathsep + os.environ.get("PYTHONPATH", ""))
-  return subprocess.Popen([sys.executable, "-m", "jaxnaf.sweep_cli", *args],
+  return subprocess.Popen([sys.executable, "-m", "jaxnaf.cli.sweep", *args],
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 

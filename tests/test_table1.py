@@ -147,7 +147,7 @@ def test_paper_budget_script(tmp_path):
   import subprocess
   from pathlib import Path
 
-  from jaxnaf import sweep_cli
+  from jaxnaf.cli import sweep as sweep_cli
 
   root = Path(__file__).resolve().parents[1]
   paper_episodes = {"cartpole_swingup": 420, "reacher3": 1370, "peg": 690, "swimmer6": 220,

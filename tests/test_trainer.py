@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 from conftest import assert_pinned, fingerprint
 
-from jaxnaf import report, trainer
 from jaxnaf.config import HParams, TrainConfig
+from jaxnaf.infra import report
+from jaxnaf.training import trainer
 
 
 @pytest.fixture(autouse=True, scope="module")

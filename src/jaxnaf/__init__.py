@@ -14,13 +14,10 @@ Attributes are imported on first use, so `import jaxnaf` (and every command's --
 stays free of JAX.
 """
 
-import sys
-import types
+_API = ("train", "sweep", "evaluate", "load", "register_env", "make_policy", "sweep_results",
+        "Run", "PolicyParams", "SweepResult")
 
-_API = ("train", "evaluate", "load", "register_env", "make_policy", "sweep_results", "Run",
-        "PolicyParams", "SweepResult")
-
-__all__ = sorted((*_API, "sweep"))
+__all__ = sorted(_API)
 
 
 def __getattr__(name: str):
@@ -33,35 +30,3 @@ def __getattr__(name: str):
 
 def __dir__():
   return sorted(set(globals()) | set(__all__))
-
-
-class _SweepModule(types.ModuleType):
-  """jaxnaf/sweep.py (the vmapped sweep program), callable as the API's `sweep`."""
-
-  def __call__(self, *args, **kw):
-    from jaxnaf import api
-
-    return api.sweep(*args, **kw)
-
-
-class _Package(types.ModuleType):
-  """`jaxnaf.sweep` names both the module jaxnaf/sweep.py, which the package imports as
-  `from jaxnaf import sweep`, and the API call `jaxnaf.sweep(...)`: whichever comes first,
-  it is the module, made callable (`jaxnaf.api.sweep`)."""
-
-  @property
-  def sweep(self):
-    if "_sweep" not in self.__dict__:  # also while jaxnaf/sweep.py is being imported
-      import importlib
-
-      self.sweep = importlib.import_module("jaxnaf.sweep")
-    return self.__dict__["_sweep"]
-
-  @sweep.setter
-  def sweep(self, module):
-    if isinstance(module, types.ModuleType) and type(module) is types.ModuleType:
-      module.__class__ = _SweepModule
-    self.__dict__["_sweep"] = module
-
-
-sys.modules[__name__].__class__ = _Package

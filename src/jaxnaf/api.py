@@ -32,9 +32,11 @@ import signal
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
-from jaxnaf import cli, options, runtime
-from jaxnaf import compile_cache as _compile_cache_module
+from jaxnaf import options
+from jaxnaf.cli import train as cli
 from jaxnaf.config import HParams, TrainConfig
+from jaxnaf.infra import compile_cache as _compile_cache_module
+from jaxnaf.infra import runtime
 
 # jaxnaf-train's run options, as keywords of `train` (None: the command's default, or the
 # resumed run's own).
@@ -73,7 +75,7 @@ class Run:
 
   @functools.cached_property
   def trainer(self):
-    from jaxnaf import trainer
+    from jaxnaf.training import trainer
 
     return trainer.make(self.config)
 
@@ -101,7 +103,7 @@ def make_policy(config: TrainConfig, params: PolicyParams) -> Callable:
   [B, obs_size] -> action [du] or [B, du], in the env's units (`Task.to_env`)."""
   import jax
 
-  from jaxnaf import trainer
+  from jaxnaf.training import trainer
 
   tr = trainer.make(config)
   # Only params, stats and obs are read: the rest of the learner state is its shapes.
@@ -182,7 +184,7 @@ def train(env: str | None = None, *, run_dir: str = "", resume: str = "",
     if not getattr(args, name) >= 0:  # NaN too
       raise ValueError(f"{name}: must be >= 0, got {getattr(args, name)}")
   if args.resume:
-    from jaxnaf import rundir
+    from jaxnaf.infra import rundir
 
     rundir.check_free(args.resume)
     cfg, hp = cli.resumed_config(args, argv, cfg, hp)
@@ -219,8 +221,9 @@ def load(run_dir: str, checkpoint: int | None = None) -> Run:
   not a run, or holds no checkpoint."""
   import jax
 
-  from jaxnaf import checkpoint as ckpt
-  from jaxnaf import runlog, trainer
+  from jaxnaf.infra import runlog
+  from jaxnaf.training import checkpoint as ckpt
+  from jaxnaf.training import trainer
 
   if os.path.isfile(os.path.join(run_dir, "sweep.json")):
     raise ValueError(f"run_dir: {run_dir} is a jaxnaf-sweep run directory; its members' "
@@ -278,8 +281,9 @@ def evaluate(source, *, config: TrainConfig | None = None, episodes: int = 10,
 
   import jax
 
-  from jaxnaf import eval_cli, trainer
+  from jaxnaf.cli import eval as eval_cli
   from jaxnaf.config import seed_error
+  from jaxnaf.training import trainer
 
   for name, v in (("episodes", episodes), ("video_episodes", video_episodes)):
     if v < 1:
@@ -344,7 +348,7 @@ def sweep(*, seeds: int | Sequence[int] = 3, seed: int = 0, run_dir: str = "",
   given, as jaxnaf-sweep's --devices / --threads, for this call only (they take effect
   only where JAX has not started yet). time_limit: seconds per program, as jaxnaf-sweep.
   Returns the members' records (`SweepResult`)."""
-  from jaxnaf import sweep_cli
+  from jaxnaf.cli import sweep as sweep_cli
 
   if resume:
     argv = ["--resume", resume]

@@ -15,8 +15,8 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from jaxnaf import networks
-from jaxnaf.learner import (
+from jaxnaf.algos import networks
+from jaxnaf.algos.learner import (
   Learner,
   LearnerState,
   adam_init,

@@ -13,7 +13,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxnaf import replay
+from jaxnaf.algos import replay
 
 
 class LearnerState(NamedTuple):

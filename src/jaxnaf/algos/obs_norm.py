@@ -21,7 +21,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxnaf.learner import Learner, LearnerState
+from jaxnaf.algos.learner import Learner, LearnerState
 
 EPS = 1e-8  # var + EPS: a constant coordinate maps to 0, not to inf
 CLIP = 10.0  # |z| bound: one outlying observation cannot swamp the nets' inputs

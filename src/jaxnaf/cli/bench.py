@@ -12,11 +12,11 @@ the timed chunks come after the first refit, so every one of them imagines and d
 I * l fictional updates per step; updates/s then counts real and fictional updates.
 Each figure is the median over `--repeats` timed calls after compilation.
 
-XLA's CPU threading is set before JAX starts (see `jaxnaf.runtime`); `--threads` picks it,
+XLA's CPU threading is set before JAX starts (see `jaxnaf.infra.runtime`); `--threads` picks it,
 so thread settings can be compared in one command: `--threads 1,2`. `--precision f32,bf16`
 compares the nets' matmul precision the same way (each in its own process; sweeps too).
 
-`--sweep-sizes 1,4,16,64` measures sweeps instead (`jaxnaf.sweep`): for each size N, the
+`--sweep-sizes 1,4,16,64` measures sweeps instead (`jaxnaf.training.sweep`): for each size N, the
 compile time of the sweep's training step and the aggregate and per-member env-steps/s,
 for each CPU layout in `--layouts` (each in its own process): dev2 = one single-threaded
 XLA device per core with the sweep sharded over them, pin1 = one device pinned to one
@@ -86,7 +86,7 @@ def write_report(path: str, report: dict) -> None:
 
 def num_envs(text: str) -> list[int]:
   """--num-envs: one K, or a comma list of them (each measured in its own process)."""
-  from jaxnaf.cli import UsageError
+  from jaxnaf.cli.train import UsageError
 
   ks = text.split(",")
   for k in ks:
@@ -97,7 +97,7 @@ def num_envs(text: str) -> list[int]:
 
 def precisions(text: str) -> list[str]:
   """--precision: one of config.PRECISIONS, or a comma list of them."""
-  from jaxnaf.cli import UsageError
+  from jaxnaf.cli.train import UsageError
   from jaxnaf.config import PRECISIONS
 
   out = text.split(",")
@@ -127,7 +127,7 @@ def config(args, k: int | None = None, precision: str | None = None):
 def _train_laps(step, state, cfg, n: int):
   """n chunks of training through the loop jaxnaf-train runs (`driver.run`, tests off):
   (state, each chunk's seconds, its metrics fetched)."""
-  from jaxnaf import driver
+  from jaxnaf.training import driver
 
   laps, t = [], [time.perf_counter()]
 
@@ -146,8 +146,10 @@ def _measure(args) -> dict:
   import jax
   import numpy as np
 
-  from jaxnaf import compile_cache, replay, trainer
+  from jaxnaf.algos import replay
   from jaxnaf.config import HParams
+  from jaxnaf.infra import compile_cache
+  from jaxnaf.training import trainer
 
   cfg = config(args)
   tr = trainer.make(cfg)
@@ -268,8 +270,8 @@ def update_profile(tr, state, cfg, hp, timed, n: int) -> dict:
   import jax
   import jax.numpy as jnp
 
-  from jaxnaf import learner as learner_lib
-  from jaxnaf import networks, replay
+  from jaxnaf.algos import learner as learner_lib
+  from jaxnaf.algos import networks, replay
 
   buffer, ls, lr = state.replay, state.learner, tr.learner
 
@@ -375,7 +377,7 @@ def _update_flops(tr, state, hp) -> float:
   """XLA's FLOP count of one learner update on a batch (cost analysis of the compiled op)."""
   import jax
 
-  from jaxnaf import replay
+  from jaxnaf.algos import replay
 
   batch = replay.sample(state.replay, jax.random.PRNGKey(0), tr.cfg.batch_size)
   exe = jax.jit(tr.learner.update).lower(state.learner, batch, hp).compile()
@@ -388,8 +390,9 @@ def _measure_sweep(args, sizes) -> list[dict]:
   import jax
   import numpy as np
 
-  from jaxnaf import compile_cache, memory, sweep, trainer
   from jaxnaf.config import HParams
+  from jaxnaf.infra import compile_cache
+  from jaxnaf.training import memory, sweep, trainer
 
   cfg = config(args)
   tr = trainer.make(cfg)
@@ -462,7 +465,7 @@ def _sweep_main(args, argv) -> int:
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
                         f" --xla_force_host_platform_device_count={devices}").strip()
     use = sizes if i == 0 and j == 0 else compare
-    cmd = [sys.executable, "-m", "jaxnaf.bench", *argv, "--worker", "--threads", threads,
+    cmd = [sys.executable, "-m", "jaxnaf.cli.bench", *argv, "--worker", "--threads", threads,
            "--sweep-sizes", ",".join(map(str, use)), "--member-batch", member_batch,
            "--precision", prec]
     print(f"layout {name} ({devices} device(s), threads {threads}), {prec}: sizes {use}",
@@ -527,9 +530,12 @@ def model_based_parts(cfg, variants: dict, repeats: int = 5) -> dict:
   import jax.numpy as jnp
   import numpy as np
 
-  from jaxnaf import imagination, model_based, replay, trainer
+  from jaxnaf import model_based
+  from jaxnaf.algos import replay
+  from jaxnaf.algos.learner import minibatch_updates
   from jaxnaf.config import HParams
-  from jaxnaf.learner import minibatch_updates
+  from jaxnaf.model_based import imagination
+  from jaxnaf.training import trainer
 
   tr = trainer.make(cfg)
   task, learner, hp = tr.task, tr.learner, HParams()
@@ -621,7 +627,7 @@ def _print_result(res: dict, label: str) -> None:
 
 
 def main(argv=None) -> int:
-  from jaxnaf.cli import Parser, UsageError
+  from jaxnaf.cli.train import Parser, UsageError
 
   p = Parser(prog="jaxnaf-bench", description=__doc__,
              formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -649,7 +655,7 @@ def main(argv=None) -> int:
                       "(f32,bf16) measures each in its own process")
   p.add_argument("--threads", default="auto",
                  help="XLA CPU threading to compare, comma-separated: auto, 1, 2 (see "
-                      "jaxnaf.runtime); each runs in its own process")
+                      "jaxnaf.infra.runtime); each runs in its own process")
   p.add_argument("--out", default="", help="JSON file to write (default: print only)")
   p.add_argument("--sweep-sizes", default="",
                  help="sweep mode: member counts to measure, e.g. 1,4,16,64")
@@ -658,7 +664,7 @@ def main(argv=None) -> int:
   p.add_argument("--compare-sizes", default="1,16",
                  help="sweep mode: sizes measured for the layouts after the first")
   p.add_argument("--compile-cache", action="store_true",
-                 help="use the persistent compilation cache (jaxnaf.compile_cache); off by "
+                 help="use the persistent compilation cache (jaxnaf.infra.compile_cache); off by "
                       "default here, unlike the other commands, because compile_s is one of "
                       "the figures measured")
   p.add_argument("--member-batch", default="auto", help=argparse.SUPPRESS)  # set per layout
@@ -678,10 +684,10 @@ def main(argv=None) -> int:
 
   argv = list(argv if argv is not None else sys.argv[1:])
   if args.worker:
-    from jaxnaf import compile_cache
+    from jaxnaf.infra import compile_cache
     compile_cache.enable(disable=not args.compile_cache)
   if args.worker and args.sweep_sizes:
-    from jaxnaf import runtime
+    from jaxnaf.infra import runtime
     runtime.configure_threads(args.threads)
     try:
       res = _measure_sweep(args, [int(v) for v in args.sweep_sizes.split(",")])
@@ -693,7 +699,7 @@ def main(argv=None) -> int:
   if args.sweep_sizes:
     return _sweep_main(args, argv)
   if args.worker:
-    from jaxnaf import runtime
+    from jaxnaf.infra import runtime
     runtime.configure_threads(args.threads)
     res = _measure(args)
     res["threads"] = args.threads
@@ -704,7 +710,7 @@ def main(argv=None) -> int:
   for threads, k, prec in [(t, k, p) for k in ks for p in precs
                            for t in args.threads.split(",")]:
     # Later options win in argparse: the worker sees this one setting of each.
-    cmd = [sys.executable, "-m", "jaxnaf.bench", "--worker", *argv, "--threads", threads,
+    cmd = [sys.executable, "-m", "jaxnaf.cli.bench", "--worker", *argv, "--threads", threads,
            "--num-envs", str(k), "--precision", prec]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("JSON ")]

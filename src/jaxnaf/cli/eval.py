@@ -4,7 +4,7 @@ Restores the latest checkpoint of a `jaxnaf-train` run (or `--checkpoint N`), ru
 `--episodes E` test episodes of the deterministic policy mu(x) in one compiled program
 (`Trainer.record`: the same episodes `jaxnaf-train`'s tests run), prints the mean ± std
 of their returns and writes RUN_DIR/eval.json; `--video PATH` renders the first
-`--video-episodes` of them headlessly (`jaxnaf.render`) into an mp4.
+`--video-episodes` of them headlessly (`jaxnaf.infra.render`) into an mp4.
 
 Keys: `--seed S` draws the episodes from PRNGKey(S) (default 0), a stream no training
 or test of any run uses; `--last-test` instead replays the run's own last test before
@@ -25,7 +25,9 @@ import os
 import sys
 import time
 
-from jaxnaf import cli, compile_cache, options, runtime
+from jaxnaf import options
+from jaxnaf.cli import train as cli
+from jaxnaf.infra import compile_cache, runtime
 
 PROG = "jaxnaf-eval"
 
@@ -58,8 +60,8 @@ def _key(args, cfg, tr, meta, step: int):
   """(key, episodes, what) of the evaluation."""
   import jax
 
-  from jaxnaf import driver
   from jaxnaf.config import seed_error
+  from jaxnaf.training import driver
 
   if not args.last_test:
     if (why := seed_error(args.seed)) is not None:
@@ -80,7 +82,7 @@ def _run_state(args):
   """(trainer, state, key, episodes, what, checkpoint step) of a jaxnaf-train run."""
   import jax
 
-  from jaxnaf import checkpoint, trainer
+  from jaxnaf.training import checkpoint, trainer
 
   cfg, hp, _ = cli.load_run(args.run_dir, "run_dir")
   avail = checkpoint.steps(args.run_dir)
@@ -109,8 +111,8 @@ def _member_state(args):
   import jax
   import numpy as np
 
-  from jaxnaf import driver, trainer
   from jaxnaf.config import HParams, TrainConfig
+  from jaxnaf.training import driver, trainer
 
   path = os.path.join(args.run_dir, "sweep.json")
   try:
@@ -176,7 +178,7 @@ def measure(tr, state, key, n: int, video: str = "", video_episodes: int = 1) ->
   if tr.task.success is not None:  # the task's own test at T (see its module)
     out.update(successes=int(rec["success"].sum()), success=rec["success"].tolist())
   if video:
-    from jaxnaf import render
+    from jaxnaf.infra import render
 
     k = min(video_episodes, n)
     t0 = time.perf_counter()
@@ -190,7 +192,7 @@ def measure(tr, state, key, n: int, video: str = "", video_episodes: int = 1) ->
 
 
 def run(args) -> dict:
-  from jaxnaf import rundir
+  from jaxnaf.infra import rundir
 
   for name in ("episodes", "video_episodes"):
     if getattr(args, name) < 1:
@@ -206,7 +208,7 @@ def run(args) -> dict:
             if os.path.isfile(os.path.join(args.run_dir, "config.json")) else
             " (no sweep.json)"))
   if args.video:  # before restoring and testing anything: the two things a video needs
-    from jaxnaf import render
+    from jaxnaf.infra import render
 
     render.check_path(args.video)
     render.check_gl()

@@ -11,7 +11,7 @@ sweep.json (plan, configs, timings, versions), members.csv (per member and chunk
 evals.csv (test returns), summary.csv (per member: best test return, episodes to within
 5%), results.csv / results.md (per setting: mean and 95% CI over seeds, best first) and
 curves.png (test-return curves per setting). Over several processes and hosts (`srun
-jaxnaf-sweep ...`, or --coordinator/--num-processes/--process-id): jaxnaf.distributed and
+jaxnaf-sweep ...`, or --coordinator/--num-processes/--process-id): jaxnaf.training.distributed and
 docs/multihost.md. NOT a jittable function: Python drives.
 """
 
@@ -29,9 +29,11 @@ import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
-from jaxnaf import (cli, compile_cache, distributed, driver, options, report, rundir, runlog,
-                    runtime)
+from jaxnaf import options
+from jaxnaf.cli import train as cli
 from jaxnaf.config import HParams, TrainConfig, seed_error
+from jaxnaf.infra import compile_cache, report, rundir, runlog, runtime
+from jaxnaf.training import distributed, driver
 
 PROG = "jaxnaf-sweep"
 # CPU layout by default: see README "Sweeps" (measured by `jaxnaf-bench --sweep-sizes`).
@@ -91,7 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
                  help="CPU only: host devices to shard the sweep over: 'cores' (one per "
                       "core), '1', or N (sets --xla_force_host_platform_device_count)")
   r.add_argument("--threads", default=DEFAULT_THREADS,
-                 help="XLA CPU threading (jaxnaf.runtime): flags1 = single-threaded eigen "
+                 help="XLA CPU threading (jaxnaf.infra.runtime): flags1 = single-threaded eigen "
                       "(one thread per device), 1 = pin the process to one core, auto")
   r.add_argument("--member-batch", default="auto",
                  help="members each device trains at once, vmapped (the rest looped): "
@@ -159,14 +161,14 @@ def plan(args) -> Plan:
     if not ranges:  # the paper's grid span of the searched options
       ranges = {k: o.search for k, o in options.OPTIONS.items()
                 if o.search is not None and k not in fixed_hp}
-    from jaxnaf import sweep
+    from jaxnaf.training import sweep
 
     settings = sweep.sample(args.random, ranges, seed=args.random_seed,
                             base=HParams(**fixed_hp))
     hp_swept = list(ranges)
   else:
     values = {n: options.parse_list(n, text) for n, text in hp_text.items()}
-    from jaxnaf import sweep
+    from jaxnaf.training import sweep
 
     settings = sweep.grid(**values)
     hp_swept = [n for n, v in values.items() if len(v) > 1]
@@ -198,14 +200,14 @@ def plan(args) -> Plan:
 
 
 def _static(cfg, varied):
-  from jaxnaf import sweep
+  from jaxnaf.training import sweep
 
   return sweep.static_grid(cfg, **varied) if varied else [cfg]
 
 
 def configure_cpu(devices: str, threads: str) -> int:
   """Before JAX's CPU client starts: N host devices, XLA threading. Returns N."""
-  from jaxnaf import runtime
+  from jaxnaf.infra import runtime
 
   if devices == "cores":
     n = len(os.sched_getaffinity(0))
@@ -269,8 +271,8 @@ def run(args, pl: Plan, argv: list[str], at_once: bool = True) -> int:
 def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:
   import jax
 
-  from jaxnaf import sweep, trainer
-  from jaxnaf.runlog import versions
+  from jaxnaf.infra.runlog import versions
+  from jaxnaf.training import sweep, trainer
 
   _member_batch(args.member_batch)  # checked before anything is written
   held = not args.resume and (os.path.exists(os.path.join(run_dir, "sweep.json"))
@@ -367,7 +369,7 @@ def _program_dir(run_dir: str, p_i: int) -> str:
 
 
 def _make_sweep(args, tr, members):
-  from jaxnaf import sweep
+  from jaxnaf.training import sweep
 
   return sweep.make(tr, members, pad_members=args.pad,
                     member_batch=_member_batch(args.member_batch))
@@ -376,7 +378,7 @@ def _make_sweep(args, tr, members):
 def _fits(sw, cfg: TrainConfig, compiled: bool):
   """sw's trainer, once its memory (the state; `compiled`: the compiled step's too, which
   compiles it for sw.compile) fits the devices (`memory.check_sweep`, UsageError if not)."""
-  from jaxnaf import memory
+  from jaxnaf.training import memory
 
   memory.check_sweep(sw.need(compiled), sw.members.n, sw.devices, cfg.buffer_capacity,
                      max(cfg.batch_size, cfg.min_replay))
@@ -390,7 +392,7 @@ def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict, tr=None) -> b
   trainer, when made already."""
   import jax
 
-  from jaxnaf import checkpoint, sweep, trainer
+  from jaxnaf.training import checkpoint, sweep, trainer
 
   args, pl, members = ctx.args, ctx.pl, ctx.members
   static_label = {k: getattr(cfg, k) for k in pl.static_swept}
@@ -558,7 +560,7 @@ def _add_rows(ctx: Context, p_i: int, static_label: dict, hist, record: dict, ro
   (summary), and its record in sweep.json (programs)."""
   import numpy as np
 
-  from jaxnaf import sweep
+  from jaxnaf.training import sweep
 
   pl, members, n = ctx.pl, ctx.members, ctx.members.n
   best, at = sweep.member_summary(hist)
@@ -749,7 +751,7 @@ def plot(path, pl, eval_rows, results, top: int = 10):
   # A Figure without pyplot: no backend is chosen or changed (a notebook's stays).
   from matplotlib.figure import Figure
 
-  from jaxnaf.report import aligned_curve
+  from jaxnaf.infra.report import aligned_curve
 
   keys = _label_keys(pl)
   fig = Figure(figsize=(7, 4.5))
@@ -848,7 +850,7 @@ def _main(argv) -> int:
   return run(args, plan(args), distributed.strip(argv))
 
 
-# --- several processes (jaxnaf.distributed) ------------------------------------------------
+# --- several processes (jaxnaf.training.distributed) ---------------------------------------
 
 
 def multiprocess_args(args) -> None:
@@ -895,7 +897,7 @@ class _NoBoard:
 
 def entry() -> None:
   """The console script: main(), then runtime.exit_process."""
-  from jaxnaf import runtime
+  from jaxnaf.infra import runtime
 
   runtime.exit_process(main())
 

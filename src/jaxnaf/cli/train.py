@@ -5,12 +5,12 @@ chunk, runs test episodes, and writes the run directory (config.json, metrics.cs
 curve.png, summary.json, checkpoints/). It is NOT a jittable function; nothing here runs
 per env step.
 
-Checkpoints (`jaxnaf.checkpoint`) hold the whole TrainState and the driver's progress:
+Checkpoints (`jaxnaf.training.checkpoint`) hold the whole TrainState and the driver's progress:
 every --checkpoint-every chunks, at the end, and when SIGINT or SIGTERM arrives (the
 current chunk finishes first; a second signal ends the process at once). `--resume
 RUN_DIR` continues from the latest one exactly as if never stopped: same state, PRNG
 streams, metrics.csv rows and evaluation schedule, same run options. One process at a
-time owns a run directory (`jaxnaf.rundir`).
+time owns a run directory (`jaxnaf.infra.rundir`).
 
 Exit codes: 0 done; 1 diverged (the state went non-finite: nothing bad saved; or more
 than DIVERGED_FRACTION of the updates were skipped); 2 bad input (options, a run
@@ -32,8 +32,10 @@ import signal
 import sys
 import time
 
-from jaxnaf import compile_cache, driver, options, report, runlog, runtime, videos
+from jaxnaf import options
 from jaxnaf.config import MODELS, HParams, TrainConfig
+from jaxnaf.infra import compile_cache, report, runlog, runtime, videos
+from jaxnaf.training import driver
 
 UsageError = runtime.UsageError
 
@@ -171,7 +173,7 @@ def resumed_config(args, argv, cfg: TrainConfig, hp: HParams) -> tuple[TrainConf
   run_cfg, run_hp, saved = load_run(run_dir, "resume")
   path = os.path.join(run_dir, "config.json")
   run_options = dict(saved.get("run", {}))
-  from jaxnaf.checkpoint import EXTENDABLE
+  from jaxnaf.training.checkpoint import EXTENDABLE
 
   explicit = given(argv)
   differ = []
@@ -252,7 +254,8 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: driver.StopSignals,
            run_dir: str, on_chunk=None) -> int:
   """Checks the run directory (and with --resume the checkpoint, before building
   anything: a mismatch or a finished run is quick), then trains the run's chunks."""
-  from jaxnaf import checkpoint, rundir
+  from jaxnaf.infra import rundir
+  from jaxnaf.training import checkpoint
 
   resume = bool(args.resume)
   rundir.remove_stale_tmp(checkpoint.directory(run_dir))  # saves a killed process left
@@ -292,7 +295,7 @@ class _Session:
 
   def __init__(self, args, cfg: TrainConfig, hp: HParams, stop: driver.StopSignals,
                run_dir: str, n_chunks: int, on_chunk=None):
-    from jaxnaf import checkpoint
+    from jaxnaf.training import checkpoint
 
     self.args, self.cfg, self.hp, self.stop, self.run_dir = args, cfg, hp, stop, run_dir
     self.on_chunk = on_chunk
@@ -307,8 +310,8 @@ class _Session:
   def run(self, restore_step: int | None) -> int:
     import jax
 
-    from jaxnaf import checkpoint, trainer
-    from jaxnaf.runlog import RunLogger
+    from jaxnaf.infra.runlog import RunLogger
+    from jaxnaf.training import checkpoint, trainer
 
     cfg, args = self.cfg, self.args
     key = jax.random.PRNGKey(cfg.seed)
@@ -398,7 +401,7 @@ class _Session:
 
   def _guard(self, state, chunk: int) -> None:
     """The non-finite guard: a state holding NaN or inf is never saved."""
-    from jaxnaf import checkpoint
+    from jaxnaf.training import checkpoint
 
     try:
       checkpoint.check_finite(state)
@@ -438,7 +441,7 @@ class _Session:
     return returns
 
   def _save(self, state, pr: driver.Progress) -> None:
-    from jaxnaf import checkpoint
+    from jaxnaf.training import checkpoint
 
     if pr.chunk in self.mngr.all_steps():  # stopped before a chunk ran: saved already
       return
@@ -452,7 +455,7 @@ class _Session:
 
 
 def _resume_hint(mngr, step: int, run_dir: str) -> str:
-  from jaxnaf import checkpoint
+  from jaxnaf.training import checkpoint
 
   return (f"; checkpoint {checkpoint.path(mngr, step)}; continue with: jaxnaf-train "
           f"--resume {shlex.quote(run_dir)}")
@@ -461,7 +464,7 @@ def _resume_hint(mngr, step: int, run_dir: str) -> str:
 def _resume_meta(mngr, step: int, static: dict, hparams: dict, progress: dict) -> dict:
   """Checkpoint `step`'s meta, checked against the run's configuration and for the
   driver's progress record (CheckpointError otherwise)."""
-  from jaxnaf import checkpoint
+  from jaxnaf.training import checkpoint
 
   where = checkpoint.path(mngr, step)
   meta = checkpoint.read_meta(mngr, step)
@@ -476,7 +479,7 @@ def _resume_meta(mngr, step: int, static: dict, hparams: dict, progress: dict) -
 def _check_memory(shapes, capacity: int) -> None:
   """Refuses a state (replay buffer included) larger than the device's memory, before
   anything is allocated: one line naming the buffer instead of an allocator failure."""
-  from jaxnaf import memory
+  from jaxnaf.training import memory
 
   memory.check_train(shapes, capacity)
 
@@ -524,7 +527,7 @@ def _complete(cfg: TrainConfig, run_dir: str, progress: dict) -> int:
   """A finished run resumed: says so; rebuilds summary.json and curve.png from metrics.csv
   and the checkpointed test history if a process killed after its final checkpoint left
   them unwritten; the exit code is the run's verdict."""
-  from jaxnaf import runlog
+  from jaxnaf.infra import runlog
 
   print(f"jaxnaf-train: {run_dir} is complete ({progress['chunk']} chunks of "
         f"{cfg.chunk_episodes} episodes); a larger --episodes extends it", flush=True)
@@ -558,7 +561,7 @@ def _main(argv) -> int:
     if not getattr(args, name) >= 0:  # NaN too
       raise UsageError(f"{name}: must be >= 0, got {getattr(args, name)}")
   if args.resume:
-    from jaxnaf import rundir
+    from jaxnaf.infra import rundir
 
     rundir.check_free(args.resume)  # before reading what its owner may still be writing
     cfg, hp = resumed_config(args, argv, cfg, hp)
@@ -567,7 +570,7 @@ def _main(argv) -> int:
   cfg.validate()
   hp.validate()
   if args.video_every:  # no OpenGL: one line, before the run directory is made
-    from jaxnaf import render
+    from jaxnaf.infra import render
 
     render.check_gl()
   return run(args, cfg, hp)

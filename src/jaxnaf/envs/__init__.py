@@ -30,7 +30,7 @@ import numpy as np
 
 def _default_gl() -> None:
   """mujoco picks its OpenGL backend at import: unless MUJOCO_GL says otherwise, headless
-  EGL, or OSMesa where only it is installed, so that rendering (jaxnaf.render) needs no
+  EGL, or OSMesa where only it is installed, so that rendering (jaxnaf.infra.render) needs no
   display; with neither, rendering fails with one line naming both. Set before anything
   imports mujoco (lqr's render model, MJX, brax)."""
   import os
@@ -133,7 +133,7 @@ class Task:
   reset: Callable[[Any], Any]
   step: Callable[[Any, Any], Any]
   model: ModelSpec | None = None  # None: no model-based training on this task
-  mj_model: Any = None  # the MuJoCo model (mujoco.MjModel): rendering (jaxnaf.render)
+  mj_model: Any = None  # the MuJoCo model (mujoco.MjModel): rendering (jaxnaf.infra.render)
   tracked: bool = False  # locomotion: a camera follows the root body
   target: Callable | None = None  # State -> [3]: the goal rendering draws (suite tasks)
   success: Callable | None = None  # final State -> bool: the task's success test, if any

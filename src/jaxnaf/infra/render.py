@@ -17,7 +17,7 @@ import os
 
 import numpy as np
 
-from jaxnaf import runtime
+from jaxnaf.infra import runtime
 
 FPS_MAX = 60
 TRACK_DISTANCE = 4.0  # metres from the tracked root body

@@ -89,7 +89,7 @@ def write_csv(path: str, rows: list[dict]) -> None:
   import csv
   import io
 
-  from jaxnaf import rundir
+  from jaxnaf.infra import rundir
 
   fields = []
   for r in rows:

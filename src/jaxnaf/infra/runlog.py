@@ -9,7 +9,7 @@ import math
 import os
 import platform
 
-from jaxnaf import rundir
+from jaxnaf.infra import rundir
 
 
 def versions() -> dict:
@@ -19,7 +19,7 @@ def versions() -> dict:
 
   import jax
 
-  from jaxnaf.bench import cpu_description
+  from jaxnaf.cli.bench import cpu_description
 
   out = {"python": platform.python_version()}
   for pkg in ("jax", "jaxlib", "brax", "mujoco", "mujoco-mjx", "flax", "optax", "jaxnaf"):

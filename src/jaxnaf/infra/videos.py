@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 import time
 
-from jaxnaf import runtime
+from jaxnaf.infra import runtime
 
 SUBDIR = "videos"
 
@@ -49,7 +49,7 @@ class Recorder:
     self.jobs.append((path, runtime.Background(lambda: self._write(path, q, goal))))
 
   def _write(self, path: str, q, goal) -> None:
-    from jaxnaf import render
+    from jaxnaf.infra import render
 
     t0 = time.perf_counter()
     render.write_video(path, render.frames(self.task, q, goal), render.fps(self.task))

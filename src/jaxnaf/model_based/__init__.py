@@ -47,8 +47,9 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxnaf import dynamics, gmm, ilqg, imagination, nn_dynamics, replay
-from jaxnaf.learner import minibatch_updates
+from jaxnaf.algos import replay
+from jaxnaf.algos.learner import minibatch_updates
+from jaxnaf.model_based import dynamics, gmm, ilqg, imagination, nn_dynamics
 
 
 class ModelBasedState(NamedTuple):

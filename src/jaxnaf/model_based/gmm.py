@@ -33,7 +33,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxnaf import dynamics
+from jaxnaf.model_based import dynamics
 
 MIN_SAMPLES = 20  # per cluster (GPS's DYN_PRIOR_GMM)
 MAX_CLUSTERS = 50

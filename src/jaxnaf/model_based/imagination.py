@@ -26,7 +26,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxnaf.replay import Transition
+from jaxnaf.algos.replay import Transition
 
 
 class EpisodeBuffer(NamedTuple):

@@ -16,8 +16,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxnaf import networks, replay
-from jaxnaf.learner import AdamState, adam_init, all_finite, guarded_adam
+from jaxnaf.algos import networks, replay
+from jaxnaf.algos.learner import AdamState, adam_init, all_finite, guarded_adam
 
 
 class Moments(NamedTuple):

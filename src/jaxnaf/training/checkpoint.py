@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnaf import runtime
+from jaxnaf.infra import runtime
 
 FORMAT = 1
 SUBDIR = "checkpoints"
@@ -108,7 +108,7 @@ def save(mngr, step: int, state, config: dict, hparams: dict, progress: dict) ->
   arrays = {f"{i:05d}": x for i, x in enumerate(leaves) if np.size(x)}
   meta = {"format": FORMAT, "step": int(step), "config": _jsonable(config),
           "hparams": _jsonable(hparams), "leaves": leaf_table(state), "progress": progress}
-  from jaxnaf import rundir
+  from jaxnaf.infra import rundir
 
   rundir.write_point(f"checkpoint {step}")
   try:
@@ -118,7 +118,7 @@ def save(mngr, step: int, state, config: dict, hparams: dict, progress: dict) ->
   except Exception as e:  # tensorstore reports I/O errors as ValueError with the OS code
     import re
 
-    from jaxnaf import distributed
+    from jaxnaf.training import distributed
 
     if (lost := distributed.peer_lost(e)) is not None:  # a barrier with a process gone
       raise lost from None
@@ -284,7 +284,7 @@ def nonfinite(tree, batched: bool = False) -> list[tuple[str, list[int]]]:
   pairs = [(p, x) for p, x in jax.tree_util.tree_leaves_with_path(tree)
            if jnp.issubdtype(x.dtype, jnp.inexact) and np.size(x)]
   fn = _finite_per_member if batched else _finite_per_leaf
-  from jaxnaf import distributed
+  from jaxnaf.training import distributed
 
   ok = distributed.host(fn([x for _, x in pairs]))  # a sweep over processes: gathered
   out = []

@@ -31,7 +31,7 @@ import sys
 import threading
 import time
 
-from jaxnaf import runtime
+from jaxnaf.infra import runtime
 
 EXIT_PEER = 4  # a peer process died or the coordinator stopped answering
 DEFAULT_PEER_TIMEOUT = 60.0

@@ -35,8 +35,8 @@ import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
-from jaxnaf import runtime
 from jaxnaf.config import EVAL_KEY_OFFSET
+from jaxnaf.infra import runtime
 
 
 def test_key(seed, chunk):
@@ -233,7 +233,7 @@ def in_run_dir(prog: str, run_dir: str, body, at_once: bool = True) -> int:
   """body(stop) -> exit code, owning `run_dir` (`rundir.claim`) with SIGINT / SIGTERM
   deferred to the next chunk boundary (`StopSignals`, `at_once` as there); bad input (a
   ValueError) leaves no empty run directory behind."""
-  from jaxnaf import rundir
+  from jaxnaf.infra import rundir
 
   with StopSignals(prog, at_once) as stop, rundir.claim(run_dir) as claim:
     stop.hint = "; no checkpoint was written"

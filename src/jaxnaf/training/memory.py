@@ -27,7 +27,7 @@ import os
 import re
 from typing import NamedTuple
 
-from jaxnaf.runtime import UsageError
+from jaxnaf.infra.runtime import UsageError
 
 LIMIT_ENV = "JAXNAF_MEMORY_LIMIT"
 _UNITS = {"": 1, "k": 2**10, "m": 2**20, "g": 2**30, "t": 2**40}

@@ -23,7 +23,7 @@ name `sweep`) with `NamedSharding(mesh, P('sweep'))` on every leaf of the TrainS
 each device trains N / D members and no data moves between devices during training. A
 member count that does not split evenly is padded by repeating the last member (the
 padding is marked in `Members.valid` and dropped from results) or, with `pad=False`,
-refused. Several processes (hosts): `jaxnaf.distributed.initialize` before anything else
+refused. Several processes (hosts): `jaxnaf.training.distributed.initialize` before anything else
 on every process; `jax.devices()` then lists all of them, the mesh spans every process's
 devices, each process feeds its own members' shards (`jax.make_array_from_process_local_data`)
 and steps, tests and guards them; `run` gathers the per-member numbers each chunk
@@ -51,9 +51,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxnaf import distributed, driver, memory
 from jaxnaf.config import HParams, TrainConfig
-from jaxnaf.trainer import Trainer, TrainState
+from jaxnaf.training import distributed, driver, memory
+from jaxnaf.training.trainer import Trainer, TrainState
 
 SWEEP_AXIS = "sweep"
 # Sampled log-uniformly by `sample` (scale parameters); the others uniformly.
@@ -440,7 +440,7 @@ def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
 
 def _check_members(state, valid, chunk: int, pr: Progress, flag: bool) -> None:
   """The non-finite guard over members: raise, or (flag) record the newly diverged."""
-  from jaxnaf import checkpoint
+  from jaxnaf.training import checkpoint
 
   n = int(valid.sum())
   if not flag:
@@ -458,7 +458,7 @@ def _check_members(state, valid, chunk: int, pr: Progress, flag: bool) -> None:
 def member_summary(hist: History) -> tuple[np.ndarray, np.ndarray]:
   """Per member: (best test return [N], first episode within 5% of it [N]), the paper's
   Table 1 metric (`report.paper_metric`)."""
-  from jaxnaf.report import paper_metric
+  from jaxnaf.infra.report import paper_metric
 
   out = [paper_metric(hist.eval_episodes[:, i], hist.test_returns[:, i])
          for i in range(hist.test_returns.shape[1])]

@@ -36,11 +36,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnaf import ddpg, envs, exploration, model_based, naf, obs_norm, replay
+from jaxnaf import envs, model_based
+from jaxnaf.algos import ddpg, exploration, naf, obs_norm, replay
+from jaxnaf.algos.learner import Learner, LearnerState, minibatch_updates
+from jaxnaf.algos.replay import Transition
 from jaxnaf.config import HParams, TrainConfig
-from jaxnaf.learner import Learner, LearnerState, minibatch_updates
 from jaxnaf.model_based import ModelBased, ModelBasedState
-from jaxnaf.replay import Transition
 
 
 class TrainState(NamedTuple):

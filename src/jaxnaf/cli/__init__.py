@@ -1,0 +1,2 @@
+"""The console commands: jaxnaf-train (train), jaxnaf-sweep (sweep), jaxnaf-eval (eval),
+jaxnaf-bench (bench)."""
