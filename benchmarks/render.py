@@ -34,7 +34,7 @@ def main(argv=None) -> int:
   import jax
 
   from jaxnaf import envs
-  from jaxnaf.cli.bench import machine, write_report
+  from jaxnaf.infra.machine import machine, write_report
   from jaxnaf.infra import render
 
   rows = []

@@ -179,7 +179,7 @@ def main(argv=None) -> int:
   p.add_argument("--worker", default="", help=argparse.SUPPRESS)
   args = p.parse_args(argv)
   if args.help_only:
-    from jaxnaf.cli.bench import machine, write_report
+    from jaxnaf.infra.machine import machine, write_report
 
     write_report(args.out, {"machine": machine(), "loadavg_1_5_15": os.getloadavg(),
                             "command": "python benchmarks/startup.py " + " ".join(
@@ -218,7 +218,7 @@ def main(argv=None) -> int:
           f"{res['cached']['first_chunk_start_s']:.1f} s cached; identical: "
           f"{res['compare']['metrics_equal'] and res['compare']['state_equal']}", flush=True)
     results[name] = res
-  from jaxnaf.cli.bench import machine, write_report
+  from jaxnaf.infra.machine import machine, write_report
 
   write_report(args.out, {
       "machine": machine(),

@@ -41,7 +41,7 @@ from jax.sharding import Mesh, NamedSharding  # noqa: E402
 from jax.sharding import PartitionSpec as P  # noqa: E402
 
 from jaxnaf.algos import naf, networks  # noqa: E402
-from jaxnaf.cli import bench  # noqa: E402
+from jaxnaf.infra import machine  # noqa: E402
 from jaxnaf import config as jcfg  # noqa: E402
 from jaxnaf.algos import learner as lrn  # noqa: E402
 from jaxnaf.algos.replay import Transition  # noqa: E402
@@ -209,8 +209,8 @@ def main(argv=None) -> int:
   for name in runs:
     print(f"{name}: {us[name]:.0f} us/update ({us['one_device'] / us[name]:.2f}x one device)")
   print("collectives (us):", {k: round(v) for k, v in results["collectives"].items()})
-  bench.write_report(args.out, {
-      "machine": bench.machine(), "command": "python benchmarks/two_cores.py",
+  machine.write_report(args.out, {
+      "machine": machine.machine(), "command": "python benchmarks/two_cores.py",
       "updates": args.updates, "repeats": args.repeats, "results": results})
   return 0
 

@@ -29,7 +29,7 @@ import subprocess
 import sys
 import time
 
-from jaxnaf.cli import bench
+from jaxnaf.infra import machine
 
 K32 = ["--num-envs", "32", "--updates-per-step", "8", "--batch-size", "128"]  # I = 8, batch 128
 # K = 128 at K32's replay ratio, as K1024's: I x batch / K = 32 samples drawn per env step
@@ -191,7 +191,7 @@ def launch(env, name, seed, minutes, out):
   os.makedirs(os.path.dirname(where), exist_ok=True)
   make = peer_command if CONFIGS[name][0] == "sac" else ours_command
   log = open(where + ".log", "a")
-  log.write(f"machine: {bench.cpu_description()}\n")
+  log.write(f"machine: {machine.cpu_description()}\n")
   log.flush()
   return subprocess.Popen(make(env, name, seed, minutes, where), stdout=log,
                           stderr=subprocess.STDOUT)

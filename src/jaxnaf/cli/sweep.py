@@ -271,7 +271,7 @@ def run(args, pl: Plan, argv: list[str], at_once: bool = True) -> int:
 def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:
   import jax
 
-  from jaxnaf.infra.runlog import versions
+  from jaxnaf.infra.machine import versions
   from jaxnaf.training import sweep, trainer
 
   _member_batch(args.member_batch)  # checked before anything is written

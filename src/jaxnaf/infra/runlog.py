@@ -7,29 +7,9 @@ import dataclasses
 import json
 import math
 import os
-import platform
 
 from jaxnaf.infra import rundir
-
-
-def versions() -> dict:
-  """What a result came from: the packages' versions and the machine (the CPU, and the
-  devices jax trains on), so that a throughput figure names its hardware."""
-  from importlib import metadata  # here: ~0.1 s that --help does not wait for
-
-  import jax
-
-  from jaxnaf.cli.bench import cpu_description
-
-  out = {"python": platform.python_version()}
-  for pkg in ("jax", "jaxlib", "brax", "mujoco", "mujoco-mjx", "flax", "optax", "jaxnaf"):
-    try:
-      out[pkg] = metadata.version(pkg)
-    except metadata.PackageNotFoundError:
-      out[pkg] = None
-  devices = jax.devices()
-  out["machine"] = f"{cpu_description()}; {len(devices)} x {devices[0].device_kind}"
-  return out
+from jaxnaf.infra.machine import versions
 
 
 TB_DIR = "tb"  # TensorBoard event files, in the run directory: tensorboard --logdir runs
