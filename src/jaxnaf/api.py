@@ -23,6 +23,7 @@ come back after. Errors raise (ValueError: bad input, one line) instead of exit 
 
 from __future__ import annotations
 
+import argparse
 import csv
 import dataclasses
 import functools
@@ -34,9 +35,11 @@ from typing import Any, NamedTuple
 
 from jaxnaf import options
 from jaxnaf.cli import train as cli
+from jaxnaf.cli import eval as eval_cli
+from jaxnaf.cli import sweep as sweep_cli
 from jaxnaf.config import HParams, TrainConfig
 from jaxnaf.infra import compile_cache as _compile_cache_module
-from jaxnaf.infra import runtime
+from jaxnaf.infra import runlog, runtime
 
 # jaxnaf-train's run options, as keywords of `train` (None: the command's default, or the
 # resumed run's own).
@@ -221,7 +224,6 @@ def load(run_dir: str, checkpoint: int | None = None) -> Run:
   not a run, or holds no checkpoint."""
   import jax
 
-  from jaxnaf.infra import runlog
   from jaxnaf.training import checkpoint as ckpt
   from jaxnaf.training import trainer
 
@@ -277,11 +279,8 @@ def evaluate(source, *, config: TrainConfig | None = None, episodes: int = 10,
   uses; last_test (a Run or run directory) replays the run's last test before its
   checkpoint instead. Returns {returns, mean_return, std_return, episode_lengths, ...};
   with `video`, the first `video_episodes` episodes rendered into that mp4."""
-  import argparse
-
   import jax
 
-  from jaxnaf.cli import eval as eval_cli
   from jaxnaf.config import seed_error
   from jaxnaf.training import trainer
 
@@ -348,8 +347,6 @@ def sweep(*, seeds: int | Sequence[int] = 3, seed: int = 0, run_dir: str = "",
   given, as jaxnaf-sweep's --devices / --threads, for this call only (they take effect
   only where JAX has not started yet). time_limit: seconds per program, as jaxnaf-sweep.
   Returns the members' records (`SweepResult`)."""
-  from jaxnaf.cli import sweep as sweep_cli
-
   if resume:
     argv = ["--resume", resume]
   else:

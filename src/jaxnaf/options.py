@@ -12,6 +12,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import difflib
+import importlib.util
+import os
+import sys
+import textwrap
 from typing import NamedTuple
 
 from jaxnaf.config import (
@@ -288,8 +293,6 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
     super().__init__(prog, max_help_position=30)
 
   def _split_lines(self, text, width):
-    import textwrap
-
     # A flag such as --no-imagine is never split at its hyphens.
     return textwrap.wrap(self._whitespace_matcher.sub(" ", text).strip(), width,
                          break_on_hyphens=False)
@@ -305,8 +308,6 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
 def suggest(word: str, candidates) -> str:
   """'; did you mean X?' for the closest of `candidates` to a mistyped `word`, or ''."""
-  import difflib
-
   candidates = list(candidates)
   close = [c for c in candidates if len(word) > 3 and c.startswith(word)][:1] or \
       difflib.get_close_matches(word, candidates, n=1, cutoff=0.7)
@@ -316,10 +317,6 @@ def suggest(word: str, candidates) -> str:
 def env_names() -> tuple[str, ...]:
   """The task names (envs/catalog.py), read without importing jaxnaf.envs: its package
   imports jax (seconds), and a mistyped --env is answered before jax starts."""
-  import importlib.util
-  import os
-  import sys
-
   mod = sys.modules.get("jaxnaf.envs.catalog")
   if mod is None:
     path = os.path.join(os.path.dirname(__file__), "envs", "catalog.py")
@@ -332,8 +329,6 @@ def env_names() -> tuple[str, ...]:
 def check_env(name: str) -> None:
   """ValueError 'env: unknown ... did you mean ...' for a name that is no task (a
   'module:factory' name, or one registered in this process, is left to the task builder)."""
-  import sys
-
   reg = sys.modules.get("jaxnaf.envs.registry")  # loaded wherever a name was registered
   if ":" in name or name in env_names() or (reg is not None and reg.is_user(name)):
     return

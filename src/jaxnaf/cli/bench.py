@@ -34,7 +34,9 @@ import subprocess
 import sys
 import time
 
+from jaxnaf.infra import compile_cache
 from jaxnaf.infra.machine import machine, write_report
+from jaxnaf.training import driver
 
 
 def num_envs(text: str) -> list[int]:
@@ -80,8 +82,6 @@ def config(args, k: int | None = None, precision: str | None = None):
 def _train_laps(step, state, cfg, n: int):
   """n chunks of training through the loop jaxnaf-train runs (`driver.run`, tests off):
   (state, each chunk's seconds, its metrics fetched)."""
-  from jaxnaf.training import driver
-
   laps, t = [], [time.perf_counter()]
 
   def lap(chunk, m, test):
@@ -101,7 +101,6 @@ def _measure(args) -> dict:
 
   from jaxnaf.algos import replay
   from jaxnaf.config import HParams
-  from jaxnaf.infra import compile_cache
   from jaxnaf.training import trainer
 
   cfg = config(args)
@@ -344,7 +343,6 @@ def _measure_sweep(args, sizes) -> list[dict]:
   import numpy as np
 
   from jaxnaf.config import HParams
-  from jaxnaf.infra import compile_cache
   from jaxnaf.training import memory, sweep, trainer
 
   cfg = config(args)

@@ -21,13 +21,16 @@ operating-system error (the video or eval.json cannot be written).
 from __future__ import annotations
 
 import argparse
+import csv
+import json
 import os
 import sys
 import time
 
 from jaxnaf import options
 from jaxnaf.cli import train as cli
-from jaxnaf.infra import compile_cache, runtime
+from jaxnaf.infra import compile_cache, rundir, runtime
+from jaxnaf.training import driver
 
 PROG = "jaxnaf-eval"
 
@@ -61,7 +64,6 @@ def _key(args, cfg, tr, meta, step: int):
   import jax
 
   from jaxnaf.config import seed_error
-  from jaxnaf.training import driver
 
   if not args.last_test:
     if (why := seed_error(args.seed)) is not None:
@@ -105,9 +107,6 @@ def _run_state(args):
 def _member_state(args):
   """(trainer, state, key, episodes, what, None) of sweep member --member: a fresh state
   of the member's config, seed and hyperparameters, with its saved mu(x) parameters."""
-  import csv
-  import json
-
   import jax
   import numpy as np
 
@@ -192,8 +191,6 @@ def measure(tr, state, key, n: int, video: str = "", video_episodes: int = 1) ->
 
 
 def run(args) -> dict:
-  from jaxnaf.infra import rundir
-
   for name in ("episodes", "video_episodes"):
     if getattr(args, name) < 1:
       raise cli.UsageError(f"{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")

@@ -33,7 +33,7 @@ from jaxnaf import options
 from jaxnaf.cli import train as cli
 from jaxnaf.config import HParams, TrainConfig, seed_error
 from jaxnaf.infra import compile_cache, report, rundir, runlog, runtime
-from jaxnaf.training import distributed, driver
+from jaxnaf.training import distributed, driver, memory
 
 PROG = "jaxnaf-sweep"
 # CPU layout by default: see README "Sweeps" (measured by `jaxnaf-bench --sweep-sizes`).
@@ -207,8 +207,6 @@ def _static(cfg, varied):
 
 def configure_cpu(devices: str, threads: str) -> int:
   """Before JAX's CPU client starts: N host devices, XLA threading. Returns N."""
-  from jaxnaf.infra import runtime
-
   if devices == "cores":
     n = len(os.sched_getaffinity(0))
   else:
@@ -378,8 +376,6 @@ def _make_sweep(args, tr, members):
 def _fits(sw, cfg: TrainConfig, compiled: bool):
   """sw's trainer, once its memory (the state; `compiled`: the compiled step's too, which
   compiles it for sw.compile) fits the devices (`memory.check_sweep`, UsageError if not)."""
-  from jaxnaf.training import memory
-
   memory.check_sweep(sw.need(compiled), sw.members.n, sw.devices, cfg.buffer_capacity,
                      max(cfg.batch_size, cfg.min_replay))
   return sw.trainer
@@ -897,8 +893,6 @@ class _NoBoard:
 
 def entry() -> None:
   """The console script: main(), then runtime.exit_process."""
-  from jaxnaf.infra import runtime
-
   runtime.exit_process(main())
 
 

@@ -34,8 +34,8 @@ import time
 
 from jaxnaf import options
 from jaxnaf.config import MODELS, HParams, TrainConfig
-from jaxnaf.infra import compile_cache, report, runlog, runtime, videos
-from jaxnaf.training import driver
+from jaxnaf.infra import compile_cache, report, rundir, runlog, runtime, videos
+from jaxnaf.training import driver, memory
 
 UsageError = runtime.UsageError
 
@@ -254,7 +254,6 @@ def _train(args, cfg: TrainConfig, hp: HParams, stop: driver.StopSignals,
            run_dir: str, on_chunk=None) -> int:
   """Checks the run directory (and with --resume the checkpoint, before building
   anything: a mismatch or a finished run is quick), then trains the run's chunks."""
-  from jaxnaf.infra import rundir
   from jaxnaf.training import checkpoint
 
   resume = bool(args.resume)
@@ -479,8 +478,6 @@ def _resume_meta(mngr, step: int, static: dict, hparams: dict, progress: dict) -
 def _check_memory(shapes, capacity: int) -> None:
   """Refuses a state (replay buffer included) larger than the device's memory, before
   anything is allocated: one line naming the buffer instead of an allocator failure."""
-  from jaxnaf.training import memory
-
   memory.check_train(shapes, capacity)
 
 
@@ -527,8 +524,6 @@ def _complete(cfg: TrainConfig, run_dir: str, progress: dict) -> int:
   """A finished run resumed: says so; rebuilds summary.json and curve.png from metrics.csv
   and the checkpointed test history if a process killed after its final checkpoint left
   them unwritten; the exit code is the run's verdict."""
-  from jaxnaf.infra import runlog
-
   print(f"jaxnaf-train: {run_dir} is complete ({progress['chunk']} chunks of "
         f"{cfg.chunk_episodes} episodes); a larger --episodes extends it", flush=True)
   path = os.path.join(run_dir, "summary.json")

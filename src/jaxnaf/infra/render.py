@@ -13,7 +13,9 @@ selects EGL (headless, Mesa on CPU), OSMesa or GLFW. Not jittable: host-side dra
 
 from __future__ import annotations
 
+import errno
 import os
+import warnings
 
 import numpy as np
 
@@ -148,8 +150,6 @@ def write_video(path: str, frames_: np.ndarray, fps_: float) -> None:
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
   tmp = os.path.join(os.path.dirname(os.path.abspath(path)), f".{os.getpid()}-" +
                      os.path.basename(path))
-  import warnings
-
   with warnings.catch_warnings():
     # ffmpeg runs as a subprocess: fork then exec, no Python in the child, so JAX's threads
     # cannot deadlock it as the warning fears.
@@ -164,8 +164,6 @@ def write_video(path: str, frames_: np.ndarray, fps_: float) -> None:
 def check_path(path: str, what: str = "video") -> None:
   """Raises NotADirectoryError (one line) when a directory above `path` is a file, which
   os.makedirs would report as "File exists"; and IsADirectoryError when `path` is one."""
-  import errno
-
   path = os.path.abspath(path)
   if os.path.isdir(path):
     raise IsADirectoryError(errno.EISDIR, f"{what}: cannot write to {path} (a directory)")

@@ -9,8 +9,12 @@ freedom): with 3 to 5 seeds the normal 1.96 would be 54% to 29% narrower.
 
 from __future__ import annotations
 
+import csv
+import io
 import math
 from typing import TYPE_CHECKING
+
+from jaxnaf.infra import rundir
 
 if TYPE_CHECKING:  # numpy is imported where used: the commands' --help starts fast
   import numpy as np
@@ -86,11 +90,6 @@ def markdown_table(head, rows) -> list[str]:
 def write_csv(path: str, rows: list[dict]) -> None:
   """rows as CSV at `path`, written atomically; the columns are every row's keys in the
   order first seen (a row lacking one leaves it empty)."""
-  import csv
-  import io
-
-  from jaxnaf.infra import rundir
-
   fields = []
   for r in rows:
     fields += [k for k in r if k not in fields]

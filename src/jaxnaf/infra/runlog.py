@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import json
 import math
 import os
+import sys
+import time
 
 from jaxnaf.infra import rundir
 from jaxnaf.infra.machine import versions
@@ -24,8 +27,6 @@ LOG_FORMAT_HELP = ("progress on stdout: auto (a progress bar on a terminal; one 
 
 def log_mode(log_format: str = "auto", quiet: bool = False) -> str:
   """'bar', 'plain', 'jsonl' or 'none' (--quiet): how a command reports its chunks."""
-  import sys
-
   if quiet:
     return "none"
   if log_format == "auto":
@@ -34,8 +35,6 @@ def log_mode(log_format: str = "auto", quiet: bool = False) -> str:
 
 
 def _now() -> str:
-  import time
-
   return time.strftime("%Y-%m-%dT%H:%M:%S")
 
 
@@ -96,8 +95,6 @@ class Tracker:
     except ImportError:
       raise ValueError("wandb: the wandb package is not installed; pip install "
                        "'jaxnaf[wandb]'") from None
-    import hashlib
-
     run_id = hashlib.sha1(os.path.abspath(run_dir).encode()).hexdigest()[:16]
     self.run = wandb.init(project=os.environ.get("WANDB_PROJECT", "jaxnaf"), dir=run_dir,
                           name=name, id=run_id, resume="allow", config=config)

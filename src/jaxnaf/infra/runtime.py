@@ -11,6 +11,9 @@ single-threaded; sweeps use one process-wide device per core instead (see README
 from __future__ import annotations
 
 import os
+import sys
+import threading
+import time
 
 THREAD_CHOICES = ("auto", "1", "2", "flags1")
 
@@ -75,8 +78,6 @@ class Background:
   `result()` waits for it and returns its value or raises its exception."""
 
   def __init__(self, fn):
-    import threading
-
     self._value = self._error = None
     self._thread = threading.Thread(target=self._run, args=(fn,), daemon=True)
     self._thread.start()
@@ -115,8 +116,6 @@ def idlest_cores(cores: list[int], seconds: float = 0.1) -> list[int]:
       pass
     return out
 
-  import time
-
   before = busy()
   time.sleep(seconds)
   after = busy()
@@ -146,8 +145,6 @@ class quiet_stderr:
     if _real_stderr is not None:  # nested: already quiet
       self._saved = None
       return self
-    import sys
-
     sys.stderr.flush()
     self._saved = (os.dup(2), sys.stderr)
     null = os.open(os.devnull, os.O_WRONLY)
@@ -161,8 +158,6 @@ class quiet_stderr:
     global _real_stderr
     if self._saved is None or (kind is not None and issubclass(kind, self.stay_on)):
       return False
-    import sys
-
     fd, sys.stderr = self._saved
     os.dup2(fd, 2)
     os.close(fd)
@@ -173,8 +168,6 @@ class quiet_stderr:
 
 def stderr():
   """Where a command's own error lines go: the terminal, also under `quiet_stderr`."""
-  import sys
-
   return _real_stderr or sys.stderr
 
 
@@ -203,8 +196,6 @@ def command(prog: str, body) -> int:
   UsageError, a mismatched checkpoint) is one line 'PROG: error: ...' and exit 2; an
   OSError one line naming the path and exit 3; a CommandError its line and exit code;
   Ctrl-C 130; a closed stdout (`... | head`) ends quietly."""
-  import sys
-
   def fail(message, code):
     print(f"{prog}: error: {message}", file=stderr())
     return code
@@ -233,8 +224,6 @@ def exit_process(code: int) -> None:
   error. Every save is synchronous, so after an error nothing is pending: flush and end
   without waiting for library threads. A clean exit (0) takes the normal path.
   """
-  import sys
-
   if code:
     sys.stdout.flush()
     stderr().flush()

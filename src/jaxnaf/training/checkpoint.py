@@ -25,14 +25,18 @@ Not jittable: this is host-side I/O at chunk boundaries.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
+import shutil
+import time
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnaf.infra import runtime
+from jaxnaf.infra import rundir, runtime
+from jaxnaf.training import distributed
 
 FORMAT = 1
 SUBDIR = "checkpoints"
@@ -55,8 +59,6 @@ def directory(run_dir: str) -> str:
 
 def manager(run_dir: str, keep: int = 3, read_only: bool = False):
   """An orbax CheckpointManager over RUN_DIR/checkpoints; keep: last k kept (0 = all)."""
-  import logging
-
   import orbax.checkpoint as ocp
 
   if read_only:  # orbax logs two warnings saying what read_only means
@@ -108,8 +110,6 @@ def save(mngr, step: int, state, config: dict, hparams: dict, progress: dict) ->
   arrays = {f"{i:05d}": x for i, x in enumerate(leaves) if np.size(x)}
   meta = {"format": FORMAT, "step": int(step), "config": _jsonable(config),
           "hparams": _jsonable(hparams), "leaves": leaf_table(state), "progress": progress}
-  from jaxnaf.infra import rundir
-
   rundir.write_point(f"checkpoint {step}")
   try:
     mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(arrays),
@@ -137,9 +137,6 @@ def _remove_partial(mngr, step: int, patience_s: float = 2.0) -> None:
   """Removes the temporary directory of a failed save of `step`. Tensorstore's writer
   threads may still add files to it for a moment after the error surfaced, recreating
   it: remove it until it stays gone (at most `patience_s`)."""
-  import shutil
-  import time
-
   where = str(mngr.directory)
   for _ in range(int(patience_s / 0.1)):
     left = [d for d in os.listdir(where) if d.startswith(f"{step}.orbax-checkpoint-tmp")]
@@ -284,8 +281,6 @@ def nonfinite(tree, batched: bool = False) -> list[tuple[str, list[int]]]:
   pairs = [(p, x) for p, x in jax.tree_util.tree_leaves_with_path(tree)
            if jnp.issubdtype(x.dtype, jnp.inexact) and np.size(x)]
   fn = _finite_per_member if batched else _finite_per_leaf
-  from jaxnaf.training import distributed
-
   ok = distributed.host(fn([x for _, x in pairs]))  # a sweep over processes: gathered
   out = []
   for (p, _), good in zip(pairs, ok):

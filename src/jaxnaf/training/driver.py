@@ -36,7 +36,7 @@ from collections.abc import Callable
 from typing import Any, NamedTuple
 
 from jaxnaf.config import EVAL_KEY_OFFSET
-from jaxnaf.infra import runtime
+from jaxnaf.infra import rundir, runtime
 
 
 def test_key(seed, chunk):
@@ -233,8 +233,6 @@ def in_run_dir(prog: str, run_dir: str, body, at_once: bool = True) -> int:
   """body(stop) -> exit code, owning `run_dir` (`rundir.claim`) with SIGINT / SIGTERM
   deferred to the next chunk boundary (`StopSignals`, `at_once` as there); bad input (a
   ValueError) leaves no empty run directory behind."""
-  from jaxnaf.infra import rundir
-
   with StopSignals(prog, at_once) as stop, rundir.claim(run_dir) as claim:
     stop.hint = "; no checkpoint was written"
     try:

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import time
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
@@ -52,7 +53,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxnaf.config import HParams, TrainConfig
-from jaxnaf.training import distributed, driver, memory
+from jaxnaf.training import checkpoint, distributed, driver, memory
 from jaxnaf.training.trainer import Trainer, TrainState
 
 SWEEP_AXIS = "sweep"
@@ -394,8 +395,6 @@ def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
   save(state, progress, final): checkpoints, every checkpoint_every chunks and once at the
   end (`driver.run`).
   """
-  import time
-
   cfg = sw.trainer.cfg
   plan = driver.Plan(n_chunks, cfg.chunk_episodes,
                      cfg.eval_every if eval_every is None else eval_every,
@@ -440,8 +439,6 @@ def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
 
 def _check_members(state, valid, chunk: int, pr: Progress, flag: bool) -> None:
   """The non-finite guard over members: raise, or (flag) record the newly diverged."""
-  from jaxnaf.training import checkpoint
-
   n = int(valid.sum())
   if not flag:
     try:
