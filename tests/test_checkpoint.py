@@ -172,7 +172,7 @@ def test_truncated_checkpoint_is_one_line_exit_2(reference, env, tmp_path):
 def test_error_exit_does_not_wait_for_library_threads(env):
   """runtime.exit_process(2), the console scripts' exit: what a library thread would print
   after the one-line error (tensorstore callbacks of a failed restore did) never appears."""
-  code = ("import sys, threading, time; from jaxnaf import runtime; "
+  code = ("import sys, threading, time; from jaxnaf.infra import runtime; "
           "threading.Thread(target=lambda: (time.sleep(1), print('late', file=sys.stderr))"
           ").start(); print('jaxnaf-train: error: x', file=sys.stderr); "
           "runtime.exit_process(2)")
@@ -187,7 +187,7 @@ def test_quiet_stderr_after_a_failed_restore_lets_only_the_error_line_through(en
   only runtime.stderr() reaches the terminal; any other exception gives stderr back."""
   code = """if True:
     import os, sys, threading
-    from jaxnaf import runtime
+    from jaxnaf.infra import runtime
     try:
       with runtime.quiet_stderr(stay_on=(KeyError,)):
         raise TypeError("a bug")

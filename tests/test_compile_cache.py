@@ -100,7 +100,7 @@ def test_second_run_loads_from_the_cache_and_matches_the_cold_run_bit_for_bit(tm
 
 
 def _compile_in_fresh_process(env, enable_args=""):
-  code = (f"from jaxnaf import compile_cache; import jax; "
+  code = (f"from jaxnaf.infra import compile_cache; import jax; "
           f"print(compile_cache.enable({enable_args})); print(jax.jit(lambda x: x + 1)(1))")
   p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                      timeout=300)
@@ -117,7 +117,7 @@ def test_off_writes_nothing(tmp_path):
   p = _compile_in_fresh_process(env, "disable=True")
   assert p.stdout.split() == ["None", "2"]
   assert not (tmp_path / "xla").exists()
-  code = ("from jaxnaf import compile_cache; compile_cache.MIN_COMPILE_S = 0.0; import jax; "
+  code = ("from jaxnaf.infra import compile_cache; compile_cache.MIN_COMPILE_S = 0.0; import jax; "
           "print(compile_cache.enable()); print(jax.jit(lambda x: x + 1)(1))")
   p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                      timeout=300)

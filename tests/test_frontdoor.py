@@ -32,11 +32,11 @@ def _py(code: str) -> subprocess.CompletedProcess:
                         timeout=120)
 
 
-@pytest.mark.parametrize("module", ["cli", "sweep_cli", "eval_cli"])
+@pytest.mark.parametrize("module", ["train", "sweep", "eval"])
 def test_help_and_usage_errors_never_import_jax(module):
   """jax took 3-7 s to import before argparse ran: --help and a usage error now return
   without it (the figure: benchmarks/startup.py --help-only)."""
-  code = (f"import sys\nfrom jaxnaf import {module}\n"
+  code = (f"import sys\nfrom jaxnaf.cli import {module}\n"
           "for argv in (['--help'], ['--no-such-flag'], ['--env', 'antt']):\n"
           f"  try:\n    {module}.main(argv)\n  except SystemExit:\n    pass\n"
           "print('jax' in sys.modules, 'numpy' in sys.modules)")

@@ -284,7 +284,7 @@ def test_no_opengl_is_one_line_before_anything_is_made(tmp_path, gl):
 
 # --- defect 4: a corrupt compile-cache entry is replaced ---------------------------------
 
-_COMPILE = ("import sys, warnings; from jaxnaf import compile_cache; "
+_COMPILE = ("import sys, warnings; from jaxnaf.infra import compile_cache; "
             "compile_cache.MIN_COMPILE_S = 0.0; compile_cache.enable(path=sys.argv[1]); "
             "import jax, jax.numpy as jnp; warnings.simplefilter('always'); "
             "print(float(jax.jit(lambda x: jnp.sin(x) * 3 + 1)(1.0))); "

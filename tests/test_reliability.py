@@ -96,7 +96,7 @@ def test_a_run_directory_in_use_is_refused_to_a_second_process(tmp_path):
   finally:
     owner.kill()
     owner.communicate(timeout=60)
-  probe = subprocess.run([sys.executable, "-c", "import sys; from jaxnaf import rundir; "
+  probe = subprocess.run([sys.executable, "-c", "import sys; from jaxnaf.infra import rundir; "
                           "rundir.claim(sys.argv[1]); print('free')", str(run_dir)],
                          capture_output=True, text=True, timeout=60)
   assert probe.stdout.strip() == "free", probe.stderr
@@ -108,7 +108,7 @@ def test_claim_names_the_holder_and_a_nested_claim_is_a_no_op(tmp_path):
     assert c.created and open(os.path.join(d, rundir.LOCK)).read().strip() == str(os.getpid())
     with rundir.claim(d) as inner:  # this process already holds it
       assert not inner.owner
-    code = ("import sys; from jaxnaf import rundir\n"
+    code = ("import sys; from jaxnaf.infra import rundir\n"
             "try:\n  rundir.claim(sys.argv[1])\nexcept rundir.InUse as e:\n  print(e)")
     p = subprocess.run([sys.executable, "-c", code, d], capture_output=True, text=True,
                        timeout=60)

@@ -215,7 +215,7 @@ def test_cli_no_pad_refuses_uneven_members(background):
 def test_configure_cpu_makes_the_devices_it_says(devices, threads):
   """jaxnaf-sweep's CPU setup, in a fresh process: the host device count survives the
   threading flags (a bare token in XLA_FLAGS once ended XLA's parse before it)."""
-  code = (f"from jaxnaf import sweep_cli; n = sweep_cli.configure_cpu({devices!r}, "
+  code = (f"from jaxnaf.cli import sweep; n = sweep.configure_cpu({devices!r}, "
           f"{threads!r}); import jax; print(n, len(jax.devices()))")
   env = _env()
   env.pop("XLA_FLAGS", None)
