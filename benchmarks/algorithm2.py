@@ -2,10 +2,18 @@
 one core: the true model on reacher3_single with iLQG (Table 2's imr+ilqg-1) and the
 fitted model on gripper_single (Figure 2c, l = 5). For each, `jaxnaf.cli.bench.model_based_parts`
 (every part jitted alone at the run's shapes) and the full training step: its first
-compile and env-steps/s over whole chunks after the first refit.
+compile and env-steps/s over whole chunks after the first refit (the median of five).
 
 "before" is the step as it was: the true model's Jacobians by jax.jacfwd through MJX;
-"after" is the default now (central differences, one batched simulator call). Each variant runs in its own process, one after the other.
+"after" is the default now (central differences, one batched simulator call). The two
+differ in the refit's linearisation alone, so their per-step figures match and "after"
+shows in the compile. Each variant runs in its own process, one after the other.
+
+Wall and process CPU time are both recorded, for the parts and for the step: on a shared
+core the wall time grows with the load and the CPU time barely does, so compare the
+step's cpu_ms_per_env_step with the parts' sum_per_env_step_cpu_ms (what the step costs
+beyond its parts), and report env-steps/s only from a run whose chunk_s is close to its
+chunk_cpu_s (an idle core). The JSON records the taskset, nice and load it ran under.
 Writes benchmarks/results/cpu_algorithm2.json.
 
     taskset -c 0 python benchmarks/algorithm2.py [--parts-only] [--cases true,fitted]
@@ -14,6 +22,8 @@ Writes benchmarks/results/cpu_algorithm2.json.
 import argparse
 import json
 import os
+import shlex
+import statistics
 import subprocess
 import sys
 import time
@@ -39,9 +49,11 @@ def build(case: str, variant: str):
   return cfg, {variant: (model_based.MODELS[cfg.model](cfg, task), task)}
 
 
-def full_step(cfg, chunks: int = 2) -> dict:
+def full_step(cfg, chunks: int = 5) -> dict:
   """The training step's first compile and env-steps/s over `chunks` chunks timed after the
-  first refit (so each imagines and, with iLQG, acts on a plan)."""
+  first refit (so each imagines and, with iLQG, acts on a plan): by the median chunk's
+  wall time, and by its process CPU time, which a loaded core inflates far less (XLA runs
+  single-threaded here; wall / cpu near 1 means the core was the process's own)."""
   import jax
 
   from jaxnaf.config import HParams
@@ -58,15 +70,19 @@ def full_step(cfg, chunks: int = 2) -> dict:
     state, _ = step(state)
   jax.block_until_ready(state)
   warm_s = time.perf_counter() - t0
-  laps = []
+  laps, cpu = [], []
   for _ in range(chunks):
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     state, m = step(state)
     jax.block_until_ready(m)
     laps.append(time.perf_counter() - t0)
-  lap = sorted(laps)[len(laps) // 2]
+    cpu.append(time.process_time() - c0)
+  lap, lap_cpu = statistics.median(laps), statistics.median(cpu)
+  n = tr.steps_per_chunk
   return {"compile_s": compile_s, "warm_chunks": warm, "warm_s": warm_s, "chunk_s": laps,
-          "env_steps_per_s": tr.steps_per_chunk / lap, "refits": int(state.mb.refits),
+          "chunk_cpu_s": cpu, "env_steps_per_s": n / lap, "best_env_steps_per_s": n / min(laps),
+          "env_steps_per_cpu_s": n / lap_cpu, "ms_per_env_step": 1e3 * lap / n,
+          "cpu_ms_per_env_step": 1e3 * lap_cpu / n, "refits": int(state.mb.refits),
           "imagined": int(state.mb.imagined)}
 
 
@@ -79,11 +95,23 @@ def worker(case: str, variant: str, parts_only: bool) -> dict:
   from jaxnaf.cli import bench
 
   cfg, variants = build(case, variant)
+  # The core XLA runs on: configure_threads pins to the idlest of those allowed.
+  out = {"affinity": sorted(os.sched_getaffinity(0)), "nice": os.nice(0)}
   with jax.numpy_rank_promotion("allow"):
-    out = {"parts": bench.model_based_parts(cfg, variants)[variant]}
+    out["parts"] = bench.model_based_parts(cfg, variants)[variant]
     if not parts_only:
       out["full_step"] = full_step(cfg)
   return out
+
+
+def command() -> str:
+  """This run's command line as it was started: the taskset and nice it ran under, read
+  back from the process (each worker records the core it was pinned to)."""
+  cores = sorted(os.sched_getaffinity(0))
+  prefix = "" if len(cores) == os.cpu_count() else f"taskset -c {','.join(map(str, cores))} "
+  niceness = os.nice(0)
+  prefix += f"nice -n {niceness} " if niceness else ""
+  return prefix + "python benchmarks/algorithm2.py " + shlex.join(sys.argv[1:])
 
 
 def main() -> int:
@@ -106,9 +134,9 @@ def main() -> int:
       print(f"algorithm2: error: --cases: unknown case {c!r} (expected {', '.join(CASES)})",
             file=sys.stderr)
       return 2
-  report = {"command": "taskset -c 0 python benchmarks/algorithm2.py " + " ".join(sys.argv[1:]),
-            "machine": bench.machine(threads="1, pinned by taskset"),
-            "affinity": sorted(os.sched_getaffinity(0)), "results": {}}
+  report = {"command": command(), "machine": bench.machine(threads="1, pinned"),
+            "affinity": sorted(os.sched_getaffinity(0)), "load_avg": os.getloadavg(),
+            "results": {}}
   for case in cases:
     env, fields = CASES[case]
     report["results"][case] = {"env": env, "config": fields}
@@ -125,14 +153,17 @@ def main() -> int:
       res["wall_s"] = time.perf_counter() - t0
       report["results"][case][variant] = res
       fs = res.get("full_step", {})
-      print(f"{case} {variant}: parts sum {res['parts']['sum_per_env_step_ms']:.1f} ms/env step, "
-            f"parts compile {res['parts']['compile_sum_s']:.0f} s"
-            + (f"; full step compile {fs['compile_s']:.0f} s, {fs['env_steps_per_s']:.2f} "
+      print(f"{case} {variant}: parts sum {res['parts']['sum_per_env_step_ms']:.1f} ms/env step "
+            f"({res['parts']['sum_per_env_step_cpu_ms']:.1f} cpu), parts compile "
+            f"{res['parts']['compile_sum_s']:.0f} s"
+            + (f"; full step compile {fs['compile_s']:.0f} s, {fs['ms_per_env_step']:.1f} ms/env "
+               f"step ({fs['cpu_ms_per_env_step']:.1f} cpu), {fs['env_steps_per_s']:.2f} "
                "env-steps/s" if fs else ""), flush=True)
     r = report["results"][case]
     if "full_step" in r["after"]:
-      r["speedup"] = r["after"]["full_step"]["env_steps_per_s"] / r["before"]["full_step"][
-          "env_steps_per_s"]
+      a, b = r["after"]["full_step"], r["before"]["full_step"]
+      r["speedup"] = a["env_steps_per_s"] / b["env_steps_per_s"]
+      r["speedup_cpu"] = a["env_steps_per_cpu_s"] / b["env_steps_per_cpu_s"]
     bench.write_report(args.out, report)
   return 0
 

@@ -23,6 +23,10 @@ def test_parts_are_weighed_by_how_often_a_run_pays_them():
   for name, p in parts.items():
     assert p["call_ms"] > 0 and p["compile_s"] >= 0
     assert p["per_env_step_ms"] == pytest.approx(p["call_ms"] * every[name])
+    assert p["call_cpu_ms"] > 0
+    assert p["per_env_step_cpu_ms"] == pytest.approx(p["call_cpu_ms"] * every[name])
   assert out["sum_per_env_step_ms"] == pytest.approx(
       sum(p["per_env_step_ms"] for p in parts.values()))
+  assert out["sum_per_env_step_cpu_ms"] == pytest.approx(
+      sum(p["per_env_step_cpu_ms"] for p in parts.values()))
   assert out["parts_bound_env_steps_per_s"] == pytest.approx(1e3 / out["sum_per_env_step_ms"])

@@ -465,7 +465,10 @@ def _sweep_main(args, argv) -> int:
 def model_based_parts(cfg, variants: dict, repeats: int = 5) -> dict:
   """Algorithm 2's step in parts, each a jitted function at the run's shapes, timed side by
   side in this process for each variant: {name: {part: {compile_s, call_ms,
-  per_env_step_ms}}, plus the sum per env step and the env-steps/s it bounds}.
+  per_env_step_ms, call_cpu_ms, per_env_step_cpu_ms}}, plus the sums per env step and the
+  env-steps/s the wall sum bounds}. The cpu figures are the process's CPU time per call
+  (single-threaded XLA): on a shared core they stay near the idle wall time while the
+  wall time grows with the load, so compare them with `full_step`'s cpu figures.
 
   variants: {name: (Model, task)}, the same model kind built different ways (e.g. the
   true model's Jacobians by jacfwd or by differences). B and B_old are n episodes of
@@ -495,15 +498,17 @@ def model_based_parts(cfg, variants: dict, repeats: int = 5) -> dict:
   ls = jax.jit(tr.init)(jax.random.PRNGKey(0), hp).learner
 
   def timed(fn, *a):
+    """(first call's seconds, median wall seconds, median process CPU seconds of a call)."""
     t0 = time.perf_counter()
     jax.block_until_ready(fn(*a))
     first = time.perf_counter() - t0
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
-      t0 = time.perf_counter()
+      t0, c0 = time.perf_counter(), time.process_time()
       jax.block_until_ready(fn(*a))
       times.append(time.perf_counter() - t0)
-    return first, float(np.median(times))
+      cpu.append(time.process_time() - c0)
+    return first, float(np.median(times)), float(np.median(cpu))
 
   def episode(key):
     def f(s, k):
@@ -526,9 +531,10 @@ def model_based_parts(cfg, variants: dict, repeats: int = 5) -> dict:
     parts = {}
 
     def put(part, fn, *a):
-      first, call = timed(jax.jit(fn), *a)
+      first, call, cpu = timed(jax.jit(fn), *a)
       parts[part] = {"compile_s": first - call, "call_ms": 1e3 * call,
-                     "per_env_step_ms": 1e3 * call * per[part]}
+                     "per_env_step_ms": 1e3 * call * per[part], "call_cpu_ms": 1e3 * cpu,
+                     "per_env_step_cpu_ms": 1e3 * cpu * per[part]}
       print(f"  {name} {part}: compile {first - call:.1f} s, call {1e3 * call:.2f} ms",
             file=sys.stderr, flush=True)
 
@@ -557,6 +563,8 @@ def model_based_parts(cfg, variants: dict, repeats: int = 5) -> dict:
     total = sum(p["per_env_step_ms"] for p in parts.values())
     out[name] = {"parts": parts, "sum_per_env_step_ms": total,
                  "parts_bound_env_steps_per_s": 1e3 / total,
+                 "sum_per_env_step_cpu_ms": sum(p["per_env_step_cpu_ms"]
+                                                for p in parts.values()),
                  "compile_sum_s": sum(p["compile_s"] for p in parts.values())}
   return out
 
