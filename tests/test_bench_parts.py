@@ -18,8 +18,9 @@ def test_parts_are_weighed_by_how_often_a_run_pays_them():
   parts = out["parts"]
   assert set(parts) == {"env_step", "imagine", "refit", "linear", "ilqg", "updates_I",
                         "updates_Il"}
-  every = {"env_step": 1, "imagine": 1 / 4, "refit": 1 / 20, "linear": 1 / 20, "ilqg": 1 / 20,
-           "updates_I": 1, "updates_Il": 1}  # m = 4, n T = 2 x 10
+  # T = 10 (env_step times a scan of T steps), m = 4, n T = 2 x 10
+  every = {"env_step": 1 / 10, "imagine": 1 / 4, "refit": 1 / 20, "linear": 1 / 20,
+           "ilqg": 1 / 20, "updates_I": 1, "updates_Il": 1}
   for name, p in parts.items():
     assert p["call_ms"] > 0 and p["compile_s"] >= 0
     assert p["per_env_step_ms"] == pytest.approx(p["call_ms"] * every[name])

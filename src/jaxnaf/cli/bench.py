@@ -474,11 +474,11 @@ def model_based_parts(cfg, variants: dict, repeats: int = 5) -> dict:
   true model's Jacobians by jacfwd or by differences). B and B_old are n episodes of
   uniform random actions in the real env; R_f holds 1,000 zero transitions (an update's
   cost does not depend on the values). Parts and how often a run pays them:
-  env_step (the real env step, every env step); imagine (one round of m rollouts of l
-  steps, every m env steps); refit (M <- fit(B)), linear (M's linear form: the Jacobians
-  for iLQG) and ilqg (one iLQG step on it), each every n episodes; updates_I (I updates
-  from R) and updates_Il (I * l from R_f), every env step. The step's other work (the
-  scan, stores, conds) is not in the sum.
+  env_step (a scan of T real env steps, each step's share; every env step); imagine (one
+  round of m rollouts of l steps, every m env steps); refit (M <- fit(B)), linear (M's
+  linear form: the Jacobians for iLQG) and ilqg (one iLQG step on it), each every n
+  episodes; updates_I (I updates from R) and updates_Il (I * l from R_f), every env step.
+  The step's other work (the scan, stores, conds) is not in the sum.
   """
   import jax
   import jax.numpy as jnp
@@ -523,7 +523,7 @@ def model_based_parts(cfg, variants: dict, repeats: int = 5) -> dict:
   zero = replay.zero_transition(task.obs_size, du)
   buf = replay.add_batch(replay.init(1000, zero),
                          jax.tree.map(lambda a: jnp.broadcast_to(a, (1000,) + a.shape), zero))
-  per = {"env_step": 1.0, "imagine": 1.0 / m, "refit": 1.0 / (n * T), "linear": 1.0 / (n * T),
+  per = {"env_step": 1.0 / T, "imagine": 1.0 / m, "refit": 1.0 / (n * T), "linear": 1.0 / (n * T),
          "ilqg": 1.0 / (n * T), "updates_I": 1.0, "updates_Il": 1.0}
   env_state = task.reset(jax.random.PRNGKey(2))
   out = {}
@@ -538,7 +538,11 @@ def model_based_parts(cfg, variants: dict, repeats: int = 5) -> dict:
       print(f"  {name} {part}: compile {first - call:.1f} s, call {1e3 * call:.2f} ms",
             file=sys.stderr, flush=True)
 
-    put("env_step", lambda s: vtask.step(s, vtask.to_env(jnp.zeros(du))), env_state)
+    # A scan of T steps: one jitted call per step would time its dispatch (~0.7 ms), not
+    # the step (0.03 ms on reacher3_single).
+    put("env_step", lambda s: jax.lax.scan(
+        lambda s, _: (vtask.step(s, vtask.to_env(jnp.zeros(du))), None), s, None,
+        length=T)[0], env_state)
     dyn = jax.jit(lambda k: model.refit(model.init(k), k, b, b))(jax.random.PRNGKey(3))
     put("refit", lambda k: model.refit(model.init(k), k, b, b), jax.random.PRNGKey(3))
 
