@@ -38,9 +38,9 @@ def measure(case: str, rounds: int) -> dict:
   import jax
   import jax.numpy as jnp
 
-  from jaxnaf import trainer
+  from jaxnaf.algos.learner import minibatch_updates
   from jaxnaf.config import HParams, TrainConfig
-  from jaxnaf.learner import minibatch_updates
+  from jaxnaf.training import trainer
 
   env, fields = CASES[case]
   cfg = TrainConfig(env=env, **fields).validate()
@@ -95,7 +95,7 @@ def main() -> int:
   if args.rounds < 1:
     print("step_vs_parts: error: --rounds: must be >= 1", file=sys.stderr)
     return 2
-  from jaxnaf import bench, runtime
+  from jaxnaf.infra import machine, runtime
 
   cores = sorted(os.sched_getaffinity(0))
   runtime.configure_threads("1")
@@ -103,10 +103,10 @@ def main() -> int:
 
   with jax.numpy_rank_promotion("allow"):
     res = measure(args.case, args.rounds)
-  res.update(machine=bench.machine(threads="1, pinned"), affinity=cores,
+  res.update(machine=machine.machine(threads="1, pinned"), affinity=cores,
              pinned=sorted(os.sched_getaffinity(0)), nice=os.nice(0),
              load_avg=os.getloadavg())
-  bench.write_report(args.out, res)
+  machine.write_report(args.out, res)
   return 0
 
 
