@@ -101,6 +101,7 @@ def worker(case: str, variant: str, parts_only: bool) -> dict:
     out["parts"] = bench.model_based_parts(cfg, variants)[variant]
     if not parts_only:
       out["full_step"] = full_step(cfg)
+  out["load_avg_after"] = os.getloadavg()  # the machine's 1/5/15-min load as it ended
   return out
 
 
