@@ -22,6 +22,7 @@ BACKENDS = ("mjx", "generalized", "positional", "spring")
 MODELS = ("none", "fitted", "true", "nn")
 PRIORS = ("pooled", "gmm")
 PRECISIONS = ("f32", "bf16")
+ADAM_MOMENTS = ("f32", "bf16")
 # A run's test episodes draw from PRNGKey(seed + EVAL_KEY_OFFSET), a stream its training
 # never touches. Seeds are int32 (x64 off): a larger one would alias a smaller seed's run.
 EVAL_KEY_OFFSET = 1_000_003
@@ -69,6 +70,9 @@ class TrainConfig:
   # The Q nets' (DDPG: actor's and critic's) hidden-layer matmul inputs: f32, or bf16 with
   # f32 accumulation (networks.dense); parameters, Adam, targets, heads, loss stay f32.
   precision: str = "f32"
+  # Storage of the Q nets' (DDPG: actor's and critic's) Adam moments m, v: f32, or bf16
+  # written with stochastic rounding (learner.guarded_adam); the step is computed in f32.
+  adam_moments: str = "f32"
   # Model-based acceleration (Algorithm 2): imagination rollouts under a model.
   model: str = "none"  # none | fitted (time-varying linear) | true (simulator) | nn
   rollout_length: int = 10  # l: steps per imagination rollout
@@ -107,6 +111,9 @@ class TrainConfig:
       bad("algo", f"unknown algorithm {self.algo!r}; valid: {', '.join(ALGOS)}")
     if self.precision not in PRECISIONS:
       bad("precision", f"unknown precision {self.precision!r}; valid: {', '.join(PRECISIONS)}")
+    if self.adam_moments not in ADAM_MOMENTS:
+      bad("adam_moments", f"unknown dtype {self.adam_moments!r}; valid: "
+          f"{', '.join(ADAM_MOMENTS)}")
     if self.exploration not in EXPLORATIONS:
       bad("exploration",
           f"unknown exploration {self.exploration!r}; valid: {', '.join(EXPLORATIONS)}")
@@ -232,6 +239,13 @@ class TrainConfig:
     import jax.numpy as jnp
 
     return jnp.bfloat16 if self.precision == "bf16" else None
+
+  @property
+  def moments_dtype(self):
+    """The Adam moments' storage dtype: jnp.float32 or jnp.bfloat16."""
+    import jax.numpy as jnp
+
+    return jnp.bfloat16 if self.adam_moments == "bf16" else jnp.float32
 
   @property
   def chunk_episodes(self) -> int:

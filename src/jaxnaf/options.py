@@ -20,6 +20,7 @@ import textwrap
 from typing import NamedTuple
 
 from jaxnaf.config import (
+  ADAM_MOMENTS,
   ALGOS,
   BACKENDS,
   EXPLORATIONS,
@@ -88,6 +89,10 @@ OPTIONS: dict[str, Option] = {
                         "accumulation (parameters, Adam, targets, the V / mu / L heads and "
                         "the loss stay f32; dynamics models and iLQG are f32 either way)",
                         PRECISIONS),
+    "adam_moments": Option("storage of the nets' Adam moments m, v: f32, or bf16 written "
+                           "with stochastic rounding (the step itself is computed in f32; "
+                           "Adam's pass over the weights, a GPU sweep's largest kernel, "
+                           "then moves 28 bytes per weight instead of 36)", ADAM_MOMENTS),
     "l_diag_bound": Option("NAF: bound on L's diagonal pre-activation before exp"),
     "model": Option("model-based acceleration (Algorithm 2): imagination rollouts under the "
                     "fitted time-varying linear-Gaussian model, the true simulator, or a "
@@ -272,9 +277,9 @@ GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
                          "episodes_per_chunk", "num_envs", "eval_every", "eval_episodes",
                          "seed")),
     ("algorithm", ("algo", "hidden", "batch_norm", "shared_trunk", "obs_norm", "twin_q",
-                   "alpha", "precision", "l_diag_bound", "buffer_capacity", "batch_size",
-                   "updates_per_step", "min_replay", "lr", "actor_lr", "tau", "gamma",
-                   "weight_decay", "mu_reg")),
+                   "alpha", "precision", "adam_moments", "l_diag_bound", "buffer_capacity",
+                   "batch_size", "updates_per_step", "min_replay", "lr", "actor_lr", "tau",
+                   "gamma", "weight_decay", "mu_reg")),
     ("exploration", ("exploration", "noise_scale", "noise_spread", "ou_theta", "ou_sigma",
                      "pinv_start_step", "pinv_temperature")),
     ("model-based acceleration (Algorithm 2)", (

@@ -52,7 +52,7 @@ def make(cfg, task) -> Learner:
       stats = {"actor": first_net(stats["actor"], True), "critic": stats["critic"]} if bn else {}
     else:
       params, stats = one(key)
-    opt_state = {"actor": adam_init(params["actor"]), "critic": adam_init(params["critic"])}
+    opt_state = {n: adam_init(params[n], cfg.moments_dtype) for n in ("actor", "critic")}
     return LearnerState(params, stats, copy(params), copy(stats), opt_state,
                         jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 

@@ -54,9 +54,31 @@ class AdamState(NamedTuple):
   nu: Any  # second moments, like params
 
 
-def adam_init(params) -> AdamState:
-  zeros = jax.tree.map(jnp.zeros_like, params)
-  return AdamState(jnp.zeros((), jnp.int32), zeros, jax.tree.map(jnp.zeros_like, params))
+def adam_init(params, dtype=None) -> AdamState:
+  """Zero moments, like params or (dtype: jnp.bfloat16, --adam-moments) stored in dtype."""
+  zeros = lambda p: jnp.zeros_like(p, dtype)  # noqa: E731
+  return AdamState(jnp.zeros((), jnp.int32), jax.tree.map(zeros, params),
+                   jax.tree.map(zeros, params))
+
+
+def _hash32(x: jax.Array) -> jax.Array:
+  """An integer mix of uint32 (lowbias32): counter-based dither bits, no PRNG state."""
+  x = x ^ (x >> 16)
+  x = x * jnp.uint32(0x7FEB352D)
+  x = x ^ (x >> 15)
+  x = x * jnp.uint32(0x846CA68B)
+  return x ^ (x >> 16)
+
+
+def to_bf16_stochastic(x: jax.Array, bits: jax.Array) -> jax.Array:
+  """f32 x -> bf16, rounded up with probability (the dropped 16 bits) / 2^16: unbiased,
+  E[result] = x. bits: uint32 like x, its low 16 bits uniform. Round-to-nearest would
+  freeze Adam's v, whose step (1 - b2) (g^2 - v) is below half a bf16 ulp of v (2^-9)
+  unless g^2 > ~3 v: v could then only ratchet up. Exact for a bf16 value (a skipped
+  update keeps its moments bit for bit)."""
+  u = jax.lax.bitcast_convert_type(x, jnp.uint32)
+  u = (u + (bits & jnp.uint32(0xFFFF))) & jnp.uint32(0xFFFF0000)
+  return jax.lax.bitcast_convert_type(u, jnp.float32).astype(jnp.bfloat16)
 
 
 def guarded_adam(grads, opt: AdamState, params, target, lr, tau, ok,
@@ -67,7 +89,10 @@ def guarded_adam(grads, opt: AdamState, params, target, lr, tau, ok,
   fused elementwise pass reading (p, g, m, v, p') and writing (p, m, v, p'): at NAF's
   sizes the separate optax / soft-update / select passes cost more than the matmuls
   (measured: the guarded optax version ran 749 updates/s, this one ~1,000).
-  Returns (params, AdamState, target).
+  Moments stored in bf16 (`adam_init(params, jnp.bfloat16)`) are read into f32, the step
+  is computed in f32 from the unrounded new moments, and they are written back with
+  stochastic rounding, its dither a hash of (element, leaf, step count): 28 bytes a
+  weight move instead of 36. Returns (params, AdamState, target).
   """
   count = opt.count + ok.astype(jnp.int32)
   c = jnp.maximum(count, 1).astype(jnp.float32)
@@ -76,18 +101,24 @@ def guarded_adam(grads, opt: AdamState, params, target, lr, tau, ok,
 
   # A skip is a zero step, not a select of old vs new state: with okf = 0 every leaf keeps
   # its value bit for bit, and each state leaf is updated in place by one fused pass.
-  def leaf(p, g, m, v, t):
+  def leaf(i, p, g, m, v, t):
+    stored = m.dtype
+    m, v = m.astype(jnp.float32), v.astype(jnp.float32)  # no-ops for f32 moments
     g = jnp.where(ok, g, 0.0)  # NaN * 0 would still be NaN
     m_new = m + okf * (1.0 - b1) * (g - m)
     v_new = v + okf * (1.0 - b2) * (g * g - v)
     p_new = p - okf * lr * (m_new / bc1) / (jnp.sqrt(v_new / bc2) + eps)
     t_new = t + okf * tau * (p_new - t)
+    if stored == jnp.bfloat16:
+      seed = _hash32(count.astype(jnp.uint32) * jnp.uint32(0x9E3779B9) + jnp.uint32(i))
+      bits = _hash32(jax.lax.iota(jnp.uint32, p.size).reshape(p.shape) ^ seed)
+      m_new, v_new = to_bf16_stochastic(m_new, bits), to_bf16_stochastic(v_new, bits >> 16)
     return p_new, m_new, v_new, t_new
 
   flat, treedef = jax.tree.flatten(params)
-  out = [leaf(*a) for a in zip(flat, treedef.flatten_up_to(grads),
-                               treedef.flatten_up_to(opt.mu), treedef.flatten_up_to(opt.nu),
-                               treedef.flatten_up_to(target))]
+  out = [leaf(i, *a) for i, a in enumerate(zip(
+      flat, treedef.flatten_up_to(grads), treedef.flatten_up_to(opt.mu),
+      treedef.flatten_up_to(opt.nu), treedef.flatten_up_to(target)))]
   p, m, v, t = (treedef.unflatten([o[i] for o in out]) for i in range(4))
   return p, AdamState(count, m, v), t
 

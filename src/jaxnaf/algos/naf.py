@@ -83,7 +83,8 @@ def make(cfg, task) -> Learner:
       return networks.naf_init(k, task.obs_size, task.action_size, cfg.hidden, bn,
                                cfg.shared_trunk)
     params, stats = jax.vmap(one)(jax.random.split(key)) if cfg.twin_q else one(key)
-    return LearnerState(params, stats, copy(params), copy(stats), adam_init(params),
+    return LearnerState(params, stats, copy(params), copy(stats),
+                        adam_init(params, cfg.moments_dtype),
                         jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 
   def q_fn(params, stats, x, u, train=False):
