@@ -13,10 +13,31 @@ member; ant by default), one process:
   count per env step (many small kernels are launch-bound) and the top kernels by time;
 - the compiled step's memory (XLA's memory_analysis) and FLOPs (cost_analysis).
 
-Writes one JSON (the summary only; the trace folder is removed). On a GPU machine:
+- the compiled step's optimized HLO, counted (`hlo_summary`): the kernels it launches per
+  env step (fusions by kind, custom calls by target, copies, ...; a while loop's body
+  counted times its trip count) and the bytes those kernels read and write. It is the
+  one count a CPU gives too: XLA:CPU fuses differently (and runs threefry as loops), but
+  the program's structure, and what a change does to it, shows the same way.
+
+`--variants` measures several settings side by side in one process, on one device, each
+size with every variant before the next size: `f32` (the default program), `moments-bf16`
+(--adam-moments bf16), `decay-in-adam` (--decay-in-adam), `matmul-bf16` (--precision
+bf16), or several joined by `+`. Each
+(size, variant) is checked against the device's memory first (memory.check_sweep; set
+JAXNAF_MEMORY_LIMIT to force a limit) and refused in one line if it does not fit.
+
+Writes one JSON (the summary only; the trace folder is removed), after every (size,
+variant). On a GPU machine:
 
     python benchmarks/sweep_profile.py --sizes 64,256,1024 \
         --out benchmarks/results/gpu_ant_sweep_profile.json
+    python benchmarks/sweep_profile.py --sizes 64,256 --no-parts \
+        --variants f32,moments-bf16,moments-bf16+matmul-bf16 --out ...
+
+and its smallest form, anywhere (seconds, not a measurement):
+
+    python benchmarks/sweep_profile.py --env lqr --horizon 10 --buffer 1000 --sizes 2 \
+        --repeats 1 --no-parts --no-trace --variants f32,moments-bf16
 
 Results (benchmarks/results/): gpu_ant_sweep_profile.json (H100, f32, with the analysis:
 the per-update Adam pass runs at HBM bandwidth), gpu_ant_sweep_profile_bf16.json (H200,
@@ -95,7 +116,136 @@ def trace_summary(trace_dir: str, env_steps: int) -> dict:
   }
 
 
-def measure(args, n: int) -> dict:
+# --variants: each token's TrainConfig fields; a variant joins tokens with '+'.
+VARIANT_FIELDS = {"f32": {}, "moments-bf16": {"adam_moments": "bf16"},
+                  "decay-in-adam": {"decay_in_adam": True}, "matmul-bf16": {"precision": "bf16"}}
+
+
+def variant_fields(name: str) -> dict:
+  """'moments-bf16+matmul-bf16' -> {'adam_moments': 'bf16', 'precision': 'bf16'}."""
+  out = {}
+  for tok in name.split("+"):
+    if tok not in VARIANT_FIELDS:
+      raise SystemExit(f"sweep_profile: --variants: unknown variant {tok!r} in {name!r}; "
+                       f"valid: {', '.join(VARIANT_FIELDS)} (joined by '+')")
+    out.update(VARIANT_FIELDS[tok])
+  return out
+
+
+# --- the optimized HLO, counted -----------------------------------------------------------
+
+# Instructions that launch nothing: bookkeeping, and control flow (counted through).
+FREE_OPS = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "after-all",
+            "partition-id", "replica-id", "opt-barrier", "add-dependency"}
+_BYTES = {"pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "f16": 2, "bf16": 2, "s32": 4,
+          "u32": 4, "f32": 4, "s64": 8, "u64": 8, "f64": 8, "c64": 8, "c128": 16}
+_ARRAY = re.compile(r"\b(" + "|".join(_BYTES) + r")\[([0-9,]*)\]")
+
+
+def _type_bytes(text: str) -> int:
+  total = 0
+  for dt, dims in _ARRAY.findall(text):
+    n = 1
+    for d in filter(None, dims.split(",")):
+      n *= int(d)
+    total += n * _BYTES[dt]
+  return total
+
+
+def _parse_instr(line: str):
+  """'%x = TYPE opcode(operands), attrs' -> (name, type text, opcode, operand names)."""
+  name, rhs = line.split(" = ", 1)
+  if rhs.startswith("("):  # a tuple type
+    depth = 0
+    for i, c in enumerate(rhs):
+      depth += (c == "(") - (c == ")")
+      if depth == 0:
+        typ, rest = rhs[:i + 1], rhs[i + 1:].lstrip()
+        break
+  else:
+    typ, rest = rhs.split(" ", 1)
+  op, args = rest.split("(", 1)
+  depth, end = 1, 0
+  for end, c in enumerate(args):
+    depth += (c == "(") - (c == ")")
+    if depth == 0:
+      break
+  operands = re.findall(r"%([\w.\-]+)", args[:end])
+  return name.replace("ROOT ", "").strip().lstrip("%"), typ, op, operands
+
+
+def hlo_summary(text: str, env_steps: int) -> dict:
+  """What a compiled program's optimized HLO (`compiled.as_text()`) runs per env step:
+  kernels (every instruction outside fusion bodies that is not bookkeeping; a while's
+  body and condition times its known trip count, a conditional's largest branch) by kind,
+  and the bytes they read (operands) and write (results)."""
+  comps, entry, cur = {}, None, None
+  for line in text.splitlines():
+    if line and not line.startswith((" ", "HloModule", "}")) and line.rstrip().endswith("{"):
+      words = line.split()
+      name = (words[1] if words[0] == "ENTRY" else words[0]).lstrip("%")
+      cur = comps.setdefault(name, [])
+      entry = name if words[0] == "ENTRY" else entry
+    elif line.startswith("}"):
+      cur = None
+    elif cur is not None and " = " in line:
+      cur.append(line.strip())
+  memo = {}
+
+  def walk(name):
+    if name in memo:
+      return memo[name]
+    kinds, nbytes = collections.Counter(), collections.Counter()
+    instrs = [_parse_instr(line) + (line,) for line in comps[name]]
+    types = {i[0]: i[1] for i in instrs}
+    for iname, typ, op, operands, line in instrs:
+      if op == "while":
+        trip = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
+        k = int(trip.group(1)) if trip else 1
+        for sub in (re.search(r"body=%?([\w.\-]+)", line).group(1),
+                    re.search(r"condition=%?([\w.\-]+)", line).group(1)):
+          sk, sb = walk(sub)
+          kinds.update({a: k * b for a, b in sk.items()})
+          nbytes.update({a: k * b for a, b in sb.items()})
+      elif op == "conditional":
+        names = re.findall(r"(?:branch_computations=\{|true_computation=|false_computation=)"
+                           r"([^}]+?)(?:\}|,\s*\w+=|$)", line)
+        subs = [walk(b.strip().lstrip("%")) for s in names for b in s.split(",")]
+        if subs:
+          sk, sb = max(subs, key=lambda kb: sum(kb[0].values()))
+          kinds.update(sk)
+          nbytes.update(sb)
+      elif op == "call":
+        sk, sb = walk(re.search(r"to_apply=%?([\w.\-]+)", line).group(1))
+        kinds.update(sk)
+        nbytes.update(sb)
+      elif op not in FREE_OPS:
+        kind = op
+        if op == "fusion":
+          kind = "fusion:" + re.search(r"kind=(k\w+)", line).group(1)
+        elif op == "custom-call":
+          kind = "custom-call:" + re.search(r'custom_call_target="([^"]*)"', line).group(1)
+        kinds[kind] += 1
+        nbytes["written"] += _type_bytes(typ)
+        nbytes["read"] += sum(_type_bytes(types.get(o, "")) for o in operands)
+        if op == "copy":
+          nbytes["copied"] += _type_bytes(typ)
+    memo[name] = (kinds, nbytes)
+    return memo[name]
+
+  kinds, nbytes = walk(entry)
+  per = lambda c: {k: v / env_steps for k, v in c.most_common()}  # noqa: E731
+  group = collections.Counter()
+  for k, v in kinds.items():
+    group["fusions" if k.startswith("fusion") else "custom_calls"
+          if k.startswith("custom-call") else "copies" if k == "copy" else "other"] += v
+  return {"kernels_per_env_step": sum(kinds.values()) / env_steps,
+          "groups_per_env_step": per(group), "kinds_per_env_step": per(kinds),
+          "mb_per_env_step": {k: v / env_steps / 1e6 for k, v in nbytes.items()},
+          "computations": len(comps)}
+
+
+def measure(args, n: int, variant: str = "f32") -> dict:
   import jax
   import numpy as np
 
@@ -103,23 +253,33 @@ def measure(args, n: int) -> dict:
   from jaxnaf.config import HParams, TrainConfig
   from jaxnaf.training import memory, sweep, trainer
 
+  fields = {"precision": args.precision, **variant_fields(variant)}
   cfg = TrainConfig(env=args.env, algo="naf", horizon=args.horizon,
                     buffer_capacity=args.buffer, batch_size=64, updates_per_step=5,
-                    precision=args.precision).validate()
+                    **fields).validate()
   tr = trainer.make(cfg)
   m = sweep.members([HParams()], range(n))
   sw = sweep.make(tr, m, member_batch="all")
-  out = {"members": n, "precision": args.precision, "device": str(jax.devices()[0]),
+  out = {"members": n, "variant": variant, "precision": cfg.precision,
+         "adam_moments": cfg.adam_moments, "device": str(jax.devices()[0]),
          "device_kind": jax.devices()[0].device_kind}
+  # The state's bytes first (nothing compiled or allocated), then the compiled step's.
+  check = lambda compiled: memory.check_sweep(  # noqa: E731
+      sw.need(compiled), n, sw.devices, cfg.buffer_capacity, cfg.batch_size,
+      what="sizes", capacity_flag="--buffer")
+  check(False)
   t0 = time.perf_counter()
   nd = sw.need(True)  # compiles the step from the shapes
   out["compile_s"] = time.perf_counter() - t0
+  check(True)
   lim = memory.limit()
   out["memory"] = {"state_gib": nd.state / 2**30, "replay_gib": nd.replay / 2**30,
                    "step_peak_gib": nd.step / 2**30,
                    "device_free_gib": lim.bytes / 2**30 if lim else None}
   state = sw.init()
   step = sw.compile(state)
+  T = tr.steps_per_chunk
+  out["hlo"] = hlo_summary(step.as_text(), T)
   cost = step.cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
   out["xla_gflop_per_chunk"] = float(cost.get("flops", float("nan"))) / 1e9
@@ -132,17 +292,19 @@ def measure(args, n: int) -> dict:
     jax.block_until_ready(met)
     times.append(time.perf_counter() - t0)
   chunk_s = float(np.median(times))
-  T = tr.steps_per_chunk
   out.update(chunk_s=chunk_s, vector_step_ms=1e3 * chunk_s / T,
              aggregate_env_steps_per_s=n * T / chunk_s,
              achieved_tflop_per_s=out["xla_gflop_per_chunk"] / chunk_s / 1e3)
 
-  tdir = tempfile.mkdtemp(prefix="sweep_trace_")
-  with jax.profiler.trace(tdir, create_perfetto_trace=True):
-    state, met = step(state)
-    jax.block_until_ready(met)
-  out["trace"] = trace_summary(tdir, T)
-  shutil.rmtree(tdir, ignore_errors=True)
+  if args.trace:
+    tdir = tempfile.mkdtemp(prefix="sweep_trace_")
+    with jax.profiler.trace(tdir, create_perfetto_trace=True):
+      state, met = step(state)
+      jax.block_until_ready(met)
+    out["trace"] = trace_summary(tdir, T)
+    shutil.rmtree(tdir, ignore_errors=True)
+  if not args.parts:
+    return out
 
   # The parts alone, vmapped over the same N members.
   task = tr.task
@@ -194,7 +356,8 @@ def write(args, argv, results) -> None:
       argv if argv is not None else sys.argv[1:]),
             "config": {"env": args.env, "horizon": args.horizon, "buffer": args.buffer,
                        "hidden": [200, 200], "batch_size": 64, "updates_per_step": 5,
-                       "num_envs_per_member": 1, "precision": args.precision},
+                       "num_envs_per_member": 1, "precision": args.precision,
+                       "variants": variants(args)},
             "results": results}
   os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
   with open(args.out + ".tmp", "w") as f:
@@ -211,23 +374,52 @@ def main(argv=None) -> int:
   p.add_argument("--buffer", type=int, default=100_000)
   p.add_argument("--precision", default="f32")
   p.add_argument("--repeats", type=int, default=2)
+  p.add_argument("--variants", default="",
+                 help="comma list of settings measured side by side: f32, moments-bf16, "
+                      "decay-in-adam, matmul-bf16, or several joined by '+' (default: "
+                      "--precision alone)")
+  p.add_argument("--parts", action=argparse.BooleanOptionalAction, default=True,
+                 help="also time the env step and the updates alone (two more compiles)")
+  p.add_argument("--trace", action=argparse.BooleanOptionalAction, default=True,
+                 help="profile one chunk (device kernels by time)")
   p.add_argument("--out", default="")
   args = p.parse_args(argv)
+  for v in variants(args):
+    variant_fields(v)  # a bad name is refused before anything compiles
+  from jaxnaf.runtime import UsageError
+
   results = []
   for n in [int(v) for v in args.sizes.split(",")]:
-    r = measure(args, n)
-    results.append(r)
-    print(json.dumps({k: v for k, v in r.items() if k != "trace"}), flush=True)
-    t = r["trace"]
-    print(f"N={n}: {r['aggregate_env_steps_per_s']:.0f} env-steps/s, vector step "
-          f"{r['vector_step_ms']:.2f} ms; env alone {r['parts']['env_step_ms']:.2f} ms, "
-          f"updates alone {r['parts']['updates_ms_per_env_step']:.2f} ms; "
-          f"{t.get('kernels_per_env_step', 0):.0f} kernels/env step; groups "
-          + ", ".join(f"{g} {v['share']:.0%}" for g, v in t.get("groups", {}).items()),
-          flush=True)
-    if args.out:  # after every size: a run cut short keeps the sizes done
-      write(args, argv, results)
+    for variant in variants(args):
+      try:
+        r = measure(args, n, variant)
+      except UsageError as e:  # does not fit: one line, and the next (size, variant)
+        print(f"sweep_profile: N={n} {variant}: {e}", file=sys.stderr, flush=True)
+        results.append({"members": n, "variant": variant, "refused": str(e)})
+        continue
+      results.append(r)
+      print(json.dumps({k: v for k, v in r.items() if k not in ("trace", "hlo")}), flush=True)
+      t, h = r.get("trace", {}), r["hlo"]
+      parts = (f"; env alone {r['parts']['env_step_ms']:.2f} ms, updates alone "
+               f"{r['parts']['updates_ms_per_env_step']:.2f} ms" if "parts" in r else "")
+      print(f"N={n} {variant}: {r['aggregate_env_steps_per_s']:.0f} env-steps/s, vector "
+            f"step {r['vector_step_ms']:.2f} ms{parts}; HLO per env step: "
+            f"{h['kernels_per_env_step']:.0f} kernels ("
+            + ", ".join(f"{g} {v:.0f}" for g, v in h["groups_per_env_step"].items())
+            + f"), {sum(h['mb_per_env_step'].get(k, 0) for k in ('read', 'written')):.1f} "
+            f"MB moved" + (f"; traced {t['kernels_per_env_step']:.0f} kernels/env step; "
+                           + ", ".join(f"{g} {v['share']:.0%}"
+                                       for g, v in t.get("groups", {}).items())
+                           if "kernels_per_env_step" in t else ""), flush=True)
+      if args.out:  # after every measurement: a run cut short keeps what it did
+        write(args, argv, results)
   return 0
+
+
+def variants(args) -> list[str]:
+  if args.variants:
+    return [v.strip() for v in args.variants.split(",") if v.strip()]
+  return ["matmul-bf16" if args.precision == "bf16" else "f32"]
 
 
 if __name__ == "__main__":

@@ -93,6 +93,11 @@ OPTIONS: dict[str, Option] = {
                            "with stochastic rounding (the step itself is computed in f32; "
                            "Adam's pass over the weights, a GPU sweep's largest kernel, "
                            "then moves 28 bytes per weight instead of 36)", ADAM_MOMENTS),
+    "decay_in_adam": Option("add the L2 penalty's gradient 2 weight_decay theta to the "
+                            "loss's gradient inside Adam's pass over the weights rather than "
+                            "by autodiff, which writes the whole gradient once more per "
+                            "update; the non-finite guard then checks the loss's gradient and "
+                            "the objective (penalty included), not their sum"),
     "l_diag_bound": Option("NAF: bound on L's diagonal pre-activation before exp"),
     "model": Option("model-based acceleration (Algorithm 2): imagination rollouts under the "
                     "fitted time-varying linear-Gaussian model, the true simulator, or a "
@@ -277,8 +282,8 @@ GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
                          "episodes_per_chunk", "num_envs", "eval_every", "eval_episodes",
                          "seed")),
     ("algorithm", ("algo", "hidden", "batch_norm", "shared_trunk", "obs_norm", "twin_q",
-                   "alpha", "precision", "adam_moments", "l_diag_bound", "buffer_capacity",
-                   "batch_size", "updates_per_step", "min_replay", "lr", "actor_lr", "tau",
+                   "alpha", "precision", "adam_moments", "decay_in_adam", "l_diag_bound",
+                   "buffer_capacity", "batch_size", "updates_per_step", "min_replay", "lr", "actor_lr", "tau",
                    "gamma", "weight_decay", "mu_reg")),
     ("exploration", ("exploration", "noise_scale", "noise_spread", "ou_theta", "ou_sigma",
                      "pinv_start_step", "pinv_temperature")),

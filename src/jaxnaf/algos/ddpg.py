@@ -22,6 +22,7 @@ from jaxnaf.algos.learner import (
   adam_init,
   all_finite,
   copy,
+  decay_grads,
   finish,
   first_net,
   guarded_adam,
@@ -75,7 +76,9 @@ def make(cfg, task) -> Learner:
 
     def loss_of(c, s):
       q, new = one_critic(c, s, batch.x, batch.u, bn)
-      return jnp.mean((y - q) ** 2) + hp.weight_decay * l2_penalty(c), (new, q)
+      mse = jnp.mean((y - q) ** 2)
+      # --decay-in-adam: the penalty is added by `update`, its gradient in Adam's pass.
+      return (mse if cfg.decay_in_adam else mse + hp.weight_decay * l2_penalty(c)), (new, q)
 
     if not cfg.twin_q:
       return loss_of(critic, c_stats)
@@ -96,7 +99,11 @@ def make(cfg, task) -> Learner:
         p["critic"], p, s, state.target_params, state.target_stats, batch, hp)
     (a_loss, a_stats), g_a = jax.value_and_grad(actor_loss, has_aux=True)(
         p["actor"], p, s, batch.x, hp)
+    if cfg.decay_in_adam:
+      c_loss = c_loss + hp.weight_decay * l2_penalty(p["critic"])
     ok = jnp.isfinite(c_loss + a_loss) & all_finite((g_c, g_a))
+    if cfg.decay_in_adam:
+      g_c = jax.tree.map(jnp.add, g_c, decay_grads(p["critic"], hp.weight_decay))
     tp = state.target_params
     critic, opt_c, t_critic = guarded_adam(g_c, state.opt_state["critic"], p["critic"],
                                            tp["critic"], hp.lr, hp.tau, ok)

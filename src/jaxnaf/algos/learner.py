@@ -89,10 +89,10 @@ def guarded_adam(grads, opt: AdamState, params, target, lr, tau, ok,
   fused elementwise pass reading (p, g, m, v, p') and writing (p, m, v, p'): at NAF's
   sizes the separate optax / soft-update / select passes cost more than the matmuls
   (measured: the guarded optax version ran 749 updates/s, this one ~1,000).
-  Moments stored in bf16 (`adam_init(params, jnp.bfloat16)`) are read into f32, the step
-  is computed in f32 from the unrounded new moments, and they are written back with
-  stochastic rounding, its dither a hash of (element, leaf, step count): 28 bytes a
-  weight move instead of 36. Returns (params, AdamState, target).
+  Moments stored in bf16 (`adam_init(params, jnp.bfloat16)`) are read into f32, updated
+  in f32 and written back with stochastic rounding (its dither a hash of element, leaf and
+  step count); the step is computed in f32 from the moments as stored: 28 bytes a weight
+  move instead of 36. Returns (params, AdamState, target).
   """
   count = opt.count + ok.astype(jnp.int32)
   c = jnp.maximum(count, 1).astype(jnp.float32)
@@ -107,12 +107,17 @@ def guarded_adam(grads, opt: AdamState, params, target, lr, tau, ok,
     g = jnp.where(ok, g, 0.0)  # NaN * 0 would still be NaN
     m_new = m + okf * (1.0 - b1) * (g - m)
     v_new = v + okf * (1.0 - b2) * (g * g - v)
-    p_new = p - okf * lr * (m_new / bc1) / (jnp.sqrt(v_new / bc2) + eps)
-    t_new = t + okf * tau * (p_new - t)
     if stored == jnp.bfloat16:
       seed = _hash32(count.astype(jnp.uint32) * jnp.uint32(0x9E3779B9) + jnp.uint32(i))
       bits = _hash32(jax.lax.iota(jnp.uint32, p.size).reshape(p.shape) ^ seed)
       m_new, v_new = to_bf16_stochastic(m_new, bits), to_bf16_stochastic(v_new, bits >> 16)
+      # The step from the stored moments: the old ones are then dead once the new are
+      # written, so the loop carries them in place (no copy per update).
+      m_step, v_step = m_new.astype(jnp.float32), v_new.astype(jnp.float32)
+    else:
+      m_step, v_step = m_new, v_new
+    p_new = p - okf * lr * (m_step / bc1) / (jnp.sqrt(v_step / bc2) + eps)
+    t_new = t + okf * tau * (p_new - t)
     return p_new, m_new, v_new, t_new
 
   flat, treedef = jax.tree.flatten(params)
@@ -133,6 +138,12 @@ def l2_penalty(params) -> jax.Array:
   leaves = jax.tree_util.tree_leaves_with_path(params)
   return sum(jnp.sum(v**2) for path, v in leaves
              if getattr(path[-1], "key", None) == "w")
+
+
+def decay_grads(params, weight_decay):
+  """The gradient of weight_decay * l2_penalty(params), as autodiff forms it: added to the
+  loss's gradient (`--decay-in-adam`) it fuses into Adam's pass, where p is read anyway."""
+  return jax.grad(lambda p: weight_decay * l2_penalty(p))(params)
 
 
 def all_finite(tree) -> jax.Array:

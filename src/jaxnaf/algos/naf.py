@@ -25,6 +25,7 @@ from jaxnaf.algos.learner import (
   adam_init,
   all_finite,
   copy,
+  decay_grads,
   finish,
   first_net,
   guarded_adam,
@@ -99,7 +100,9 @@ def make(cfg, task) -> Learner:
     q = v + advantage(mu, l_mat, batch.u)
     loss = jnp.mean((y - q) ** 2)  # the paper's loss, reported as 'loss'
     # mu_reg keeps tanh(pre) out of saturation, where dmu/dpre ~ 0 and mu cannot return.
-    objective = loss + hp.weight_decay * l2_penalty(params) + hp.mu_reg * jnp.mean(pre**2)
+    reg = hp.mu_reg * jnp.mean(pre**2)
+    objective = (loss + reg if cfg.decay_in_adam  # the penalty: added by `update`
+                 else loss + hp.weight_decay * l2_penalty(params) + reg)
     diag = jnp.diagonal(l_mat, axis1=-2, axis2=-1)
     return objective, (stats, {"loss": loss, "q": jnp.mean(q), "v": jnp.mean(v),
                                "l_diag_max": jnp.max(diag)})
@@ -133,7 +136,14 @@ def make(cfg, task) -> Learner:
   def update(state: LearnerState, batch, hp) -> tuple[LearnerState, dict]:
     (objective, (stats, metrics)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
         state.params, state.stats, state.target_params, state.target_stats, batch, hp)
-    ok = jnp.isfinite(objective) & all_finite(grads)
+    if cfg.decay_in_adam:
+      # The guard checks the objective with the penalty and the loss's gradient; the
+      # penalty's gradient fuses into Adam's pass (the sum is never written out).
+      objective = objective + hp.weight_decay * l2_penalty(state.params)
+      ok = jnp.isfinite(objective) & all_finite(grads)
+      grads = jax.tree.map(jnp.add, grads, decay_grads(state.params, hp.weight_decay))
+    else:
+      ok = jnp.isfinite(objective) & all_finite(grads)
     params, opt_state, target = guarded_adam(grads, state.opt_state, state.params,
                                              state.target_params, hp.lr, hp.tau, ok)
     return finish(state, ok, metrics, params=params, stats=keep_if(ok, stats, state.stats),
