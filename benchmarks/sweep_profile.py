@@ -41,8 +41,9 @@ and its smallest form, anywhere (seconds, not a measurement):
 
 Results (benchmarks/results/): gpu_ant_sweep_profile.json (H100, f32, with the analysis:
 the per-update Adam pass runs at HBM bandwidth), gpu_ant_sweep_profile_bf16.json (H200,
-bf16 matmul inputs, 1,024 members) and gpu_ant_sweep_fusions_n64.txt (the step's largest
-fusions, from XLA's optimized HLO).
+bf16 matmul inputs, 1,024 members), gpu_ant_sweep_fusions_n64.txt (the step's largest
+fusions, from XLA's optimized HLO) and cpu_lqr_sweep_hlo_variants.json (the HLO counts of
+five variants on a CPU, docs/performance.md).
 """
 
 from __future__ import annotations
@@ -261,23 +262,26 @@ def measure(args, n: int, variant: str = "f32") -> dict:
   m = sweep.members([HParams()], range(n))
   sw = sweep.make(tr, m, member_batch="all")
   out = {"members": n, "variant": variant, "precision": cfg.precision,
-         "adam_moments": cfg.adam_moments, "device": str(jax.devices()[0]),
+         "adam_moments": cfg.adam_moments, "decay_in_adam": cfg.decay_in_adam,
+         "device": str(jax.devices()[0]),
          "device_kind": jax.devices()[0].device_kind}
-  # The state's bytes first (nothing compiled or allocated), then the compiled step's.
-  check = lambda compiled: memory.check_sweep(  # noqa: E731
-      sw.need(compiled), n, sw.devices, cfg.buffer_capacity, cfg.batch_size,
-      what="sizes", capacity_flag="--buffer")
-  check(False)
+  # The state's bytes first (nothing compiled or allocated), then the compiled step's
+  # (the step alone: the test episodes, which never run here, are not compiled).
+  shapes = sw.shapes()
+  check = lambda nd: memory.check_sweep(  # noqa: E731
+      nd, n, sw.devices, cfg.buffer_capacity, cfg.batch_size, what="sizes",
+      capacity_flag="--buffer")
+  check(memory.need(shapes))
   t0 = time.perf_counter()
-  nd = sw.need(True)  # compiles the step from the shapes
+  step = sw.train_step.lower(shapes).compile()
   out["compile_s"] = time.perf_counter() - t0
-  check(True)
+  nd = memory.need(shapes, 1, [step])
+  check(nd)
   lim = memory.limit()
   out["memory"] = {"state_gib": nd.state / 2**30, "replay_gib": nd.replay / 2**30,
                    "step_peak_gib": nd.step / 2**30,
                    "device_free_gib": lim.bytes / 2**30 if lim else None}
   state = sw.init()
-  step = sw.compile(state)
   T = tr.steps_per_chunk
   out["hlo"] = hlo_summary(step.as_text(), T)
   cost = step.cost_analysis()
@@ -396,6 +400,8 @@ def main(argv=None) -> int:
       except UsageError as e:  # does not fit: one line, and the next (size, variant)
         print(f"sweep_profile: N={n} {variant}: {e}", file=sys.stderr, flush=True)
         results.append({"members": n, "variant": variant, "refused": str(e)})
+        if args.out:
+          write(args, argv, results)
         continue
       results.append(r)
       print(json.dumps({k: v for k, v in r.items() if k not in ("trace", "hlo")}), flush=True)
