@@ -73,9 +73,10 @@ FILE_SECONDS = {
     "test_envs.py": 150, "test_sweep_resume.py": 100, "test_reliability.py": 103,
     "test_eval.py": 95, "test_compile_cache.py": 91, "test_trainer.py": 138,
     "test_checkpoint.py": 57, "test_naf.py": 56, "test_cli.py": 90, "test_dynamics.py": 20,
-    "test_ddpg.py": 34, "test_adam_moments.py": 90, "test_ilqg.py": 9, "test_exploration.py": 6, "test_replay.py": 4,
+    "test_ddpg.py": 34, "test_ilqg.py": 9, "test_exploration.py": 6, "test_replay.py": 4,
     "test_driver.py": 7, "test_report.py": 5, "test_gmm.py": 15, "test_bench.py": 17,
     "test_frontdoor.py": 90, "test_fixtures_resume.py": 55, "test_layers.py": 1,
+    "test_adam_moments.py": 90,
 }
 
 
