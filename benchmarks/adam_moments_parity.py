@@ -6,7 +6,8 @@ returns of the two runs side by side, how far apart they are, and the paper's me
 test return) per seed. Same seeds, same first test (no update before the buffer holds a
 batch), so any difference is the moments' rounding.
 
-    python benchmarks/adam_moments_parity.py --out benchmarks/results/cpu_lqr_adam_moments_parity.json
+    python benchmarks/adam_moments_parity.py \
+        --out benchmarks/results/cpu_lqr_adam_moments_parity.json
 
 Result: benchmarks/results/cpu_lqr_adam_moments_parity.json (tests/test_adam_moments.py
 checks a shorter run of the same task).

@@ -283,8 +283,8 @@ GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
                          "seed")),
     ("algorithm", ("algo", "hidden", "batch_norm", "shared_trunk", "obs_norm", "twin_q",
                    "alpha", "precision", "adam_moments", "decay_in_adam", "l_diag_bound",
-                   "buffer_capacity", "batch_size", "updates_per_step", "min_replay", "lr", "actor_lr", "tau",
-                   "gamma", "weight_decay", "mu_reg")),
+                   "buffer_capacity", "batch_size", "updates_per_step", "min_replay", "lr",
+                   "actor_lr", "tau", "gamma", "weight_decay", "mu_reg")),
     ("exploration", ("exploration", "noise_scale", "noise_spread", "ou_theta", "ou_sigma",
                      "pinv_start_step", "pinv_temperature")),
     ("model-based acceleration (Algorithm 2)", (
