@@ -34,6 +34,7 @@ import subprocess
 import sys
 import time
 
+from jaxnaf import options
 from jaxnaf.infra import compile_cache
 from jaxnaf.infra.machine import machine, write_report
 from jaxnaf.training import driver
@@ -76,7 +77,8 @@ def config(args, k: int | None = None, precision: str | None = None):
                      num_envs=num_envs(args.num_envs)[0] if k is None else k,
                      hidden=tuple(args.hidden), model=args.model,
                      rollout_length=args.rollout_length,
-                     refit_episodes=args.refit_episodes).validate()
+                     refit_episodes=args.refit_episodes, adam_moments=args.adam_moments,
+                     decay_in_adam=args.decay_in_adam).validate()
 
 
 def _train_laps(step, state, cfg, n: int):
@@ -114,6 +116,9 @@ def _measure(args) -> dict:
                                                   "rollout_length", "refit_episodes",
                                                   "precision")},
          "steps_per_chunk": tr.steps_per_chunk}
+  # The optimiser options where set (a record without them: f32 moments, decay by autodiff).
+  out["config"].update({k: getattr(cfg, k) for k in ("adam_moments", "decay_in_adam")
+                        if getattr(cfg, k) != options.default(k)})
 
   def timed(fn, *a):
     times = []
@@ -606,6 +611,8 @@ def main(argv=None) -> int:
   p.add_argument("--updates-per-step", type=int, default=5)
   p.add_argument("--hidden", type=int, nargs="+", default=[200, 200])
   p.add_argument("--shared-trunk", action="store_true")
+  for name in ("adam_moments", "decay_in_adam"):  # the optimiser pass (docs/performance.md)
+    options.add_single(p, name)
   p.add_argument("--model", default="none", choices=["none", "fitted", "true", "nn"],
                  help="imagination rollouts under this model (Algorithm 2)")
   p.add_argument("--rollout-length", type=int, default=10)
