@@ -27,8 +27,8 @@ def run(args, moments: str) -> dict:
   import jax
   import numpy as np
 
-  from jaxnaf import sweep, trainer
   from jaxnaf.config import HParams, TrainConfig
+  from jaxnaf.training import sweep, trainer
 
   cfg = TrainConfig(env=args.env, horizon=args.horizon, buffer_capacity=args.buffer,
                     batch_size=args.batch_size, hidden=tuple(args.hidden),

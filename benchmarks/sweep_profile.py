@@ -390,7 +390,7 @@ def main(argv=None) -> int:
   args = p.parse_args(argv)
   for v in variants(args):
     variant_fields(v)  # a bad name is refused before anything compiles
-  from jaxnaf.runtime import UsageError
+  from jaxnaf.infra.runtime import UsageError
 
   results = []
   for n in [int(v) for v in args.sizes.split(",")]:

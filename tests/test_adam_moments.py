@@ -23,8 +23,9 @@ from conftest import (
   train_on_dataset,
 )
 
-from jaxnaf import learner, memory, naf, sweep, trainer
+from jaxnaf.algos import learner, naf
 from jaxnaf.config import HParams, TrainConfig
+from jaxnaf.training import memory, sweep, trainer
 
 DX, DU = 3, 2
 

@@ -71,10 +71,10 @@ class TrainConfig:
   # f32 accumulation (networks.dense); parameters, Adam, targets, heads, loss stay f32.
   precision: str = "f32"
   # Storage of the Q nets' (DDPG: actor's and critic's) Adam moments m, v: f32, or bf16
-  # written with stochastic rounding (learner.guarded_adam); the step is computed in f32.
+  # written with stochastic rounding (algos.learner.guarded_adam); the step is computed in f32.
   adam_moments: str = "f32"
   # The L2 penalty's gradient 2 weight_decay theta added inside Adam's pass instead of by
-  # autodiff (learner.add_decay): the gradient is not materialised once more per update.
+  # autodiff (algos.learner.decay_grads): the gradient is not materialised once more per update.
   decay_in_adam: bool = False
   # Model-based acceleration (Algorithm 2): imagination rollouts under a model.
   model: str = "none"  # none | fitted (time-varying linear) | true (simulator) | nn
