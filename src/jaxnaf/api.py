@@ -249,10 +249,11 @@ def load(run_dir: str, checkpoint: int | None = None) -> Run:
   if os.path.isfile(path):
     with open(path) as f:
       summary = json.load(f)
-  n_chunks = -(-(cfg.episodes or _default_episodes(cfg.env)) // cfg.chunk_episodes)
+  target = cfg.episode_target()  # real episodes, where they end early (older runs: chunks)
   if summary is not None and summary.get("diverged"):
     status = "diverged"
-  elif progress["chunk"] >= n_chunks:
+  elif progress["chunk"] >= cfg.n_chunks(tr.task.horizon) or (
+      target and progress.get("episodes", 0) >= target):
     status = "complete"
   elif summary is not None and summary.get("stopped_at_time_limit"):
     status = "time-limit"
@@ -262,12 +263,6 @@ def load(run_dir: str, checkpoint: int | None = None) -> Run:
              metrics=runlog.read_metrics(run_dir, progress["chunk"]),
              evals=[tuple(e) for e in progress["evals"]], summary=summary, status=status,
              checkpoint=step)
-
-
-def _default_episodes(env: str) -> int:
-  from jaxnaf.envs import catalog
-
-  return catalog.default_episodes(env)
 
 
 def evaluate(source, *, config: TrainConfig | None = None, episodes: int = 10,

@@ -45,9 +45,8 @@ OPTIONS: dict[str, Option] = {
     "backend": Option("Brax physics backend", BACKENDS),
     "horizon": Option("episode length T in env steps (0 = the task's default)"),
     "episodes": Option("training length in episodes (0 = a per-task default); where "
-                       "episodes end early (--list-envs: terminates) jaxnaf-train ends with "
-                       "the chunk in which the N-th ends, jaxnaf-sweep counts blocks of T "
-                       "steps"),
+                       "episodes end early (--list-envs: terminates) real episodes: training "
+                       "stops at the N-th episode's end (in a sweep, each member's)"),
     "env_steps": Option("training length in env steps, over all K envs (instead of "
                         "--episodes; rounded up to whole chunks of episodes-per-chunk x K x T "
                         "steps)"),

@@ -33,8 +33,9 @@ class Learner(NamedTuple):
   policy: Callable  # (LearnerState, x [B, dx]) -> mu [B, du]
   policy_and_l: Callable | None  # NAF: (LearnerState, x) -> (mu, L [B, du, du])
   q: Callable  # (LearnerState, x [B, dx], u [B, du]) -> Q [B]
-  # (LearnerState, x [K, dx] or [dx]) -> LearnerState: what each vector step's x_t tells
-  # the learner before its updates (obs_norm's moments); None: nothing.
+  # (LearnerState, x [K, dx] or [dx], valid [K] bool or None) -> LearnerState: what each
+  # vector step's x_t (its valid rows) tells the learner before its updates (obs_norm's
+  # moments); None: nothing.
   observe: Callable | None = None
 
 

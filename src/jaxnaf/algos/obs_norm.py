@@ -37,18 +37,27 @@ def init(dx: int) -> Moments:
   return Moments(jnp.zeros(()), jnp.zeros(dx), jnp.zeros(dx))
 
 
-def update(m: Moments, x: jax.Array) -> Moments:
-  """The moments of the stream so far and x: [N, dx] or [dx]. A batch holding a non-finite
-  value is left out (the moments would stay NaN for the rest of the run)."""
+def update(m: Moments, x: jax.Array, valid: jax.Array | None = None) -> Moments:
+  """The moments of the stream so far and x: [N, dx] or [dx] (with valid [N] bool, its
+  valid rows only). A batch holding a non-finite value is left out (the moments would stay
+  NaN for the rest of the run)."""
   x = x.reshape(-1, m.mean.shape[-1])
-  n = x.shape[0]
-  b_mean = jnp.mean(x, 0)
-  b_m2 = jnp.sum((x - b_mean) ** 2, 0)
+  if valid is None:
+    n = x.shape[0]
+    b_mean = jnp.mean(x, 0)
+    b_m2 = jnp.sum((x - b_mean) ** 2, 0)
+  else:
+    w = valid.reshape(-1, 1).astype(x.dtype)
+    n = jnp.sum(w)
+    b_mean = jnp.sum(w * x, 0) / jnp.maximum(n, 1.0)
+    b_m2 = jnp.sum(w * (x - b_mean[None]) ** 2, 0)
   count = m.count + n
   delta = b_mean - m.mean
   new = Moments(count, m.mean + delta * (n / count),
                 m.m2 + b_m2 + delta**2 * (m.count * n / count))
   ok = jnp.all(jnp.isfinite(x))
+  if valid is not None:  # no valid row: nothing to add
+    ok = ok & (n > 0)
   return jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, m)
 
 
@@ -79,4 +88,4 @@ def wrap(learner: Learner, dx: int) -> Learner:
       policy_and_l=None if learner.policy_and_l is None else (
           lambda state, x: learner.policy_and_l(state, z(state, x))),
       q=lambda state, x, u: learner.q(state, z(state, x), u),
-      observe=lambda state, x: state._replace(obs=update(state.obs, x)))
+      observe=lambda state, x, valid=None: state._replace(obs=update(state.obs, x, valid)))

@@ -270,7 +270,7 @@ def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:
   import jax
 
   from jaxnaf.infra.machine import versions
-  from jaxnaf.training import sweep, trainer
+  from jaxnaf.training import sweep
 
   _member_batch(args.member_batch)  # checked before anything is written
   held = not args.resume and (os.path.exists(os.path.join(run_dir, "sweep.json"))
@@ -282,12 +282,13 @@ def _sweep(args, pl: Plan, argv, run_dir: str, stop) -> int:
   # A fresh sweep's states are sized before anything is written (a resumed one's before
   # each program restores): one that cannot fit is bad input, not an allocator failure.
   trainers = {} if args.resume else {
-      p_i: _fits(_make_sweep(args, trainer.make(cfg), members), cfg, compiled=False)
+      p_i: _fits(_make_sweep(args, _trainer(cfg), members), cfg, compiled=False)
       for p_i, cfg in enumerate(pl.configs)}
   if not args.resume and distributed.primary():
     rundir.write_json(os.path.join(run_dir, "sweep.json"), _record(argv, pl, [], "running"))
   cfg0 = pl.configs[0]
-  # --episodes: blocks of T steps, also where episodes end early; --env-steps: env steps.
+  # At most this many chunks: each member stops at its N-th episode (trainer.make's
+  # episode_limit, where episodes end early), and the program after its last member's.
   n_chunks = (cfg0.n_chunks(cfg0.horizon_t()) if cfg0.env_steps
               else math.ceil(pl.episodes / cfg0.chunk_episodes))
   devs = jax.devices()
@@ -388,7 +389,7 @@ def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict, tr=None) -> b
   trainer, when made already."""
   import jax
 
-  from jaxnaf.training import checkpoint, sweep, trainer
+  from jaxnaf.training import checkpoint, sweep
 
   args, pl, members = ctx.args, ctx.pl, ctx.members
   static_label = {k: getattr(cfg, k) for k in pl.static_swept}
@@ -406,7 +407,7 @@ def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict, tr=None) -> b
   if meta is not None and meta["progress"]["ended"]:  # done in an earlier session
     if args.save_params and not os.path.exists(_params_path(ctx.run_dir, p_i)):
       # killed between its final checkpoint and params-P.npz: written from the checkpoint
-      sw = sweep.make(trainer.make(cfg), members, pad_members=args.pad,
+      sw = sweep.make(_trainer(cfg), members, pad_members=args.pad,
                       member_batch=_member_batch(args.member_batch))
       state, _ = checkpoint.restore(mngr, saved[-1], jax.eval_shape(sw.init), static, hparams)
       _save_params(ctx.run_dir, p_i, state, members.n)
@@ -415,7 +416,7 @@ def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict, tr=None) -> b
     if ctx.bar is not None:
       ctx.bar[0].update(ctx.bar[1], advance=ctx.n_chunks)
     return True
-  sw = _make_sweep(args, tr or trainer.make(cfg), members)
+  sw = _make_sweep(args, tr or _trainer(cfg), members)
   tr = sw.trainer
   if sw.members.n != members.n:
     ctx.say(f"{PROG}: {members.n} members padded to {sw.members.n} to split over "
@@ -452,7 +453,7 @@ def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict, tr=None) -> b
       return
     with runtime.quiet_stderr(stay_on=(OSError,)):
       checkpoint.save(mngr, progress.chunk, st, static, hparams,
-                      {"sweep": progress.to_json(), "ended": progress.chunk == ctx.n_chunks,
+                      {"sweep": progress.to_json(), "ended": _ended(ctx, tr, progress),
                        "record": record})
     ctx.stop.hint = (f"; checkpoint {checkpoint.path(mngr, progress.chunk)}; continue with: "
                      f"{PROG} --resume {shlex.quote(ctx.run_dir)}")
@@ -461,7 +462,7 @@ def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict, tr=None) -> b
                           check_finite="flag", time_limit_s=args.time_limit, progress=pr,
                           stop=ctx.stop, save=save, checkpoint_every=args.checkpoint_every)
   chunks_done = len(hist.metrics.get("env_steps", ()))
-  stopped = chunks_done < ctx.n_chunks and not hist.out_of_time
+  stopped = hist.stopped
   if not chunks_done:  # stopped before its first chunk: nothing to report yet
     return False
   if args.save_params and not stopped:  # mu(x)'s parameters and batch-norm moments
@@ -477,6 +478,22 @@ def _program(ctx: Context, p_i: int, cfg: TrainConfig, rows: dict, tr=None) -> b
           f"aggregate)")
   board.finish(rows["idents"][-members.n:], rows["summary"][-members.n:])
   return not stopped
+
+
+def _trainer(cfg: TrainConfig):
+  """A program's trainer: each member stops at its --episodes N-th episode where episodes
+  end early (elsewhere, and with --env-steps, the program as it always was)."""
+  from jaxnaf.training import trainer
+
+  limit = trainer.episode_limit(cfg)
+  return trainer.make(cfg, episode_limit=limit) if limit else trainer.make(cfg)
+
+
+def _ended(ctx: Context, tr, pr) -> bool:
+  """The program has trained its length (pr: its sweep.Progress): every chunk, or where
+  members stop at their episode counts, every member's episodes."""
+  return pr.chunk >= ctx.n_chunks or bool(tr.episode_limit
+                                           and pr.episodes >= tr.episode_limit)
 
 
 def _members_record(pl: Plan) -> dict:
@@ -497,7 +514,7 @@ def _progress_bar(ctx: Context, tag: str, board):
       ctx.tracker.log(board.scalars(m, test), int(m["env_steps"][0]))
     if test is not None and np.isfinite(test).any():
       best_seen[0] = max(best_seen[0], float(np.nanmax(test)))
-    steps = float(m["env_steps"][0]) * ctx.members.n
+    steps = float(np.sum(m["env_steps"], dtype=np.float64))  # members stop on their own
     rate = steps / max(time.perf_counter() - t_run[0], 1e-9)
     if ctx.bar is not None:
       ctx.bar[0].update(ctx.bar[1], advance=1, prog=tag, best=f"{best_seen[0]:.1f}",
@@ -553,22 +570,29 @@ def _params_path(run_dir: str, p_i: int) -> str:
 def _add_rows(ctx: Context, p_i: int, static_label: dict, hist, record: dict, rows: dict,
               sw=None) -> None:
   """Program p_i's rows: per member and chunk (members), per test (evals), per member
-  (summary), and its record in sweep.json (programs)."""
+  (summary), and its record in sweep.json (programs). Where each member stopped at its
+  episode count, its rows end with the chunk in which it did, as its own run's would."""
   import numpy as np
 
-  from jaxnaf.training import sweep
+  from jaxnaf.training import sweep, trainer
 
   pl, members, n = ctx.pl, ctx.members, ctx.members.n
+  cfg = pl.configs[p_i]
+  limit = sw.trainer.episode_limit if sw else trainer.episode_limit(cfg)
   best, at = sweep.member_summary(hist)
   env_steps = float(hist.metrics["env_steps"][-1][0])
+  all_steps = float(np.sum(hist.metrics["env_steps"][-1])) if limit else env_steps * n
   chunks_done = len(hist.metrics["env_steps"])
+  ended = chunks_done >= ctx.n_chunks or bool(
+      limit and np.min(hist.metrics["episodes"][-1]) >= limit)
   wall = max(hist.wall_s, 1e-9)
   rows["programs"].append(dict(
-      record, program=p_i, config=dataclasses.asdict(pl.configs[p_i]),
+      record, program=p_i, config=dataclasses.asdict(cfg),
       episodes_done=float(hist.metrics["episodes"][-1][0]),
-      stopped_at_time_limit=chunks_done < ctx.n_chunks, wall_s=hist.wall_s, members=n,
+      stopped_at_time_limit=not ended, wall_s=hist.wall_s, members=n,
       padded_members=sw.members.n if sw else n, devices=sw.devices if sw else None,
-      aggregate_env_steps_per_s=env_steps * n / wall, per_member_env_steps_per_s=env_steps / wall,
+      aggregate_env_steps_per_s=all_steps / wall,
+      per_member_env_steps_per_s=all_steps / n / wall if limit else env_steps / wall,
       diverged=len(hist.diverged or {})))
   nonfinite = hist.diverged or {}
   done, skipped = hist.metrics["updates"][-1], hist.metrics["nonfinite"][-1]
@@ -578,19 +602,27 @@ def _add_rows(ctx: Context, p_i: int, static_label: dict, hist, record: dict, ro
              **{name: float(pl.settings[members.setting[i]][j])
                 for j, name in enumerate(HParams._fields)}}
     rows.setdefault("idents", []).append(ident)
-    k_eval = 0
+    own = [k for k in range(len(hist.eval_episodes)) if not np.isnan(hist.eval_episodes[k, i])]
+    # A test's chunk: its env steps (the same in every member), or where members stop at
+    # their own counts, the member's episodes (they grow with every chunk it trains).
+    at_test = ({float(hist.eval_episodes[k, i]): k for k in own} if limit else
+               {float(hist.eval_env_steps[k]): k for k in own})
+    steps_at = {}  # test -> the member's env steps there
     for c in range(chunks_done):
       row = dict(ident, chunk=c, **{k: float(v[c][i]) for k, v in hist.metrics.items()})
-      if k_eval < len(hist.eval_env_steps) and hist.eval_env_steps[k_eval] == row["env_steps"]:
-        row["test_return"] = float(hist.test_returns[k_eval, i])
-        k_eval += 1
+      k = at_test.get(row["episodes" if limit else "env_steps"])
+      if k is not None and k not in steps_at:
+        row["test_return"] = float(hist.test_returns[k, i])
+        steps_at[k] = row["env_steps"]
       rows["members"].append(row)
-    for k in range(len(hist.eval_episodes)):
+      if limit and row["episodes"] >= limit:  # its run ends with this chunk
+        break
+    for k in own:
       rows["evals"].append(dict(ident, episodes=float(hist.eval_episodes[k, i]),
-                                env_steps=float(hist.eval_env_steps[k]),
+                                env_steps=steps_at.get(k, float(hist.eval_env_steps[k])),
                                 test_return=float(hist.test_returns[k, i])))
     total = float(done[i] + skipped[i])
-    rets = hist.test_returns[:, i]
+    rets = hist.test_returns[own, i]
     rows["summary"].append(dict(ident, best_test_return=float(best[i]),
                                 episodes_to_within_5pct_of_best=float(at[i]),
                                 final_test_return=float(rets[-1]),

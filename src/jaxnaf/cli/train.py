@@ -314,7 +314,10 @@ class _Session:
 
     cfg, args = self.cfg, self.args
     key = jax.random.PRNGKey(cfg.seed)
-    self.tr = tr = trainer.make(cfg)
+    # --episodes N where episodes end early: the step stops at the N-th episode's end
+    # (elsewhere the program as it always was).
+    limit = trainer.episode_limit(cfg)
+    self.tr = tr = trainer.make(cfg, episode_limit=limit) if limit else trainer.make(cfg)
     state = None
     if restore_step is not None:
       template = jax.eval_shape(tr.init, key, self.hp)
@@ -348,8 +351,8 @@ class _Session:
       return f"{steps} env steps ({self.n_chunks} chunks of {tr.steps_per_chunk})"
     n, T = self.cfg.episode_target(), tr.task.horizon
     if tr.task.terminates:
-      return (f"{n} episodes of up to {T} steps (ends with the chunk of {tr.steps_per_chunk} "
-              f"env steps in which the {n}th ends; at most {steps} env steps)")
+      return (f"{n} episodes of up to {T} steps (chunks of at most {tr.steps_per_chunk} env "
+              f"steps; training stops where the {n}th ends)")
     return f"{n} episodes of {T} steps"
 
   def _compile(self, key, state):

@@ -7,14 +7,19 @@ one non-finite guard hook, one time limit, one stop rule and one checkpoint cade
 Python only: nothing here is traced. A chunk is cfg.chunk_episodes episodes of T steps
 (in every env); after chunk c (from 0) a run has trained (c + 1) * chunk_episodes of them
 where every episode lasts T steps. Where episodes end early a chunk holds more (the
-chunk's steps are fixed), so a run asked for `Plan.episodes` real episodes ends after the
-chunk in which its count (the metrics' `episodes`; in a sweep every member's) reaches it.
+chunk's steps are fixed), so a run asked for `Plan.episodes` real episodes stops at the
+N-th episode's end inside its chunk (`trainer.make(..., episode_limit=N)`) and the loop
+ends after the chunk in which its count (the metrics' `episodes`; in a sweep every
+member's) reaches it.
 
 - **Tests** (`due`): after the chunk whose episodes reach `next_eval` (which then moves
   eval_every past them), after the run's last chunk, and after a chunk that ends past the
   time limit; the last two leave the schedule as it is, so a resumed run tests where an
   uninterrupted one does. Chunk c's test episodes draw from `test_key(seed, c)`, a stream
-  training never touches (config.EVAL_KEY_OFFSET).
+  training never touches (config.EVAL_KEY_OFFSET). Where each member of a sweep stops at
+  its own episode count, `member_due` says whose tests count: each member is tested as
+  its own run would be, at the scheduled tests while it trains and after the chunk in
+  which it reaches its count, never later.
 - **Time limit**: per process (`Plan.time_limit_s` of this session's training, waits the
   caller excludes not counted): the run stops after the first chunk that ends past it,
   tested; a resume trains for another limit.
@@ -116,7 +121,7 @@ def due(plan: Plan, pr: Progress, chunk: int, out_of_time: bool,
 def run(step: Callable, state, pr: Progress, plan: Plan, *, test: Callable | None,
         on_chunk: Callable, guard: Callable | None = None,
         stop: Callable[[], bool] = lambda: False, save: Callable | None = None,
-        clock: Clock | None = None):
+        clock: Clock | None = None, member_due: Callable | None = None):
   """Trains chunk by chunk from `pr` (mutated: chunk, next_eval, wall_s) until the run's
   last chunk, the time limit or stop(). Returns (state, Outcome).
 
@@ -129,6 +134,9 @@ def run(step: Callable, state, pr: Progress, plan: Plan, *, test: Callable | Non
   save(state, final): checkpoints (every plan.checkpoint_every chunks; final once at the
   end, also when no chunk ran).
   clock: the session's training clock (a caller excludes its waits from it).
+  member_due(metrics, every) -> [N] bool: where members stop at their own episode counts,
+  the members whose test counts after this chunk (every: the chunk is due for all that
+  still train); the chunk is tested where any is.
   """
   import jax
   import numpy as np
@@ -147,6 +155,8 @@ def run(step: Callable, state, pr: Progress, plan: Plan, *, test: Callable | Non
     episodes = float(np.min(m["episodes"])) if "episodes" in m else pr.episodes
     last = plan.reached(Progress(chunk + 1, episodes=episodes))
     go, scheduled = due(plan, pr, chunk, out_of_time, last)
+    if member_due is not None:
+      go = bool(np.any(member_due(m, go)))
     if go and test is not None:
       tested = test(state, chunk)
     if scheduled:

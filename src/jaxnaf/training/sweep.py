@@ -325,13 +325,16 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
 class History(NamedTuple):
   metrics: dict  # name -> [chunks, N] numpy
   eval_episodes: np.ndarray  # [K, N] each member's training episodes at each evaluation
-  # (they differ per member where episodes end early; env steps never do)
-  eval_env_steps: np.ndarray  # [K]
+  # (they differ per member where episodes end early; env steps too where each member
+  # stops at its episode limit, and NaN marks the tests that are not a member's: after
+  # the chunk in which it stopped, or between its scheduled ones)
+  eval_env_steps: np.ndarray  # [K] (the first member's)
   test_returns: np.ndarray  # [K, N] mean test return per member
   wall_s: float  # training wall time, compile excluded
   compile_s: float
   diverged: dict | None = None  # member -> chunk after which its state was non-finite
   out_of_time: bool = False  # the time limit stopped it before its last chunk
+  stopped: bool = False  # stop() ended it before its last chunk
 
 
 @dataclasses.dataclass
@@ -364,8 +367,10 @@ class Progress(driver.Progress):
   @classmethod
   def from_json(cls, d: dict) -> Progress:
     f32 = lambda a: [np.asarray(v, np.float32) for v in a]  # noqa: E731
+    metrics = {k: f32(v) for k, v in d["metrics"].items()}
+    last = metrics.get("episodes", [])  # what driver.run's stop rule reads: the fewest
     return cls(chunk=d["chunk"], next_eval=d["next_eval"], wall_s=float(d["wall_s"]),
-               metrics={k: f32(v) for k, v in d["metrics"].items()},
+               episodes=float(np.min(last[-1])) if len(last) else 0.0, metrics=metrics,
                eval_episodes=[np.asarray(v, float) for v in d["eval_episodes"]],
                eval_env_steps=[float(v) for v in d["eval_env_steps"]],
                test_returns=f32(d["test_returns"]),
@@ -392,13 +397,17 @@ def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
   member's numbers never mix with another's).
   progress, state: continue from a checkpointed `Progress` and its state (exactly as if
   never stopped). stop() -> bool, asked before each chunk: True ends the loop there.
+  Where sw.trainer has an episode_limit N, each member stops at its N-th episode, is
+  tested as its own run would be (History.eval_episodes: NaN for the tests that are not
+  its), and the loop ends after the chunk in which the last member reached N.
   save(state, progress, final): checkpoints, every checkpoint_every chunks and once at the
   end (`driver.run`).
   """
   cfg = sw.trainer.cfg
+  limit = getattr(sw.trainer, "episode_limit", 0)  # a trainer of its own may have none
   plan = driver.Plan(n_chunks, cfg.chunk_episodes,
                      cfg.eval_every if eval_every is None else eval_every,
-                     time_limit_s, checkpoint_every)
+                     time_limit_s, checkpoint_every, episodes=limit)
   t0 = time.perf_counter()
   state = sw.init() if state is None else state
   compiled = sw.compile(state)  # the step and the test episodes; a no-op if done already
@@ -419,22 +428,40 @@ def run(sw: Sweep, n_chunks: int, eval_every: int | None = None,
     returns[list(pr.diverged)] = np.nan  # a non-finite policy's test means nothing
     return returns
 
+  # Members done before this chunk ([N] bool): their runs have ended, their tests too.
+  done = [np.asarray(pr.metrics["episodes"][-1]) >= limit if pr.metrics.get("episodes")
+          else np.zeros(int(valid.sum()), bool)]
+  tested = [None]  # member_due's answer for this chunk
+
+  def member_due(m, every):
+    reached = np.asarray(m["episodes"])[valid] >= limit
+    tested[0] = ~done[0] & (every | reached)  # the chunk of its N-th episode is its last
+    return tested[0]
+
   def chunk_done(chunk, m, returns):
     m = {k: np.asarray(v)[valid] for k, v in m.items()}
     if returns is not None:
-      pr.eval_episodes.append(np.asarray(m["episodes"], float))
+      episodes = np.asarray(m["episodes"], float)
+      if limit:
+        episodes[~tested[0]] = np.nan
+        returns = np.where(tested[0], returns, np.nan).astype(returns.dtype)
+      pr.eval_episodes.append(episodes)
       pr.eval_env_steps.append(float(m["env_steps"][0]))
       pr.test_returns.append(returns)
     for k, v in m.items():
       pr.metrics.setdefault(k, []).append(v)
+    if limit:
+      done[0] = m["episodes"] >= limit
     if on_chunk is not None:
       on_chunk(chunk, m, returns)
 
   state, outcome = driver.run(
       step, state, pr, plan, test=test, on_chunk=chunk_done,
       guard=guard if check_finite else None, stop=stop or (lambda: False),
-      save=None if save is None else (lambda st, final: save(st, pr, final)))
-  return state, pr.history(compile_s)._replace(out_of_time=outcome.out_of_time)
+      save=None if save is None else (lambda st, final: save(st, pr, final)),
+      member_due=member_due if limit else None)
+  return state, pr.history(compile_s)._replace(out_of_time=outcome.out_of_time,
+                                               stopped=outcome.stopped)
 
 
 def _check_members(state, valid, chunk: int, pr: Progress, flag: bool) -> None:
@@ -452,11 +479,17 @@ def _check_members(state, valid, chunk: int, pr: Progress, flag: bool) -> None:
         pr.diverged[i] = chunk + 1
 
 
+def member_tests(hist: History, i: int) -> tuple[np.ndarray, np.ndarray]:
+  """Member i's tests: (training episodes [k], mean test return [k]), those that are its
+  own (where members stop at their episode counts, not the sweep's others)."""
+  own = ~np.isnan(hist.eval_episodes[:, i])
+  return hist.eval_episodes[own, i], hist.test_returns[own, i]
+
+
 def member_summary(hist: History) -> tuple[np.ndarray, np.ndarray]:
   """Per member: (best test return [N], first episode within 5% of it [N]), the paper's
   Table 1 metric (`report.paper_metric`)."""
   from jaxnaf.infra.report import paper_metric
 
-  out = [paper_metric(hist.eval_episodes[:, i], hist.test_returns[:, i])
-         for i in range(hist.test_returns.shape[1])]
+  out = [paper_metric(*member_tests(hist, i)) for i in range(hist.test_returns.shape[1])]
   return np.asarray([o[0] for o in out]), np.asarray([o[1] for o in out])

@@ -10,6 +10,10 @@ Everything that changes lives in `TrainState` (HParams included), so
 `jax.jit(jax.vmap(train_step))` runs a sweep. Episodes last T steps or end earlier where
 the task terminates; the env resets inside the scan (no host round trip), and a chunk is a
 fixed number of env steps, so the program's shape never depends on episode lengths.
+Where they end early, `make(cfg, episode_limit=N)` counts real episodes exactly: once a
+run (in a sweep: each member) has completed N, its remaining steps of the chunk leave its
+state as it is (a static choice: without it, or on a task of fixed-length episodes, the
+program is the one it always was).
 
 With cfg.num_envs = K > 1, K environments step side by side (vmapped; their states,
 noise, step and return counters carry a leading [K] axis): each vector step stores K
@@ -74,6 +78,7 @@ class Trainer(NamedTuple):
   # task's goal (zeros where it has none), for rendering, and its success test at the end
   # (False where it has none). n is static.
   record: Callable | None = None
+  episode_limit: int = 0  # train_step stops each run at this many episodes (0: never)
 
 
 class StepOut(NamedTuple):
@@ -84,6 +89,8 @@ class StepOut(NamedTuple):
   ret: jax.Array  # [] or [K]: the episode's return so far
   r: jax.Array  # [] or [K]: r_t
   k_reset: jax.Array  # the key `episode_end` resets the env(s) with
+  # [] bool: the step ran (False: the run had reached its episode_limit); None without one
+  live: jax.Array | None = None
 
 
 class PerEnv(NamedTuple):
@@ -112,12 +119,16 @@ def make_learner(cfg: TrainConfig, task: envs.Task) -> Learner:
   return obs_norm.wrap(learner, task.obs_size) if cfg.obs_norm else learner
 
 
-def make(cfg: TrainConfig, episode_scan: bool | None = None) -> Trainer:
+def make(cfg: TrainConfig, episode_scan: bool | None = None,
+         episode_limit: int = 0) -> Trainer:
   """The Trainer for `cfg`: Algorithm 1, with Algorithm 2 where cfg.model names a model.
 
   episode_scan: scan whole episodes, their end-of-episode work outside the step (the
   default, None, wherever episodes have a fixed length), or every step flat (False; the
-  same computation, kept for tasks that terminate early and for tests)."""
+  same computation, kept for tasks that terminate early and for tests).
+  episode_limit: N > 0 on a task that terminates: train_step stops a run once it has
+  completed N episodes (the length --episodes N asks for); ignored where every episode
+  lasts T steps, since whole chunks then hold exactly the episodes asked for."""
   cfg.validate()
   task = envs.make(cfg.env, cfg.backend, cfg.horizon)
   learner = make_learner(cfg, task)
@@ -125,13 +136,21 @@ def make(cfg: TrainConfig, episode_scan: bool | None = None) -> Trainer:
   by_episode = not task.terminates if episode_scan is None else episode_scan
   if by_episode and task.terminates:
     raise ValueError(f"episode_scan: env {cfg.env!r} ends episodes early; scan by step")
-  env_step, episode_end = make_env_step(cfg, task, learner, alg2)
+  limit = episode_limit if task.terminates else 0
+  env_step, episode_end = make_env_step(cfg, task, learner, alg2, limit)
   evaluate, record = make_evaluate(cfg, task, learner)
   return Trainer(
       cfg=cfg, task=task, learner=learner, init=make_init(cfg, task, learner, alg2),
-      train_step=make_train_step(cfg, task, env_step, episode_end, alg2, by_episode),
+      train_step=make_train_step(cfg, task, env_step, episode_end, alg2, by_episode, limit),
       evaluate=evaluate, steps_per_chunk=cfg.chunk_episodes * task.horizon,
-      record=record)
+      record=record, episode_limit=limit)
+
+
+def episode_limit(cfg: TrainConfig) -> int:
+  """The count the commands' runs of cfg stop at inside the step (`make`'s episode_limit):
+  --episodes N (or the task's default) where the task's episodes end early; 0 where every
+  episode lasts T steps or the length is --env-steps."""
+  return cfg.episode_target() if envs.terminates(cfg.env, cfg.backend, cfg.horizon) else 0
 
 
 def make_init(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: ModelBased):
@@ -204,10 +223,15 @@ def noise_scales(cfg: TrainConfig, noise_scale) -> jax.Array | None:
   return noise_scale * (1.0 - cfg.noise_spread * k)
 
 
-def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: ModelBased):
-  """(env_step, episode_end): one env step, and the work where an episode ends."""
+def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: ModelBased,
+                  episode_limit: int = 0):
+  """(env_step, episode_end): one env step, and the work where an episode ends. With K > 1
+  envs and an episode_limit N, the vector step in which the N-th episode ends drops the
+  envs whose episodes end past it (in env order): their step is not stored, observed or
+  counted, and their state stays, so the run stops at exactly N."""
   T = task.horizon
   envs_ = PerEnv(cfg.num_envs)
+  drop = bool(episode_limit) and envs_.k > 1
   behaviour = make_behaviour(cfg, task, learner, alg2)
 
   def act(state: TrainState, env_state, noise, t, use_ilqg, key, scale):
@@ -240,27 +264,43 @@ def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mod
     terminal = nxt.done if task.terminates else jnp.zeros(envs_.lead)
     t_next = state.t + 1
     end = (terminal > 0) | (t_next >= T)
-    buffer = store(state.replay, Transition(x, u, nxt.reward, nxt.obs, terminal, state.t))
+    item = Transition(x, u, nxt.reward, nxt.obs, terminal, state.t)
+    keep = None  # [K] bool: the envs whose step counts (dropped: ends past the N-th)
+    if drop:
+      keep = ~end | (state.episodes + jnp.cumsum(end.astype(jnp.int32)) <= episode_limit)
+      end = end & keep
+    buffer = store(state.replay, item) if keep is None else store(state.replay, item, keep)
     # Algorithm 2 draws from a key of its own, so turning it on leaves these draws as they
     # are. Its per-step work (B, the model, imagination) precedes this step's updates.
     k_mb, k_fictional = jax.random.split(jax.random.fold_in(k_update, 1))
     mb = alg2.observe(state.mb, k_mb, state.env_state, u, nxt, state.learner, state.hp,
                       t=state.t, episodes=state.episodes, env_steps=state.env_steps)
     ready = buffer.size >= cfg.warmup
-    learner_state = state.learner if learner.observe is None else learner.observe(
-        state.learner, x)
+    learner_state = state.learner
+    if learner.observe is not None:  # a dropped env's x_t is not observed
+      learner_state = (learner.observe(learner_state, x) if keep is None
+                       else learner.observe(learner_state, x, keep))
     learner_state, m = jax.lax.cond(ready, updates, no_updates, learner_state, buffer,
                                     k_update, state.hp)
     learner_state, mb = alg2.fictional_updates(mb, k_fictional, learner_state, state.hp,
                                                state.episodes)
     ret = state.episode_return + nxt.reward
-    state = state._replace(
+    before, state = state, state._replace(
         learner=learner_state, replay=buffer, env_state=nxt,
         noise=restart(end, noise),
         t=jnp.where(end, 0, t_next), episode_return=jnp.where(end, 0.0, ret),
         env_steps=state.env_steps + envs_.k,
         episodes=state.episodes + jnp.sum(end.astype(jnp.int32)),
         key=key, mb=mb)
+    if keep is not None:  # a dropped env's step did not happen
+      stays = lambda new, old: jax.tree.map(  # noqa: E731
+          lambda a, b: jnp.where(keep.reshape(keep.shape + (1,) * (a.ndim - 1)), a, b),
+          new, old)
+      state = state._replace(
+          env_state=stays(state.env_state, before.env_state),
+          noise=stays(state.noise, before.noise), t=stays(state.t, before.t),
+          episode_return=stays(state.episode_return, before.episode_return),
+          env_steps=before.env_steps + jnp.sum(keep.astype(jnp.int32)))
     out = StepOut(metrics={**m, "updated": ready.astype(jnp.float32)}, end=end, ret=ret,
                   r=nxt.reward, k_reset=k_reset)
     return state, out
@@ -283,9 +323,11 @@ def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mod
 
 
 def make_train_step(cfg: TrainConfig, task: envs.Task, env_step: Callable,
-                    episode_end: Callable, alg2: ModelBased, by_episode: bool):
+                    episode_end: Callable, alg2: ModelBased, by_episode: bool,
+                    episode_limit: int = 0):
   """train_step(state) -> (state, metrics): a chunk of episodes_per_chunk * T vector steps
-  (times num_envs env steps), scanned by episode (by_episode) or by step."""
+  (times num_envs env steps), scanned by episode (by_episode) or by step; with
+  episode_limit N, the steps after the N-th episode's end leave the state as it is."""
   T = task.horizon
 
   def flat_step(state: TrainState, _):
@@ -293,6 +335,21 @@ def make_train_step(cfg: TrainConfig, task: envs.Task, env_step: Callable,
     terminates)."""
     state, out = env_step(state, None)
     return episode_end(state, out.k_reset, out.end), out
+
+  def limited_step(state: TrainState, _):
+    """flat_step while fewer than episode_limit episodes are done; after that nothing: no
+    env step, update, store or count (the key too stays, so a longer limit later goes on
+    as if none had been). Each member of a sweep stops on its own (under vmap the cond is
+    a select); with K envs the vector step in which the N-th episode ends is the last
+    (`make_env_step` drops the envs whose episodes end past it)."""
+    def run(state):
+      state, out = flat_step(state, None)
+      return state, out._replace(live=jnp.ones((), bool))
+
+    def idle(state):
+      shapes = jax.eval_shape(run, state)[1]
+      return state, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    return jax.lax.cond(state.episodes < episode_limit, run, idle, state)
 
   def episode(state: TrainState, _):
     """T steps of a fixed-length episode, then its end: the same computation as T
@@ -309,7 +366,8 @@ def make_train_step(cfg: TrainConfig, task: envs.Task, env_step: Callable,
       state, out = jax.lax.scan(episode, state, None, length=cfg.episodes_per_chunk)
       out = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), out)
     else:
-      state, out = jax.lax.scan(flat_step, state, None, length=cfg.episodes_per_chunk * T)
+      state, out = jax.lax.scan(limited_step if episode_limit else flat_step, state, None,
+                                length=cfg.episodes_per_chunk * T)
     return state, {**chunk_metrics(state, out), **alg2.metrics(state.mb)}
 
   return train_step
@@ -317,8 +375,9 @@ def make_train_step(cfg: TrainConfig, task: envs.Task, env_step: Callable,
 
 def chunk_metrics(state: TrainState, out: StepOut) -> dict:
   """Means over a chunk's steps ([N] each in `out`, [N, K] with K envs): update metrics
-  over the steps that updated, the return of the episodes that ended, the counters at its
-  end."""
+  over the steps that updated, the return of the episodes that ended, the step reward over
+  the steps that ran (out.live, where a run stops at its episode limit), the counters at
+  its end."""
   m, end = out.metrics, out.end
   n_upd = jnp.maximum(jnp.sum(m["updated"]), 1.0)
   n_end = jnp.sum(end)
@@ -327,12 +386,18 @@ def chunk_metrics(state: TrainState, out: StepOut) -> dict:
       episodes_completed=n_end,
       train_return=jnp.where(n_end > 0, jnp.sum(out.ret * end) / jnp.maximum(n_end, 1),
                              jnp.nan),
-      step_reward=jnp.mean(out.r),
+      step_reward=jnp.mean(out.r) if out.live is None else _mean_where(out.r, out.live),
       updates=state.learner.updates.astype(jnp.float32),
       nonfinite=state.learner.nonfinite.astype(jnp.float32),
       env_steps=state.env_steps.astype(jnp.float32),
       episodes=state.episodes.astype(jnp.float32))
   return metrics
+
+
+def _mean_where(x: jax.Array, live: jax.Array) -> jax.Array:
+  """The mean of x [N] or [N, K] over the steps where live [N] holds (0 where none)."""
+  w = jnp.broadcast_to(live.reshape(live.shape + (1,) * (x.ndim - 1)), x.shape)
+  return jnp.sum(jnp.where(w, x, 0.0)) / jnp.maximum(jnp.sum(w), 1)
 
 
 def make_evaluate(cfg: TrainConfig, task: envs.Task, learner: Learner,
