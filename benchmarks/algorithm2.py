@@ -1,6 +1,6 @@
 """Algorithm 2's step before and after its speed-ups, side by side in one run, pinned to
 one core: the true model on reacher3_single with iLQG (Table 2's imr+ilqg-1) and the
-fitted model on gripper_single (Figure 2c, l = 5). For each, `jaxnaf.cli.bench.model_based_parts`
+fitted model on gripper_single (Figure 2c, l = 5). For each, `jaxnaf.training.measure.model_based_parts`
 (every part jitted alone at the run's shapes) and the full training step: its first
 compile and env-steps/s over whole chunks after the first refit (the median of five).
 
@@ -37,16 +37,16 @@ VARIANTS = ("before", "after")
 
 def build(case: str, variant: str):
   """(cfg, {variant: (Model, task)}) with `variant`'s code paths installed."""
-  from jaxnaf import envs, model_based
+  from jaxnaf import envs, model_based, variants
   from jaxnaf.config import TrainConfig
 
   env, fields = CASES[case]
   cfg = TrainConfig(env=env, **fields).validate()
   if variant == "before":
     # The old paths, for every Trainer this process builds.
-    model_based.MODELS["true"] = lambda cfg, task: model_based.true_model(cfg, task, "jacfwd")
+    variants.register_model("true", lambda cfg, task: model_based.true_model(cfg, task, "jacfwd"))
   task = envs.make(cfg.env, cfg.backend, cfg.horizon)
-  return cfg, {variant: (model_based.MODELS[cfg.model](cfg, task), task)}
+  return cfg, {variant: (variants.model_factory(cfg.model)(cfg, task), task)}
 
 
 def full_step(cfg, chunks: int = 5) -> dict:
@@ -92,13 +92,13 @@ def worker(case: str, variant: str, parts_only: bool) -> dict:
   runtime.configure_threads("1")
   import jax
 
-  from jaxnaf.cli import bench
+  from jaxnaf.training import measure
 
   cfg, variants = build(case, variant)
   # The core XLA runs on: configure_threads pins to the idlest of those allowed.
   out = {"affinity": sorted(os.sched_getaffinity(0)), "nice": os.nice(0)}
   with jax.numpy_rank_promotion("allow"):
-    out["parts"] = bench.model_based_parts(cfg, variants)[variant]
+    out["parts"] = measure.model_based_parts(cfg, variants)[variant]
     if not parts_only:
       out["full_step"] = full_step(cfg)
   out["load_avg_after"] = os.getloadavg()  # the machine's 1/5/15-min load as it ended
@@ -127,7 +127,7 @@ def main() -> int:
   if args.worker:
     print("JSON " + json.dumps(worker(*args.worker, args.parts_only)), flush=True)
     return 0
-  from jaxnaf.cli import bench
+  from jaxnaf.infra.machine import machine, write_report
 
   cases = args.cases.split(",")
   for c in cases:
@@ -135,7 +135,7 @@ def main() -> int:
       print(f"algorithm2: error: --cases: unknown case {c!r} (expected {', '.join(CASES)})",
             file=sys.stderr)
       return 2
-  report = {"command": command(), "machine": bench.machine(threads="1, pinned"),
+  report = {"command": command(), "machine": machine(threads="1, pinned"),
             "affinity": sorted(os.sched_getaffinity(0)), "load_avg": os.getloadavg(),
             "results": {}}
   for case in cases:
@@ -165,7 +165,7 @@ def main() -> int:
       a, b = r["after"]["full_step"], r["before"]["full_step"]
       r["speedup"] = a["env_steps_per_s"] / b["env_steps_per_s"]
       r["speedup_cpu"] = a["env_steps_per_cpu_s"] / b["env_steps_per_cpu_s"]
-    bench.write_report(args.out, report)
+    write_report(args.out, report)
   return 0
 
 

@@ -221,10 +221,12 @@ def summarise(rows_by_variant, out, args, command=None) -> None:
 
 
 def main(argv=None) -> int:
+  from jaxnaf.config import MODELS  # "none" and the model kinds (jaxnaf/variants.py)
+
   p = argparse.ArgumentParser(description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--env", default="reacher_single")
-  p.add_argument("--variants", default="none,fitted,true,nn")
+  p.add_argument("--variants", default=",".join(MODELS))
   p.add_argument("--seeds", default="0,1,2,3,4")
   p.add_argument("--episodes", type=int, default=100)
   p.add_argument("--eval-every", type=int, default=5)
@@ -281,10 +283,10 @@ def main(argv=None) -> int:
   for variant in args.variants.split(","):
     if variant in defined:
       extra = defined[variant]
-    elif variant in ("none", "fitted", "true", "nn"):
+    elif variant in MODELS:
       extra = {**common, "model": variant}
     else:
-      raise SystemExit(f"--variants: {variant!r} is neither a model (none, fitted, true, nn) "
+      raise SystemExit(f"--variants: {variant!r} is neither a model ({', '.join(MODELS)}) "
                        f"nor a --define label ({', '.join(defined) or 'none given'})")
     mb = args.member_batch if args.member_batch in ("auto", "all") else int(args.member_batch)
     results[variant] = run_variant(args.env, variant, seeds, args.episodes, args.eval_every,

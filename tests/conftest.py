@@ -34,7 +34,7 @@ import pytest  # noqa: E402
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 from jaxnaf import config as jcfg  # noqa: E402
-from jaxnaf.algos import ddpg, naf  # noqa: E402
+from jaxnaf import variants  # noqa: E402
 from jaxnaf.algos.learner import Learner  # noqa: E402
 from jaxnaf.algos.replay import Transition  # noqa: E402
 
@@ -140,7 +140,7 @@ def make_config(**kw) -> jcfg.TrainConfig:
 
 def make_learner(task, **cfg_kw) -> tuple[jcfg.TrainConfig, Learner]:
   cfg = make_config(**cfg_kw)
-  return cfg, {"naf": naf.make, "ddpg": ddpg.make}[cfg.algo](cfg, task)
+  return cfg, variants.learner_module(cfg.algo).make(cfg, task)
 
 
 def hparams(**kw) -> jcfg.HParams:

@@ -6,8 +6,9 @@ import json
 from jaxnaf import envs
 from jaxnaf.cli import bench
 from jaxnaf.config import TrainConfig
+from jaxnaf.training import measure
 
-ARGS = ["--worker", "--env", "lqr", "--horizon", "10", "--hidden", "16", "16", "--buffer",
+ARGS = ["--worker", "--env", "lqr", "--horizon", "10", "--hidden", "16,16", "--buffer",
         "500", "--batch-size", "8", "--updates-per-step", "1", "--updates", "20",
         "--repeats", "1"]
 
@@ -26,7 +27,7 @@ def test_worker_reports_the_update_profile(capsys):
   # XLA counts every op of one update: at least the matmuls counted by hand (forward,
   # backward, target V), and the elementwise work of these small nets stays below it.
   cfg = TrainConfig(env="lqr", horizon=10, hidden=(16, 16), batch_size=8)
-  matmul = bench.update_matmul_flops(cfg, envs.make("lqr"))
+  matmul = measure.update_matmul_flops(cfg, envs.make("lqr"))
   assert res["update_matmul_mflop"] * 1e6 == matmul
   assert matmul <= prof["xla_flop_per_update"] <= 3 * matmul, (matmul, prof)
   assert prof["xla_bytes_accessed_per_update"] > 0

@@ -1,11 +1,11 @@
-"""`bench.model_based_parts`: Algorithm 2's parts timed alone, each weighed by how often a run
+"""`measure.model_based_parts`: Algorithm 2's parts timed alone, each weighed by how often a run
 pays it (a tiny lqr run with the true model and iLQG)."""
 
 import pytest
 
 from jaxnaf import envs, model_based
-from jaxnaf.cli import bench
 from jaxnaf.config import TrainConfig
+from jaxnaf.training import measure
 
 
 def test_parts_are_weighed_by_how_often_a_run_pays_them():
@@ -13,8 +13,8 @@ def test_parts_are_weighed_by_how_often_a_run_pays_them():
                     ilqg_mix=1.0, refit_episodes=2, rollout_length=2, rollout_every=4,
                     fictional_capacity=100, buffer_capacity=100).validate()
   task = envs.make(cfg.env, cfg.backend, cfg.horizon)
-  out = bench.model_based_parts(cfg, {"fd": (model_based.true_model(cfg, task), task)},
-                                repeats=1)["fd"]
+  out = measure.model_based_parts(cfg, {"fd": (model_based.true_model(cfg, task), task)},
+                                  repeats=1)["fd"]
   parts = out["parts"]
   assert set(parts) == {"env_step", "imagine", "refit", "linear", "ilqg", "updates_I",
                         "updates_Il"}

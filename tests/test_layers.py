@@ -19,7 +19,8 @@ SRC = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 
 # Lowest first. A module's layer is that of its longest prefix here.
 LAYERS = (
     ("envs", ("jaxnaf.envs",)),  # the tasks and their models (Brax, MJX, lqr)
-    ("core", ("jaxnaf.config", "jaxnaf.options")),  # TrainConfig, HParams, their options
+    ("core", ("jaxnaf.config", "jaxnaf.options", "jaxnaf.variants")),  # TrainConfig, HParams,
+    # their options, the registries of learners and model kinds
     ("algos", ("jaxnaf.algos",)),  # NAF, DDPG and their parts (Algorithm 1)
     ("model_based", ("jaxnaf.model_based",)),  # Algorithm 2: models, iLQG, imagination
     ("infra", ("jaxnaf.infra",)),  # run directory, logs, reports, cache, rendering, machine

@@ -13,13 +13,15 @@ import dataclasses
 import math
 from typing import TYPE_CHECKING, NamedTuple
 
+from jaxnaf import variants
+
 if TYPE_CHECKING:  # jax itself is imported where it is used: the commands parse first
   import jax
 
-ALGOS = ("naf", "ddpg")
+ALGOS = variants.ALGO_NAMES  # the learners' registry (variants.LEARNERS), live
 EXPLORATIONS = ("gaussian", "ou", "pinv", "boltzmann")
 BACKENDS = ("mjx", "generalized", "positional", "spring")
-MODELS = ("none", "fitted", "true", "nn")
+MODELS = variants.MODEL_NAMES  # "none" and the model kinds (variants.MODELS), live
 PRIORS = ("pooled", "gmm")
 PRECISIONS = ("f32", "bf16")
 ADAM_MOMENTS = ("f32", "bf16")

@@ -126,3 +126,23 @@ def make(cfg, task) -> Learner:
     return critic_apply(*acting(state.params, state.stats), x, u, False)[0]
 
   return Learner(init=init, update=update, policy=policy, policy_and_l=None, q=q)
+
+
+# --- jaxnaf-bench's figures (the learner's hooks in jaxnaf/variants.py) -------------------
+
+
+def update_matmul_flops(cfg, task) -> float:
+  """Matmul FLOPs of one update on a batch (2 per multiply-add): the critic's forward and
+  backward; the actor's through the critic (the critic's forward and input backward); the
+  targets' forward, mu'(x') and Q'(x', mu'(x'))."""
+  sizes, du = (task.obs_size,) + tuple(cfg.hidden), task.action_size
+  a_f, a_b = networks.mlp_macs(sizes, du)
+  c_f, c_b = networks.mlp_macs(sizes, 1, extra_in=du)
+  macs = (c_f + c_b) + (a_f + a_b) + (c_f + c_b) + (a_f + c_f)
+  return 2.0 * macs * cfg.batch_size
+
+
+def target_value(learner: Learner, ls: LearnerState, x_next: jax.Array, cfg) -> jax.Array:
+  """The forward part of the target: Q'(x', mu'(x')), [B]."""
+  t = ls._replace(params=ls.target_params, stats=ls.target_stats)
+  return learner.q(t, x_next, learner.policy(t, x_next))

@@ -164,3 +164,21 @@ def make(cfg, task) -> Learner:
   return Learner(init=init, update=update, policy=policy, policy_and_l=policy_and_l,
                  q=lambda state, x, u: q_fn(state.params, state.stats, x, u)[0])
 
+
+
+# --- jaxnaf-bench's figures (the learner's hooks in jaxnaf/variants.py) -------------------
+
+
+def update_matmul_flops(cfg, task) -> float:
+  """Matmul FLOPs of one update on a batch (2 per multiply-add): forward and backward of
+  the V, mu and L nets (or the shared trunk), and the target's forward, V'(x') alone."""
+  sizes, du = (task.obs_size,) + tuple(cfg.hidden), task.action_size
+  n_l = du * (du + 1) // 2
+  outs = (1 + du + n_l,) if cfg.shared_trunk else (1, du, n_l)
+  macs = sum(sum(networks.mlp_macs(sizes, o)) for o in outs) + networks.mlp_macs(sizes, 1)[0]
+  return 2.0 * macs * cfg.batch_size
+
+
+def target_value(learner: Learner, ls: LearnerState, x_next: jax.Array, cfg) -> jax.Array:
+  """The forward part of the target: V'(x'), [B]."""
+  return networks.naf_value(ls.target_params, ls.target_stats, x_next, dot_dtype=cfg.dot_dtype)

@@ -218,3 +218,13 @@ def ddpg_critic(params, stats, x, u, train: bool, dot_dtype=None):
   h, s = trunk_apply(params["critic"]["trunk"], stats.get("critic", {}), x, train, extra=u,
                      dot_dtype=dot_dtype)
   return dense(params["critic"]["out"], h)[:, 0], s
+
+
+def mlp_macs(sizes: tuple[int, ...], out: int, extra_in: int = 0) -> tuple[int, int]:
+  """(forward, backward) multiply-adds per sample of an MLP with layer sizes `sizes`
+  (input first), `extra_in` more inputs entering the second layer (DDPG's u) and an `out`
+  head. Backward: the weight and input gradients, none w.r.t. the input x."""
+  layers = [(a + (extra_in if i == 1 else 0), b)
+            for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:]))] + [(sizes[-1], out)]
+  fwd = sum(a * b for a, b in layers)
+  return fwd, 2 * fwd - layers[0][0] * layers[0][1]

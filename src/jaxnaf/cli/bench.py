@@ -32,18 +32,23 @@ import json
 import os
 import subprocess
 import sys
-import time
 
 from jaxnaf import options
-from jaxnaf.infra import compile_cache
+from jaxnaf.cli.train import Parser
 from jaxnaf.infra.machine import machine, write_report
-from jaxnaf.training import driver
+from jaxnaf.infra.runtime import UsageError
+
+# TrainConfig fields taken as comma lists here, each value measured in its own process.
+LISTED = ("num_envs", "precision")
+# name: (forced CPU devices, runtime.configure_threads setting, member batch: "auto" = a
+# loop on CPU, "all" = vmap). The measurement lives in jaxnaf/training/measure.py.
+LAYOUTS = {"dev2": (2, "flags1", "auto"), "pin1": (1, "1", "auto"), "auto": (1, "auto", "auto"),
+           "dev2auto": (2, "auto", "auto"), "dev2-vmap": (2, "flags1", "all"),
+           "pin1-vmap": (1, "1", "all")}
 
 
 def num_envs(text: str) -> list[int]:
   """--num-envs: one K, or a comma list of them (each measured in its own process)."""
-  from jaxnaf.cli.train import UsageError
-
   ks = text.split(",")
   for k in ks:
     if not k.isdigit():
@@ -53,7 +58,6 @@ def num_envs(text: str) -> list[int]:
 
 def precisions(text: str) -> list[str]:
   """--precision: one of config.PRECISIONS, or a comma list of them."""
-  from jaxnaf.cli.train import UsageError
   from jaxnaf.config import PRECISIONS
 
   out = text.split(",")
@@ -70,338 +74,23 @@ def config(args, k: int | None = None, precision: str | None = None):
   before any worker starts."""
   from jaxnaf.config import TrainConfig
 
-  return TrainConfig(env=args.env, backend=args.backend, algo=args.algo, horizon=args.horizon,
-                     precision=precision or precisions(args.precision)[0],
-                     buffer_capacity=args.buffer, batch_size=args.batch_size,
-                     updates_per_step=args.updates_per_step, shared_trunk=args.shared_trunk,
-                     num_envs=num_envs(args.num_envs)[0] if k is None else k,
-                     hidden=tuple(args.hidden), model=args.model,
-                     rollout_length=args.rollout_length,
-                     refit_episodes=args.refit_episodes, adam_moments=args.adam_moments,
-                     decay_in_adam=args.decay_in_adam).validate()
+  fields = {n: getattr(args, n) for n in options.STATIC if n not in LISTED}
+  return TrainConfig(**fields, num_envs=num_envs(args.num_envs)[0] if k is None else k,
+                     precision=precision or precisions(args.precision)[0]).validate()
 
 
-def _train_laps(step, state, cfg, n: int):
-  """n chunks of training through the loop jaxnaf-train runs (`driver.run`, tests off):
-  (state, each chunk's seconds, its metrics fetched)."""
-  laps, t = [], [time.perf_counter()]
-
-  def lap(chunk, m, test):
-    now = time.perf_counter()
-    laps.append(now - t[0])
-    t[0] = now
-
-  state, _ = driver.run(step, state, driver.Progress(),
-                        driver.Plan(n, cfg.chunk_episodes, eval_every=n * cfg.chunk_episodes),
-                        test=None, on_chunk=lap)
-  return state, laps
-
-
-def _measure(args) -> dict:
-  import jax
-  import numpy as np
-
-  from jaxnaf.algos import replay
-  from jaxnaf.config import HParams
-  from jaxnaf.training import trainer
-
-  cfg = config(args)
-  tr = trainer.make(cfg)
-  task = tr.task
-  hp = HParams()
-  out = {"config": {k: getattr(cfg, k) for k in ("env", "backend", "algo", "horizon",
-                                                  "num_envs", "batch_size",
-                                                  "updates_per_step",
-                                                  "shared_trunk", "hidden", "model",
-                                                  "rollout_length", "refit_episodes",
-                                                  "precision")},
-         "steps_per_chunk": tr.steps_per_chunk}
-  # The optimiser options where set (a record without them: f32 moments, decay by autodiff).
-  out["config"].update({k: getattr(cfg, k) for k in ("adam_moments", "decay_in_adam")
-                        if getattr(cfg, k) != options.default(k)})
-
-  def timed(fn, *a):
-    times = []
-    for _ in range(args.repeats):
-      t0 = time.perf_counter()
-      jax.block_until_ready(fn(*a))
-      times.append(time.perf_counter() - t0)
-    return float(np.median(times))
-
-  state = jax.jit(tr.init)(jax.random.PRNGKey(0), hp)
-  t0 = time.perf_counter()
-  with compile_cache.Watch() as cached:
-    step = jax.jit(tr.train_step, donate_argnums=0).lower(state).compile()
-  out["compile_s"] = time.perf_counter() - t0
-  out["compile_from_cache"] = cached.all_cached
-
-  # Fill past the warm-up once so every timed chunk runs I updates per step; with a model,
-  # also past the first refit (n episodes), so every timed chunk imagines.
-  warm = 1 if cfg.model == "none" else -(-cfg.refit_episodes * task.horizon
-                                         // tr.steps_per_chunk) + 1
-  for _ in range(warm):
-    state, _ = step(state)
-  u0 = int(state.learner.updates)
-  state, laps = _train_laps(step, state, cfg, args.repeats)
-  out["train_chunk_s"] = float(np.median(laps))
-  per_chunk = (int(state.learner.updates) - u0) / args.repeats
-  out["train_env_steps_per_s"] = tr.steps_per_chunk / out["train_chunk_s"]
-  out["train_updates_per_s"] = per_chunk / out["train_chunk_s"]
-  if cfg.model != "none":
-    out["updates_per_env_step"] = per_chunk / tr.steps_per_chunk
-    out["imagined_per_env_step"] = float(state.mb.imagined) / float(state.env_steps)
-
-  n_env, envs_ = tr.steps_per_chunk, trainer.PerEnv(cfg.num_envs)
-
-  @jax.jit
-  def env_scan(env_state, key):  # the K envs side by side, as train_step steps them
-    def one(s, k):
-      u = jax.random.uniform(k, (task.action_size,), minval=task.action_low,
-                             maxval=task.action_high)
-      return task.step(s, u)
-
-    def f(s, k):
-      return envs_.map(one)(s, envs_.keys(k)), ()
-    return jax.lax.scan(f, env_state, jax.random.split(key, n_env // envs_.k))[0].obs
-  env_state = envs_.map(task.reset)(envs_.keys(jax.random.PRNGKey(1)))
-  jax.block_until_ready(env_scan(env_state, jax.random.PRNGKey(2)))
-  out["env_steps_per_s"] = n_env / timed(env_scan, env_state, jax.random.PRNGKey(2))
-
-  n_upd = args.updates
-  buffer = state.replay
-
-  @jax.jit
-  def update_scan(ls, key):
-    def f(ls, k):
-      return tr.learner.update(ls, replay.sample(buffer, k, cfg.batch_size), hp)[0], ()
-    return jax.lax.scan(f, ls, jax.random.split(key, n_upd))[0].updates
-  ls = state.learner
-  jax.block_until_ready(update_scan(ls, jax.random.PRNGKey(3)))
-  out["updates_per_s"] = n_upd / timed(update_scan, ls, jax.random.PRNGKey(3))
-  out["update_bound_env_steps_per_s"] = out["updates_per_s"] / cfg.updates_per_step
-
-  out["update_profile"] = update_profile(tr, state, cfg, hp, timed, n_upd)
-
-  # The FLOP ceiling: matmul FLOPs of one update (forward, backward, target V) against
-  # this process's measured matmul rate at the same sizes (and the nets' precision).
-  flops = update_matmul_flops(cfg, task)
-  out["update_matmul_mflop"] = flops / 1e6
-  out["matmul_gflop_per_s"] = matmul_gflop_per_s(cfg, timed)
-  out["flop_ceiling_env_steps_per_s"] = (out["matmul_gflop_per_s"] * 1e9 / flops
-                                         / cfg.updates_per_step)
-  return out
-
-
-def matmul_gflop_per_s(cfg, timed) -> float:
-  """This process's matmul rate at the nets' sizes and precision: a chain of 2,000
-  [batch, H] x [H, H] products (inputs at the nets' dot dtype, accumulated in f32)."""
-  import jax
-  import jax.numpy as jnp
-
-  h = cfg.hidden[-1]
-  a = jnp.ones((cfg.batch_size, h))
-  w = jnp.ones((h, h)) / h
-  dt = cfg.dot_dtype or jnp.float32
-
-  @jax.jit
-  def mm_chain(a):
-    def f(c, _):
-      return jnp.matmul(c.astype(dt), w.astype(dt), preferred_element_type=jnp.float32), ()
-    return jax.lax.scan(f, a, None, length=2000)[0]
-  jax.block_until_ready(mm_chain(a))
-  return 2 * cfg.batch_size * h * h * 2000 / timed(mm_chain, a) / 1e9
-
-
-def update_profile(tr, state, cfg, hp, timed, n: int) -> dict:
-  """Where one update's time goes, by ablation: scans of n steps of each part alone, on the
-  training state's replay buffer and learner (us per update, medians like the rest).
-
-  sample_us: drawing the minibatch from R; forward_us: Q(x, u) of the online nets on it
-  (V, mu and L for NAF; the critic for DDPG) and the target's value of x' (NAF: V'; DDPG:
-  Q'(x', mu'(x'))); optimiser_us: the fused guarded Adam and soft target update over every
-  parameter (gradients = params); update_us: the whole update (sample included);
-  backward_us: what is left: the gradients, the loss and the finiteness guard
-  (update - sample - forward - optimiser). xla_flop_per_update, xla_bytes_accessed_per_update:
-  XLA's cost analysis of one compiled update (all ops, not only matmuls).
-  """
-  import jax
-  import jax.numpy as jnp
-
-  from jaxnaf.algos import learner as learner_lib
-  from jaxnaf.algos import networks, replay
-
-  buffer, ls, lr = state.replay, state.learner, tr.learner
-
-  def scan(part):
-    @jax.jit
-    def run(ls, key):
-      def f(acc, k):
-        return acc + part(ls, k), ()
-      return jax.lax.scan(f, jnp.zeros(()), jax.random.split(key, n))[0]
-    return run
-
-  def sample(ls, k):
-    return jnp.sum(replay.sample(buffer, k, cfg.batch_size).r)
-
-  def forward(ls, k):
-    b = replay.sample(buffer, k, cfg.batch_size)
-    if cfg.algo == "naf":  # the target is V'(x') alone
-      target = networks.naf_value(ls.target_params, ls.target_stats, b.x_next,
-                                  dot_dtype=cfg.dot_dtype)
-    else:  # Q'(x', mu'(x'))
-      t = ls._replace(params=ls.target_params, stats=ls.target_stats)
-      target = lr.q(t, b.x_next, lr.policy(t, b.x_next))
-    return jnp.sum(lr.q(ls, b.x, b.u)) + jnp.sum(target)
-
-  @jax.jit
-  def optimiser(ls, key):
-    """n Adam + target steps carried through the scan (a step that did not depend on the
-    carry would be hoisted out of the loop), gradients = the current parameters."""
-    names = ls.opt_state.keys() if isinstance(ls.opt_state, dict) else None
-    pick = (lambda t, n: t[n]) if names else (lambda t, n: t)  # noqa: E731
-
-    def f(c, _):
-      p, o, t = c
-      out = [learner_lib.guarded_adam(pick(p, n), pick(o, n), pick(p, n), pick(t, n), hp.lr,
-                                      hp.tau, jnp.bool_(True)) for n in (names or [None])]
-      if names:
-        return tuple({n: v[i] for n, v in zip(names, out)} for i in range(3)), ()
-      return out[0], ()
-    p, _, t = jax.lax.scan(f, (ls.params, ls.opt_state, ls.target_params), None, length=n)[0]
-    return sum(jnp.sum(a) for a in jax.tree.leaves((p, t)))
-
-  @jax.jit
-  def update(ls, key):
-    def f(ls, k):
-      return lr.update(ls, replay.sample(buffer, k, cfg.batch_size), hp)[0], ()
-    return jax.lax.scan(f, ls, jax.random.split(key, n))[0].updates
-
-  key = jax.random.PRNGKey(4)
-  out = {}
-  for name, fn in (("sample", scan(sample)), ("forward", scan(forward)),
-                   ("optimiser", optimiser), ("update", update)):
-    jax.block_until_ready(fn(ls, key))
-    out[f"{name}_us"] = 1e6 * timed(fn, ls, key) / n
-  out["backward_us"] = (out["update_us"] - out["sample_us"] - out["forward_us"]
-                        - out["optimiser_us"])
-  # XLA's cost analysis counts a loop's body once, whatever its trip count: one update,
-  # compiled on its own, is what it can count.
-  one = jax.jit(lr.update).lower(ls, replay.sample(buffer, key, cfg.batch_size), hp)
-  cost = one.compile().cost_analysis()
-  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-  out["xla_flop_per_update"] = float(cost.get("flops", float("nan")))
-  out["xla_bytes_accessed_per_update"] = float(cost.get("bytes accessed", float("nan")))
-  return out
-
-
-def update_matmul_flops(cfg, task) -> float:
-  """Matmul FLOPs of one NAF/DDPG update on a batch (2 per multiply-add).
-
-  Forward of every layer, backward (weight and input gradients, no input gradient for the
-  first layer), and the target network's forward (V alone for NAF; mu' and Q' for DDPG).
-  """
-  dx, du, B = task.obs_size, task.action_size, cfg.batch_size
-  sizes = (dx,) + tuple(cfg.hidden)
-
-  def mlp(n_in_extra=0, out=1):
-    layers = [(a + (n_in_extra if i == 1 else 0), b)
-              for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:]))] + [(sizes[-1], out)]
-    fwd = sum(a * b for a, b in layers)
-    bwd = 2 * fwd - layers[0][0] * layers[0][1]  # no gradient w.r.t. the input x
-    return fwd, bwd
-
-  if cfg.algo == "naf":
-    n_l = du * (du + 1) // 2
-    outs = (1 + du + n_l,) if cfg.shared_trunk else (1, du, n_l)
-    fb = [mlp(out=o) for o in outs]
-    macs = sum(f + b for f, b in fb) + mlp(out=1)[0]  # + target V forward
-  else:
-    a_f, a_b = mlp(out=du)
-    c_f, c_b = mlp(n_in_extra=du, out=1)
-    # critic fwd+bwd; actor fwd+bwd through the critic (critic fwd+input bwd); targets fwd
-    macs = (c_f + c_b) + (a_f + a_b) + (c_f + c_b) + (a_f + c_f)
-  return 2.0 * macs * B
-
-
-# name: (forced CPU host devices, runtime.configure_threads setting)
-# name: (forced CPU devices, threads, member batch: "auto" = a loop on CPU, "all" = vmap)
-LAYOUTS = {"dev2": (2, "flags1", "auto"), "pin1": (1, "1", "auto"), "auto": (1, "auto", "auto"),
-           "dev2auto": (2, "auto", "auto"), "dev2-vmap": (2, "flags1", "all"),
-           "pin1-vmap": (1, "1", "all")}
-
-
-def _update_flops(tr, state, hp) -> float:
-  """XLA's FLOP count of one learner update on a batch (cost analysis of the compiled op)."""
-  import jax
-
-  from jaxnaf.algos import replay
-
-  batch = replay.sample(state.replay, jax.random.PRNGKey(0), tr.cfg.batch_size)
-  exe = jax.jit(tr.learner.update).lower(state.learner, batch, hp).compile()
-  cost = exe.cost_analysis()
-  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-  return float(cost.get("flops", float("nan")))
-
-
-def _measure_sweep(args, sizes) -> list[dict]:
-  import jax
-  import numpy as np
-
-  from jaxnaf.config import HParams
-  from jaxnaf.training import memory, sweep, trainer
-
-  cfg = config(args)
-  tr = trainer.make(cfg)
-
-  def make(n):
-    # n members: the lr grid of the paper cycled over seeds 0..n-1 (values do not matter
-    # for speed; distinct seeds and lrs make every member's work real).
-    lrs = [1e-4, 1e-3, 1e-2]
-    m = sweep.members([HParams()], range(n))
-    m = m._replace(hp=m.hp._replace(lr=np.asarray([lrs[i % 3] for i in range(n)], np.float32)))
-    b = args.member_batch
-    return sweep.make(tr, m, member_batch=b if b in ("auto", "all") else min(int(b), n))
-
-  def check(sw, compiled: bool):
-    memory.check_sweep(sw.need(compiled), sw.members.n, sw.devices, cfg.buffer_capacity,
-                       max(cfg.batch_size, cfg.min_replay), what="sweep-sizes",
-                       capacity_flag="--buffer")
-
-  for n in sizes:  # every size's state, before the first is measured
-    check(make(n), compiled=False)
-  out = []
-  for n in sizes:
-    sw = make(n)
-    t0 = time.perf_counter()
-    with compile_cache.Watch() as cached:
-      check(sw, compiled=True)  # compiles the step and the test episodes from the shapes
-    compile_s = time.perf_counter() - t0
-    state = sw.init()
-    jax.block_until_ready(state)
-    step = sw.compile(state)
-    state, _ = step(state)  # past the warm-up: every timed chunk runs I updates per step
-    jax.block_until_ready(state)
-    times = []
-    for _ in range(args.repeats):
-      t0 = time.perf_counter()
-      state, met = step(state)
-      jax.block_until_ready(met)
-      times.append(time.perf_counter() - t0)
-    chunk_s = float(np.median(times))
-    res = {"members": n, "padded_members": sw.members.n, "devices": sw.devices,
-           "member_batch": sw.member_batch,
-           "compile_s": compile_s, "compile_from_cache": cached.all_cached, "chunk_s": chunk_s,
-           "aggregate_env_steps_per_s": n * tr.steps_per_chunk / chunk_s,
-           "per_member_env_steps_per_s": tr.steps_per_chunk / chunk_s}
-    if n == sizes[0]:
-      single = jax.tree.map(lambda a: a[0], state)
-      res["update_flops"] = _update_flops(tr, single, HParams().as_arrays())
-    print(f"  N={n}: compile {compile_s:.1f} s, {res['aggregate_env_steps_per_s']:.0f} "
-          f"env-steps/s aggregate, {res['per_member_env_steps_per_s']:.1f} per member",
-          file=sys.stderr, flush=True)
-    out.append(res)
-    del state, step, sw
-  return out
+def run_worker(cmd: list[str], env: dict | None = None, capture_stderr: bool = False):
+  """(exit code, figures) of a worker process, whose figures are its last "JSON ..." line
+  on stdout; the code is non-zero (and the figures None) where it failed. Its stderr
+  passes through, or, captured, its last 3,000 characters are shown on failure."""
+  proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=env,
+                        stderr=subprocess.PIPE if capture_stderr else None)
+  line = [ln for ln in proc.stdout.splitlines() if ln.startswith("JSON ")]
+  if proc.returncode or not line:
+    if capture_stderr:
+      print(proc.stderr[-3000:], file=sys.stderr)
+    return proc.returncode or 1, None
+  return 0, json.loads(line[-1][5:])
 
 
 def _sweep_main(args, argv) -> int:
@@ -426,11 +115,10 @@ def _sweep_main(args, argv) -> int:
            "--precision", prec]
     print(f"layout {name} ({devices} device(s), threads {threads}), {prec}: sizes {use}",
           flush=True)
-    proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=env)
-    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("JSON ")]
-    if proc.returncode or not line:
-      return proc.returncode or 1
-    for r in json.loads(line[-1][5:]):
+    rc, res = run_worker(cmd, env)
+    if rc:
+      return rc
+    for r in res:
       r.update(layout=name, forced_devices=devices, threads=threads, precision=prec)
       results.append(r)
   by = {(r["layout"], r["members"], r["precision"]): r for r in results}
@@ -450,8 +138,8 @@ def _sweep_main(args, argv) -> int:
       "machine": machine(load_average_at_end=os.getloadavg()),
       "command": "jaxnaf-bench " + " ".join(argv),
       "config": {"env": args.env, "algo": args.algo, "horizon": args.horizon,
-                 "buffer": args.buffer, "batch_size": args.batch_size,
-                 "updates_per_step": args.updates_per_step, "hidden": args.hidden,
+                 "buffer": args.buffer_capacity, "batch_size": args.batch_size,
+                 "updates_per_step": args.updates_per_step, "hidden": list(args.hidden),
                  "repeats": args.repeats},
       "summary": summary, "sweep_results": results}
   print(json.dumps(summary, indent=2))
@@ -462,120 +150,6 @@ def _sweep_main(args, argv) -> int:
           f"{r['compile_s']:.1f} s, x{r.get('ratio_to_one_member', float('nan')):.2f}")
   write_report(args.out, report)
   return 0
-
-
-# --- Algorithm 2's parts, timed in isolation ---------------------------------------------
-
-
-def model_based_parts(cfg, variants: dict, repeats: int = 5) -> dict:
-  """Algorithm 2's step in parts, each a jitted function at the run's shapes, timed side by
-  side in this process for each variant: {name: {part: {compile_s, call_ms,
-  per_env_step_ms, call_cpu_ms, per_env_step_cpu_ms}}, plus the sums per env step and the
-  env-steps/s the wall sum bounds}. The cpu figures are the process's CPU time per call
-  (single-threaded XLA): on a shared core they stay near the idle wall time while the
-  wall time grows with the load, so compare them with `full_step`'s cpu figures.
-
-  variants: {name: (Model, task)}, the same model kind built different ways (e.g. the
-  true model's Jacobians by jacfwd or by differences). B and B_old are n episodes of
-  uniform random actions in the real env; R_f holds 1,000 zero transitions (an update's
-  cost does not depend on the values). Parts and how often a run pays them:
-  env_step (a scan of T real env steps, each step's share; every env step); imagine (one
-  round of m rollouts of l steps, every m env steps); refit (M <- fit(B)), linear (M's
-  linear form: the Jacobians for iLQG) and ilqg (one iLQG step on it), each every n
-  episodes; updates_I (I updates from R) and updates_Il (I * l from R_f), every env step.
-  The step's other work (the scan, stores, conds) is not in the sum.
-  """
-  import jax
-  import jax.numpy as jnp
-  import numpy as np
-
-  from jaxnaf import model_based
-  from jaxnaf.algos import replay
-  from jaxnaf.algos.learner import minibatch_updates
-  from jaxnaf.config import HParams
-  from jaxnaf.model_based import imagination
-  from jaxnaf.training import trainer
-
-  tr = trainer.make(cfg)
-  task, learner, hp = tr.task, tr.learner, HParams()
-  T, du, n, m = task.horizon, task.action_size, cfg.refit_episodes, cfg.rollouts
-  I, Il = cfg.updates_per_step, cfg.updates_per_step * cfg.rollout_length
-  ls = jax.jit(tr.init)(jax.random.PRNGKey(0), hp).learner
-
-  def timed(fn, *a):
-    """(first call's seconds, median wall seconds, median process CPU seconds of a call)."""
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*a))
-    first = time.perf_counter() - t0
-    times, cpu = [], []
-    for _ in range(repeats):
-      t0, c0 = time.perf_counter(), time.process_time()
-      jax.block_until_ready(fn(*a))
-      times.append(time.perf_counter() - t0)
-      cpu.append(time.process_time() - c0)
-    return first, float(np.median(times)), float(np.median(cpu))
-
-  def episode(key):
-    def f(s, k):
-      u = jax.random.uniform(k, (du,), minval=-1.0, maxval=1.0)
-      nxt = task.step(s, task.to_env(u))
-      return nxt, (task.model.state(s), u, task.model.state(nxt))
-    return jax.lax.scan(f, task.reset(key), jax.random.split(key, T))[1]
-
-  with jax.numpy_rank_promotion("allow"):
-    x, u, xn = jax.jit(jax.vmap(episode))(jax.random.split(jax.random.PRNGKey(1), n))
-  b = imagination.EpisodeBuffer(x, u, xn, jnp.ones((n, T)))
-  zero = replay.zero_transition(task.obs_size, du)
-  buf = replay.add_batch(replay.init(1000, zero),
-                         jax.tree.map(lambda a: jnp.broadcast_to(a, (1000,) + a.shape), zero))
-  per = {"env_step": 1.0 / T, "imagine": 1.0 / m, "refit": 1.0 / (n * T), "linear": 1.0 / (n * T),
-         "ilqg": 1.0 / (n * T), "updates_I": 1.0, "updates_Il": 1.0}
-  env_state = task.reset(jax.random.PRNGKey(2))
-  out = {}
-  for name, (model, vtask) in variants.items():
-    parts = {}
-
-    def put(part, fn, *a):
-      first, call, cpu = timed(jax.jit(fn), *a)
-      parts[part] = {"compile_s": first - call, "call_ms": 1e3 * call,
-                     "per_env_step_ms": 1e3 * call * per[part], "call_cpu_ms": 1e3 * cpu,
-                     "per_env_step_cpu_ms": 1e3 * cpu * per[part]}
-      print(f"  {name} {part}: compile {first - call:.1f} s, call {1e3 * call:.2f} ms",
-            file=sys.stderr, flush=True)
-
-    # A scan of T steps: one jitted call per step would time its dispatch (~0.7 ms), not
-    # the step (0.03 ms on reacher3_single).
-    put("env_step", lambda s: jax.lax.scan(
-        lambda s, _: (vtask.step(s, vtask.to_env(jnp.zeros(du))), None), s, None,
-        length=T)[0], env_state)
-    dyn = jax.jit(lambda k: model.refit(model.init(k), k, b, b))(jax.random.PRNGKey(3))
-    put("refit", lambda k: model.refit(model.init(k), k, b, b), jax.random.PRNGKey(3))
-
-    def imagine(ls, key):
-      x0, t0 = imagination.sample_starts(b, key, m)
-      return imagination.rollout(
-          lambda k, x, u, t: model.step(dyn, k, x, u, t), lambda o: learner.policy(ls, o),
-          vtask, x0, t0, key, length=cfg.rollout_length, noise_std=0.1,
-          box=imagination.data_box(b) if model.bounded else None)
-
-    put("imagine", imagine, ls, jax.random.PRNGKey(4))
-    put("linear", lambda d: model.linear(d, b), dyn)
-    if cfg.ilqg_mix > 0:
-      guide = model_based.ilqg_guide(cfg, vtask, learner)
-      mb = model_based._init(cfg, vtask, model, guide, jax.random.PRNGKey(5))
-      lin = jax.jit(lambda d: model.linear(d, b))(dyn)
-      put("ilqg", lambda mb, ls: guide.plan(mb, lambda: lin, b, ls, hp), mb, ls)
-    for part, k in (("updates_I", I), ("updates_Il", Il)):
-      put(part, lambda ls, key, k=k: minibatch_updates(learner, ls, buf, key, hp, k,
-                                                       cfg.batch_size)[0],
-          ls, jax.random.PRNGKey(6))
-    total = sum(p["per_env_step_ms"] for p in parts.values())
-    out[name] = {"parts": parts, "sum_per_env_step_ms": total,
-                 "parts_bound_env_steps_per_s": 1e3 / total,
-                 "sum_per_env_step_cpu_ms": sum(p["per_env_step_cpu_ms"]
-                                                for p in parts.values()),
-                 "compile_sum_s": sum(p["compile_s"] for p in parts.values())}
-  return out
 
 
 def _print_result(res: dict, label: str) -> None:
@@ -594,53 +168,71 @@ def _print_result(res: dict, label: str) -> None:
         f"{prof['xla_bytes_accessed_per_update'] / 1e6:.1f} MB accessed", flush=True)
 
 
-def main(argv=None) -> int:
-  from jaxnaf.cli.train import Parser, UsageError
-
-  p = Parser(prog="jaxnaf-bench", description=__doc__,
-             formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--env", default="ant")
-  p.add_argument("--backend", default="mjx")
-  p.add_argument("--algo", default="naf", choices=["naf", "ddpg"])
-  p.add_argument("--horizon", type=int, default=200,
-                 help="env steps per timed chunk (and episode length T)")
-  p.add_argument("--num-envs", default="1",
+def build_parser() -> Parser:
+  """jaxnaf-bench's options: the TrainConfig fields as jaxnaf-train declares them
+  (options.py; --num-envs and --precision as comma lists), then what is measured how."""
+  p = Parser(prog="jaxnaf-bench", description=__doc__)
+  for title, names in options.GROUPS:
+    g = p.add_argument_group(title)
+    for name in names:
+      if name in options.STATIC and name not in LISTED:
+        options.add_single(g, name)
+  p.set_defaults(horizon=200)  # a fixed T, whatever the task's default
+  p.add_argument("--buffer", dest="buffer_capacity", type=int, default=argparse.SUPPRESS,
+                 help=argparse.SUPPRESS)  # the old spelling, in committed reports' commands
+  m = p.add_argument_group("measurement")
+  m.add_argument("--num-envs", default="1",
                  help="K envs stepped side by side (vmapped) in the training step; a comma "
                       "list (1,8,32) measures each K in its own process")
-  p.add_argument("--batch-size", type=int, default=64)
-  p.add_argument("--updates-per-step", type=int, default=5)
-  p.add_argument("--hidden", type=int, nargs="+", default=[200, 200])
-  p.add_argument("--shared-trunk", action="store_true")
-  for name in ("adam_moments", "decay_in_adam"):  # the optimiser pass (docs/performance.md)
-    options.add_single(p, name)
-  p.add_argument("--model", default="none", choices=["none", "fitted", "true", "nn"],
-                 help="imagination rollouts under this model (Algorithm 2)")
-  p.add_argument("--rollout-length", type=int, default=10)
-  p.add_argument("--refit-episodes", type=int, default=5)
-  p.add_argument("--buffer", type=int, default=1_000_000)
-  p.add_argument("--updates", type=int, default=1000, help="updates per timed update scan")
-  p.add_argument("--repeats", type=int, default=3)
-  p.add_argument("--precision", default="f32",
+  m.add_argument("--precision", default="f32",
                  help="the nets' matmul inputs, f32 or bf16 (f32 accumulation); a comma list "
                       "(f32,bf16) measures each in its own process")
-  p.add_argument("--threads", default="auto",
+  m.add_argument("--updates", type=int, default=1000, help="updates per timed update scan")
+  m.add_argument("--repeats", type=int, default=3)
+  m.add_argument("--threads", default="auto",
                  help="XLA CPU threading to compare, comma-separated: auto, 1, 2 (see "
                       "jaxnaf.infra.runtime); each runs in its own process")
-  p.add_argument("--out", default="", help="JSON file to write (default: print only)")
-  p.add_argument("--sweep-sizes", default="",
+  m.add_argument("--out", default="", help="JSON file to write (default: print only)")
+  m.add_argument("--sweep-sizes", default="",
                  help="sweep mode: member counts to measure, e.g. 1,4,16,64")
-  p.add_argument("--layouts", default="dev2,pin1,auto",
+  m.add_argument("--layouts", default="dev2,pin1,auto",
                  help="sweep mode: CPU layouts to compare (" + ", ".join(LAYOUTS) + ")")
-  p.add_argument("--compare-sizes", default="1,16",
+  m.add_argument("--compare-sizes", default="1,16",
                  help="sweep mode: sizes measured for the layouts after the first")
-  p.add_argument("--compile-cache", action="store_true",
-                 help="use the persistent compilation cache (jaxnaf.infra.compile_cache); off by "
-                      "default here, unlike the other commands, because compile_s is one of "
-                      "the figures measured")
-  p.add_argument("--member-batch", default="auto", help=argparse.SUPPRESS)  # set per layout
-  p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+  m.add_argument("--compile-cache", action="store_true",
+                 help="use the persistent compilation cache (jaxnaf.infra.compile_cache); off "
+                      "by default here, unlike the other commands, because compile_s is one "
+                      "of the figures measured")
+  m.add_argument("--member-batch", default="auto", help=argparse.SUPPRESS)  # set per layout
+  m.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+  return p
+
+
+def _worker(args) -> int:
+  """One setting measured in this process, its figures printed as one "JSON ..." line."""
+  from jaxnaf.infra import compile_cache, runtime
+
+  compile_cache.enable(disable=not args.compile_cache)
+  runtime.configure_threads(args.threads)
+  from jaxnaf.training import measure  # jax starts here, after the thread settings
+
+  if args.sweep_sizes:
+    try:
+      res = measure.measure_sweep(config(args), [int(v) for v in args.sweep_sizes.split(",")],
+                                  args.member_batch, args.repeats)
+    except UsageError as e:  # a size that does not fit the device
+      print(f"jaxnaf-bench: error: {e}", file=sys.stderr)
+      return 2
+  else:
+    res = measure.measure(config(args), args.repeats, args.updates)
+    res["threads"] = args.threads
+  print("JSON " + json.dumps(res), flush=True)
+  return 0
+
+
+def main(argv=None) -> int:
   try:
-    args = p.parse_args(argv)
+    args = build_parser().parse_args(argv)
     for name in ("repeats", "updates"):  # a median of no timings is NaN, not a figure
       if getattr(args, name) < 1:
         raise UsageError(f"{name}: must be >= 1, got {getattr(args, name)}")
@@ -654,49 +246,24 @@ def main(argv=None) -> int:
 
   argv = list(argv if argv is not None else sys.argv[1:])
   if args.worker:
-    from jaxnaf.infra import compile_cache
-    compile_cache.enable(disable=not args.compile_cache)
-  if args.worker and args.sweep_sizes:
-    from jaxnaf.infra import runtime
-    runtime.configure_threads(args.threads)
-    try:
-      res = _measure_sweep(args, [int(v) for v in args.sweep_sizes.split(",")])
-    except UsageError as e:  # a size that does not fit the device
-      print(f"jaxnaf-bench: error: {e}", file=sys.stderr)
-      return 2
-    print("JSON " + json.dumps(res), flush=True)
-    return 0
+    return _worker(args)
   if args.sweep_sizes:
     return _sweep_main(args, argv)
-  if args.worker:
-    from jaxnaf.infra import runtime
-    runtime.configure_threads(args.threads)
-    res = _measure(args)
-    res["threads"] = args.threads
-    print("JSON " + json.dumps(res), flush=True)
-    return 0
-
   results = []
   for threads, k, prec in [(t, k, p) for k in ks for p in precs
                            for t in args.threads.split(",")]:
     # Later options win in argparse: the worker sees this one setting of each.
-    cmd = [sys.executable, "-m", "jaxnaf.cli.bench", "--worker", *argv, "--threads", threads,
-           "--num-envs", str(k), "--precision", prec]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("JSON ")]
-    if proc.returncode or not line:
-      print(proc.stderr[-3000:], file=sys.stderr)
-      return proc.returncode or 1
-    res = json.loads(line[-1][5:])
+    rc, res = run_worker([sys.executable, "-m", "jaxnaf.cli.bench", "--worker", *argv,
+                          "--threads", threads, "--num-envs", str(k), "--precision", prec],
+                         capture_stderr=True)
+    if rc:
+      return rc
     results.append(res)
     _print_result(res, f"threads={threads} K={k} {prec}")
 
   import jax
-  report = {
-      "machine": machine(device=str(jax.devices()[0])),
-      "command": "jaxnaf-bench " + " ".join(argv if argv is not None else sys.argv[1:]),
-      "results": results,
-  }
+  report = {"machine": machine(device=str(jax.devices()[0])),
+            "command": "jaxnaf-bench " + " ".join(argv), "results": results}
   write_report(args.out, report)
   return 0
 

@@ -47,6 +47,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxnaf import variants
 from jaxnaf.algos import replay
 from jaxnaf.algos.learner import minibatch_updates
 from jaxnaf.model_based import dynamics, gmm, ilqg, imagination, nn_dynamics
@@ -97,7 +98,7 @@ def make(cfg, task, learner) -> ModelBased:
   if cfg.num_envs > 1 and task.terminates:  # `validate` says so first
     raise ValueError(f"num_envs: env {cfg.env!r} ends episodes early; Algorithm 2 with K "
                      "envs needs fixed-length episodes")
-  model = MODELS[cfg.model](cfg, task)
+  model = variants.model_factory(cfg.model)(cfg, task)
   guide = (ilqg_guide if cfg.ilqg_mix > 0 else policy_guide)(cfg, task, learner)
   observe, fictional_updates = _make_imagination(cfg, task, learner, model)
   return ModelBased(init=functools.partial(_init, cfg, task, model, guide), act=guide.act,
@@ -341,7 +342,7 @@ def nn_model(cfg, task) -> Model:
                metrics=lambda dyn: {"model_loss": dyn.loss})
 
 
-MODELS = {"fitted": fitted_model, "true": true_model, "nn": nn_model}  # cfg.model -> its Model
+MODELS = variants.MODELS  # cfg.model -> its Model factory (the registry: jaxnaf/variants.py)
 
 
 # --- guides: which controller an episode acts with ----------------------------------------

@@ -40,8 +40,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnaf import envs, model_based
-from jaxnaf.algos import ddpg, exploration, naf, obs_norm, replay
+from jaxnaf import envs, model_based, variants
+from jaxnaf.algos import exploration, obs_norm, replay
 from jaxnaf.algos.learner import Learner, LearnerState, minibatch_updates
 from jaxnaf.algos.replay import Transition
 from jaxnaf.config import HParams, TrainConfig
@@ -115,7 +115,7 @@ def make_learner(cfg: TrainConfig, task: envs.Task) -> Learner:
   """The learner works in normalised actions u in [-1, 1]^du (see `Task.to_env`)."""
   unit = dataclasses.replace(task, action_low=-np.ones(task.action_size, np.float32),
                              action_high=np.ones(task.action_size, np.float32))
-  learner = {"naf": naf.make, "ddpg": ddpg.make}[cfg.algo](cfg, unit)
+  learner = variants.learner_module(cfg.algo).make(cfg, unit)
   return obs_norm.wrap(learner, task.obs_size) if cfg.obs_norm else learner
 
 
