@@ -133,10 +133,10 @@ def test_no_import_cycle():
 def test_an_upward_import_is_caught(tmp_path):
   """A planted `from jaxnaf.training import trainer` in an algos module fails the rule."""
   mods = modules()
-  planted = tmp_path / "naf.py"
-  with open(mods["jaxnaf.algos.naf"]) as f:
+  planted = tmp_path / "replay.py"
+  with open(mods["jaxnaf.algos.replay"]) as f:
     planted.write_text(f.read() + "\n\ndef _f():\n  from jaxnaf.training import trainer\n")
-  graph = imports(dict(mods, **{"jaxnaf.algos.naf": str(planted)}))
-  assert any(u.startswith("jaxnaf.algos.naf:") and "jaxnaf.training.trainer" in u
+  graph = imports(dict(mods, **{"jaxnaf.algos.replay": str(planted)}))
+  assert any(u.startswith("jaxnaf.algos.replay:") and "jaxnaf.training.trainer" in u
              for u in upward(graph))
-  assert cycles(graph)  # trainer imports naf
+  assert cycles(graph)  # trainer imports replay
