@@ -19,7 +19,8 @@ SRC = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 
 # Lowest first. A module's layer is that of its longest prefix here.
 LAYERS = (
     ("envs", ("jaxnaf.envs",)),  # the tasks and their models (Brax, MJX, lqr)
-    ("core", ("jaxnaf.config", "jaxnaf.options")),  # TrainConfig, HParams, their options
+    ("core", ("jaxnaf.config", "jaxnaf.options", "jaxnaf.variants")),  # TrainConfig, HParams,
+    # their options, the registries of learners and model kinds
     ("algos", ("jaxnaf.algos",)),  # NAF, DDPG and their parts (Algorithm 1)
     ("model_based", ("jaxnaf.model_based",)),  # Algorithm 2: models, iLQG, imagination
     ("infra", ("jaxnaf.infra",)),  # run directory, logs, reports, cache, rendering, machine
@@ -132,10 +133,10 @@ def test_no_import_cycle():
 def test_an_upward_import_is_caught(tmp_path):
   """A planted `from jaxnaf.training import trainer` in an algos module fails the rule."""
   mods = modules()
-  planted = tmp_path / "naf.py"
-  with open(mods["jaxnaf.algos.naf"]) as f:
+  planted = tmp_path / "replay.py"
+  with open(mods["jaxnaf.algos.replay"]) as f:
     planted.write_text(f.read() + "\n\ndef _f():\n  from jaxnaf.training import trainer\n")
-  graph = imports(dict(mods, **{"jaxnaf.algos.naf": str(planted)}))
-  assert any(u.startswith("jaxnaf.algos.naf:") and "jaxnaf.training.trainer" in u
+  graph = imports(dict(mods, **{"jaxnaf.algos.replay": str(planted)}))
+  assert any(u.startswith("jaxnaf.algos.replay:") and "jaxnaf.training.trainer" in u
              for u in upward(graph))
-  assert cycles(graph)  # trainer imports naf
+  assert cycles(graph)  # trainer imports replay
