@@ -158,9 +158,9 @@ def ours_command(env, name, seed, minutes, where) -> list[str]:
   if os.path.exists(os.path.join(where, "checkpoints")):
     rest = max(minutes - trained_minutes(where), 0.01)
     return [sys.executable, "-m", "jaxnaf.cli.train", "--resume", where, "--quiet",
-            "--time-limit", f"{rest:.3f}"]
+            "--time-limit", f"{rest:.3f}m"]
   return [sys.executable, "-m", "jaxnaf.cli.train", "--env", env, "--algo", algo, *flags,
-          "--seed", str(seed), "--episodes", str(100_000 * k), "--time-limit", str(minutes),
+          "--seed", str(seed), "--episodes", str(100_000 * k), "--time-limit", f"{minutes}m",
           "--eval-every", str(every), "--eval-episodes", str(EVAL_EPISODES), "--quiet",
           "--checkpoint-every", "20", "--run-dir", where]
 

@@ -39,7 +39,7 @@ sys.path[:0] = [HERE, SRC]
 from tiny import TINY  # noqa: E402
 
 from jaxnaf.cli import sweep as sweep_cli  # noqa: E402
-from jaxnaf.infra import rundir  # noqa: E402
+from jaxnaf.infra import rundir, sweep_report  # noqa: E402
 from jaxnaf.training import checkpoint  # noqa: E402
 
 # 6 chunks, a checkpoint every 2 and 2 kept: the third save prunes the first.
@@ -91,7 +91,7 @@ def false_completes(command: str, run_dir: str) -> list[str]:
   if saved.get("status") != "complete":
     return []
   args = sweep_cli.build_parser().parse_args(saved["argv"])
-  return sweep_cli.missing_outputs(run_dir, args, len(saved["programs"]))
+  return sweep_report.missing_outputs(run_dir, args, len(saved["programs"]))
 
 
 def recover(command: str, run_dir: str) -> list[subprocess.CompletedProcess]:
@@ -149,7 +149,7 @@ def differences(command: str, ref: str, got: str) -> list[str]:
     same("checkpoint steps", checkpoint.steps(ref), checkpoint.steps(got))
     same_leaves("final checkpoint leaves", ref, got)
     return out
-  names = list(sweep_cli.OUTPUTS) + ["params-0.npz", "sweep.json"]
+  names = list(sweep_report.OUTPUTS) + ["params-0.npz", "sweep.json"]
   out += [f"{n} missing" for n in names if not os.path.isfile(os.path.join(got, n))]
   if out:
     return out

@@ -7,7 +7,7 @@ from jaxnaf import envs
 from jaxnaf.cli import bench
 from jaxnaf.config import TrainConfig
 
-ARGS = ["--worker", "--env", "lqr", "--horizon", "10", "--hidden", "16", "16", "--buffer",
+ARGS = ["--worker", "--env", "lqr", "--horizon", "10", "--hidden", "16,16", "--buffer",
         "500", "--batch-size", "8", "--updates-per-step", "1", "--updates", "20",
         "--repeats", "1"]
 

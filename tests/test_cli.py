@@ -111,7 +111,7 @@ def test_num_envs_and_time_limit_runs_resume_bit_for_bit(tmp_path, capsys):
     assert cli.main([*args, "--run-dir", str(ref)]) == 0
     assert cli.main([*args, "--time-limit", "1e-9", "--run-dir", str(part)]) == 0
     stopped = json.loads((part / "summary.json").read_text())
-    assert "time limit: 1e-09 min of training reached after chunk 1 of 4" in (
+    assert "time limit: 1e-09 s of training reached after chunk 1 of 4" in (
         capsys.readouterr().out)
     assert cli.main(["--resume", str(part), "--time-limit", "0", "--quiet", "--threads",
                      "auto"]) == 0

@@ -17,7 +17,7 @@ import pytest
 import jaxnaf
 from jaxnaf.cli import sweep as sweep_cli
 from jaxnaf.config import HParams, TrainConfig
-from jaxnaf.training import sweep, trainer
+from jaxnaf.training import sweep, sweep_session, trainer
 
 ENV = "falling:make"
 N = 12  # episodes: 8 to 10 chunks of 20 env steps, in which the seeds below end apart
@@ -141,7 +141,7 @@ def test_a_sweep_resumed_part_way_equals_the_uninterrupted_one(swept, monkeypatc
   --resume in this process: the same members.csv, evals.csv, summary.csv, results.csv."""
   full = _by_member(_rows(swept / "full" / "members.csv"))
   assert min(len(r) for r in full.values()) <= 8 < max(len(r) for r in full.values())
-  bar = sweep_cli._progress_bar
+  bar = sweep_session._progress_bar
 
   def interrupting(ctx, tag, board):
     on_chunk = bar(ctx, tag, board)
@@ -151,14 +151,14 @@ def test_a_sweep_resumed_part_way_equals_the_uninterrupted_one(swept, monkeypatc
       if chunk == 7:
         os.kill(os.getpid(), signal.SIGINT)
     return then_stop
-  monkeypatch.setattr(sweep_cli, "_progress_bar", interrupting)
+  monkeypatch.setattr(sweep_session, "_progress_bar", interrupting)
   d = str(swept / "stopped")
   rc = sweep_cli.main(["--env", ENV, "--episodes", str(N), "--seeds", ",".join(map(str, SEEDS)),
                        *_flags(SMALL), "--quiet", "--devices", "1", "--threads", "auto",
                        "--run-dir", d])
   assert rc == 128 + signal.SIGINT
   assert json.load(open(os.path.join(d, "sweep.json")))["status"] == "stopped"
-  monkeypatch.setattr(sweep_cli, "_progress_bar", bar)
+  monkeypatch.setattr(sweep_session, "_progress_bar", bar)
   assert sweep_cli.main(["--resume", d, "--quiet"]) == 0
   assert "resumed at chunk 8" in capsys.readouterr().out
   for name in ("members.csv", "evals.csv", "summary.csv", "results.csv"):

@@ -21,7 +21,7 @@ from jaxnaf import options
 from jaxnaf.cli import sweep as sweep_cli
 from jaxnaf.cli import train as cli
 from jaxnaf.config import TrainConfig
-from jaxnaf.infra import runlog
+from jaxnaf.infra import runlog, sweep_report
 from jaxnaf.training import driver
 
 QUIET_TINY = [a for a in TINY if a != "--quiet"]
@@ -215,7 +215,7 @@ def test_tensorboard_serves_a_runs_scalars(tmp_path):
 
 
 def _plan():
-  return sweep_cli.Plan([TrainConfig(env="lqr")], [], [], ["lr"], [0, 1], 10)
+  return sweep_report.Plan([TrainConfig(env="lqr")], [], [], ["lr"], [0, 1], 10)
 
 
 def _member(setting, seed, lr, best, final, first_best=False, diverged=""):
@@ -230,21 +230,21 @@ def test_the_sweep_table_cannot_mislead():
   pl = _plan()
   rows = [_member(0, 0, 1e-3, -10.0, -4590.0, True), _member(0, 1, 1e-3, -12.0, -66.0, True),
           _member(1, 0, 1e-2, -20.0, -25.0), _member(1, 1, 1e-2, -30.0, -35.0, diverged=3)]
-  res = sweep_cli.tabulate(pl, rows)
+  res = sweep_report.tabulate(pl, rows)
   assert [r["lr"] for r in res] == [1e-3, 1e-2]  # ranked by the mean best test return
   assert res[0]["final_test_return_mean"] == -2328.0 and res[0]["best_at_first_test"] == 2
   assert res[1]["diverged"] == 1 and res[1]["diverged_seeds"] == "1"
-  text = sweep_cli.markdown(pl, res)
+  text = sweep_report.markdown(pl, res)
   head = text.splitlines()[0]
   assert "final test return" in head and "best at first test" in head and "diverged" in head
   row1, row2 = text.splitlines()[2:4]
   assert "-2328.0 ±" in row1 and "| 2 of 2 |" in row1 and row1.endswith("| - |")
   assert row2.endswith("| seed 1 |")
-  assert sweep_cli.RANKING in text
+  assert sweep_report.RANKING in text
   assert "Warning: 2 of 2 settings have fewer than 3 seeds" in text
   assert "training never beat the first test in lr=0.001 (2 of 2 seeds)" in text
   assert "diverged members" in text and "lr=0.01 seed 1" in text
-  three = sweep_cli.markdown(pl, sweep_cli.tabulate(pl, rows[2:3] + [
+  three = sweep_report.markdown(pl, sweep_report.tabulate(pl, rows[2:3] + [
       _member(1, s, 1e-2, -20.0, -25.0) for s in (1, 2)]))
   assert "fewer than 3 seeds" not in three and "Warning" not in three
 

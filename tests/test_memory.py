@@ -101,13 +101,13 @@ def test_sweep_step_too_large_is_refused_before_the_state_is_allocated(tmp_path,
 def test_bench_sweep_sizes_too_large_are_refused_before_any_is_measured(monkeypatch, capfd):
   monkeypatch.setenv(memory.LIMIT_ENV, "200K")
   rc = bench.main(["--env", "lqr", "--horizon", "20", "--buffer", "300", "--batch-size", "16",
-                   "--hidden", "16", "16", "--updates-per-step", "1", "--sweep-sizes", "1,8",
+                   "--hidden", "16,16", "--updates-per-step", "1", "--sweep-sizes", "1,8",
                    "--layouts", "auto", "--repeats", "1"])
   out, err = capfd.readouterr()
   assert rc == 2
   (line,) = [ln for ln in err.splitlines() if ln.startswith("jaxnaf-bench")]
   assert line.startswith("jaxnaf-bench: error: sweep-sizes: 8 members need ") and \
-      "at most 5 members fit, or 8 with --buffer " in line, line
+      "at most 5 members fit, or 8 with --buffer-capacity " in line, line
   assert "N=1:" not in err  # refused before the first size was measured
 
 

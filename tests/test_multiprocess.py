@@ -18,9 +18,8 @@ import types
 
 import pytest
 
-from jaxnaf.cli import sweep as sweep_cli
 from jaxnaf.infra import runtime
-from jaxnaf.training import distributed
+from jaxnaf.training import distributed, sweep_session
 
 SRC = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "src")
 ARGS = ["--env", "lqr", "--horizon", "20", "--buffer-capacity", "300", "--batch-size", "16",
@@ -160,12 +159,12 @@ def test_a_resume_that_pads_the_members_otherwise_is_refused():
   meta = {"leaves": [["[0]", [4, 3], "float32"]]}
   sw = types.SimpleNamespace(members=types.SimpleNamespace(n=3), devices=1)
   with pytest.raises(runtime.UsageError, match="holds 4 members"):
-    sweep_cli.check_layout(meta, sw, "ckpt")
-  sweep_cli.check_layout(meta, types.SimpleNamespace(members=types.SimpleNamespace(n=4),
+    sweep_session.check_layout(meta, sw, "ckpt")
+  sweep_session.check_layout(meta, types.SimpleNamespace(members=types.SimpleNamespace(n=4),
                                                       devices=2), "ckpt")
 
 
 def test_time_limit_is_refused_over_several_processes():
   args = types.SimpleNamespace(time_limit=60.0)
   with pytest.raises(runtime.UsageError, match="time-limit"):
-    sweep_cli.multiprocess_args(args)
+    distributed.refuse(args)

@@ -36,7 +36,7 @@ from jaxnaf.cli import eval as eval_cli
 from jaxnaf.cli import sweep as sweep_cli
 from jaxnaf.cli import train as cli
 from jaxnaf.config import HParams, TrainConfig
-from jaxnaf.infra import report, rundir, runlog
+from jaxnaf.infra import report, rundir, runlog, sweep_report
 
 SRC = crash_points.SRC
 
@@ -104,7 +104,7 @@ def test_sweep_killed_while_writing_its_results_recovers(references, name):
 
 
 def _tiny_plan_rows():
-  pl = sweep_cli.Plan([TrainConfig(env="lqr")], [], [HParams()], [], [0], 1)
+  pl = sweep_report.Plan([TrainConfig(env="lqr")], [], [HParams()], [], [0], 1)
   ident = {"program": 0, "member": 0, "setting": 0, "seed": 0, "lr": 1e-3,
            "noise_scale": 0.3}
   summary = dict(ident, best_test_return=-1.0, episodes_to_within_5pct_of_best=1.0,
@@ -112,7 +112,7 @@ def _tiny_plan_rows():
   rows = {"members": [dict(ident, chunk=0, env_steps=20.0)],
           "evals": [dict(ident, episodes=1.0, env_steps=20.0, test_return=-1.0)],
           "summary": [summary], "programs": []}
-  return pl, rows, sweep_cli.tabulate(pl, rows["summary"])
+  return pl, rows, sweep_report.tabulate(pl, rows["summary"])
 
 
 def test_sweep_json_is_written_after_every_results_file(tmp_path, monkeypatch):
@@ -120,14 +120,14 @@ def test_sweep_json_is_written_after_every_results_file(tmp_path, monkeypatch):
 
   def fail(*a, **k):
     raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-  monkeypatch.setattr(sweep_cli, "plot", fail)  # the last results file before sweep.json
+  monkeypatch.setattr(sweep_report, "plot", fail)  # the last results file before sweep.json
   with pytest.raises(OSError):
-    sweep_cli.write(str(tmp_path), [], pl, rows, results, {}, "complete")
+    sweep_report.write(str(tmp_path), [], pl, rows, results, {}, "complete")
   assert not (tmp_path / "sweep.json").exists()
   monkeypatch.undo()
-  sweep_cli.write(str(tmp_path), [], pl, rows, results, {}, "complete")
+  sweep_report.write(str(tmp_path), [], pl, rows, results, {}, "complete")
   assert json.loads((tmp_path / "sweep.json").read_text())["status"] == "complete"
-  assert sorted(os.listdir(tmp_path)) == sorted([*sweep_cli.OUTPUTS, "sweep.json"])
+  assert sorted(os.listdir(tmp_path)) == sorted([*sweep_report.OUTPUTS, "sweep.json"])
 
 
 def test_a_complete_sweep_rebuilds_its_missing_outputs(references, tmp_path, capsys,

@@ -30,7 +30,7 @@ from jaxnaf.cli import sweep as sweep_cli
 from jaxnaf.cli import train as cli
 from jaxnaf.config import SEED_MAX
 from jaxnaf.infra import rundir, runtime
-from jaxnaf.training import checkpoint
+from jaxnaf.training import checkpoint, session
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -160,7 +160,7 @@ def test_resume_keeps_checkpoint_every_and_keep_checkpoints(extended):
   assert not [d for d in (extended / "checkpoints").iterdir() if "tmp" in d.name]
   record = json.loads((extended / "config.json").read_text())
   assert record["run"] == {"checkpoint_every": 1, "keep_checkpoints": 0, "video_every": 0,
-                           "time_limit": 0.0}
+                           "time_limit_s": 0.0}
 
 
 def test_resume_may_change_the_run_options(extended, tmp_path, capsys):
@@ -399,7 +399,7 @@ def test_parser_errors_are_one_line(capsys, args, needle):
 
 def test_resume_hint_is_quoted_for_the_shell(tmp_path):
   mngr = types.SimpleNamespace(directory=str(tmp_path / "my run" / "checkpoints"))
-  hint = cli._resume_hint(mngr, 3, str(tmp_path / "my run"))
+  hint = session.resume_hint("jaxnaf-train", mngr, 3, str(tmp_path / "my run"))
   assert hint.endswith(f"--resume '{tmp_path / 'my run'}'")
 
 
@@ -424,7 +424,7 @@ def _summary(tmp_path, capsys, rets, skipped=0):
        "wall_s": 1.0, "updates": 100.0 - skipped, "nonfinite": float(skipped)}
   evals = [(1 + 3 * i, 20 + 60 * i, r) for i, r in enumerate(rets)]
   cfg = cli.parse(["--env", "ant"])[1]
-  summary = cli.summarize(cfg, m, evals, str(tmp_path))
+  summary = session.summarize(cfg, m, evals, str(tmp_path))
   from jaxnaf.infra import runlog
 
   runlog.finish(str(tmp_path), summary, evals)
@@ -442,4 +442,4 @@ def test_a_best_at_the_first_test_is_flagged(tmp_path, capsys):
   summary, done = _summary(tmp_path, capsys, [10.0, 40.0, 980.0, 381.9], skipped=20)
   assert not summary["best_at_first_test"] and "never beat" not in done
   assert "20 of 100 updates skipped (20.0%, DIVERGED)" in done and summary["diverged"]
-  assert cli._verdict(summary) == 1
+  assert session.verdict(summary) == 1

@@ -215,7 +215,7 @@ def test_cli_no_pad_refuses_uneven_members(background):
 def test_configure_cpu_makes_the_devices_it_says(devices, threads):
   """jaxnaf-sweep's CPU setup, in a fresh process: the host device count survives the
   threading flags (a bare token in XLA_FLAGS once ended XLA's parse before it)."""
-  code = (f"from jaxnaf.cli import sweep; n = sweep.configure_cpu({devices!r}, "
+  code = (f"from jaxnaf.infra import runtime; n = runtime.configure_cpu({devices!r}, "
           f"{threads!r}); import jax; print(n, len(jax.devices()))")
   env = _env()
   env.pop("XLA_FLAGS", None)
@@ -422,12 +422,12 @@ def test_each_member_is_tested_on_its_own_episode_count():
 
 def test_cli_plot_takes_members_with_their_own_episode_counts(tmp_path):
   """curves.png where two members tested at the same steps had done 2 and 7 episodes."""
-  from jaxnaf.cli import sweep as sweep_cli
+  from jaxnaf.infra import sweep_report
 
   pl = types.SimpleNamespace(static_swept=[], hp_swept=["lr"], seeds=[0, 1])
   rows = [dict(program=0, setting=0, member=m, episodes=float(e), test_return=float(y))
           for m, eps in ((0, (1, 2)), (1, (1, 7))) for e, y in zip(eps, (1.0, 2.0))]
   path = tmp_path / "curves.png"
-  sweep_cli.plot(str(path), pl, rows, [dict(program=0, setting=0, lr=1e-3)])
+  sweep_report.plot(str(path), pl, rows, [dict(program=0, setting=0, lr=1e-3)])
   assert path.stat().st_size > 0
 

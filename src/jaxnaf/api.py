@@ -40,10 +40,11 @@ from jaxnaf.cli import sweep as sweep_cli
 from jaxnaf.config import HParams, TrainConfig
 from jaxnaf.infra import compile_cache as _compile_cache_module
 from jaxnaf.infra import runlog, runtime
+from jaxnaf.training import session, sweep_session
 
 # jaxnaf-train's run options, as keywords of `train` (None: the command's default, or the
 # resumed run's own).
-RUN_KEYWORDS = ("checkpoint_every", "keep_checkpoints", "time_limit", "video_every")
+RUN_KEYWORDS = options.RECORDED
 
 
 class PolicyParams(NamedTuple):
@@ -154,7 +155,7 @@ def _argv(kw: dict, run: dict) -> list[str]:
 def train(env: str | None = None, *, run_dir: str = "", resume: str = "",
           progress_fn: Callable | None = None, quiet: bool = False, threads: str | None = None,
           compile_cache: bool = True, checkpoint_every: int | None = None,
-          keep_checkpoints: int | None = None, time_limit: float | None = None,
+          keep_checkpoints: int | None = None, time_limit: float | str | None = None,
           video_every: int | None = None, **options_) -> Run:
   """Trains a run as `jaxnaf-train` does and returns it (`load(run_dir)`).
 
@@ -163,8 +164,9 @@ def train(env: str | None = None, *, run_dir: str = "", resume: str = "",
   run_dir: default runs/ENV-ALGO-TIME. resume: continue that run directory (only
   `episodes` may change; run options not given keep the run's). progress_fn(env_steps,
   metrics): after each chunk, with its metrics.csv row (test_return where it was tested).
-  time_limit: minutes of training in this call. threads: None leaves the process as it
-  is; '1', 'N', 'flags1', 'auto' as jaxnaf-train --threads, for this call only.
+  time_limit: seconds of training in this call (or text with a unit: '30m', '2h').
+  threads: None leaves the process as it is; '1', 'N', 'flags1', 'auto' as jaxnaf-train
+  --threads, for this call only.
   Raises ValueError for bad input, KeyboardInterrupt / SystemExit when a signal stopped
   the run (checkpointed: train(resume=run_dir) continues it).
   """
@@ -182,23 +184,15 @@ def train(env: str | None = None, *, run_dir: str = "", resume: str = "",
                                video_every=video_every))
   if quiet:
     argv.append("--quiet")
-  args, cfg, hp = cli.parse(argv)
-  for name in cli.RUN_OPTIONS:
-    if not getattr(args, name) >= 0:  # NaN too
-      raise ValueError(f"{name}: must be >= 0, got {getattr(args, name)}")
-  if args.resume:
-    from jaxnaf.infra import rundir
-
-    rundir.check_free(args.resume)
-    cfg, hp = cli.resumed_config(args, argv, cfg, hp)
+  args, cfg, hp = cli.prepare(argv)
   with runtime.threads(threads):
     _compile_cache(compile_cache)
     cfg.validate()
     hp.validate()
-    args.run_dir = args.resume or args.run_dir or cli.default_run_dir(cfg)
+    args.run_dir = args.resume or args.run_dir or session.default_run_dir(cfg)
     on_chunk = None if progress_fn is None else (
         lambda m: progress_fn(int(m["env_steps"]), m))
-    code = cli.run(args, cfg, hp, at_once=False, on_chunk=on_chunk)
+    code = session.train(args, cfg, hp, at_once=False, on_chunk=on_chunk)
   _raise_if_stopped(code, args.run_dir)
   return load(args.run_dir)
 
@@ -230,7 +224,7 @@ def load(run_dir: str, checkpoint: int | None = None) -> Run:
   if os.path.isfile(os.path.join(run_dir, "sweep.json")):
     raise ValueError(f"run_dir: {run_dir} is a jaxnaf-sweep run directory; its members' "
                      f"results: jaxnaf.sweep_results({run_dir!r})")
-  cfg, hp, _ = cli.load_run(run_dir, "run_dir")
+  cfg, hp, _ = session.load_run(run_dir, "run_dir")
   avail = ckpt.steps(run_dir)
   if not avail:
     raise ValueError(f"run_dir: no checkpoint in {ckpt.directory(run_dir)}")
@@ -380,11 +374,11 @@ def sweep(*, seeds: int | Sequence[int] = 3, seed: int = 0, run_dir: str = "",
     args, argv = got
   with runtime.threads(None):
     if devices is not None or threads is not None:
-      sweep_cli.configure_cpu(devices or "1", threads or "auto")
+      runtime.configure_cpu(devices or "1", threads or "auto")
     _compile_cache(compile_cache)
     pl = sweep_cli.plan(args)
-    args.run_dir = args.run_dir or sweep_cli.default_run_dir(pl)
-    code = sweep_cli.run(args, pl, argv, at_once=False)
+    args.run_dir = args.run_dir or sweep_session.default_run_dir(pl)
+    code = sweep_session.run(args, pl, argv, at_once=False)
   _raise_if_stopped(code, args.run_dir)
   return sweep_results(args.run_dir)
 

@@ -1,11 +1,18 @@
-"""Every training option, declared once: its help, how its text parses, how it sweeps.
+"""Every option, declared once: its help, how its text parses, how it sweeps.
 
-Each `TrainConfig` and `HParams` field has one `Option` in OPTIONS. `jaxnaf-train` takes
-one value per option (`add_single`); `jaxnaf-sweep` takes comma lists (`add_lists`,
-`parse_list`: a static option's values are separate compiled programs, a hyperparameter's
-a grid, `parse_range` a `--random` range). Layer widths are themselves comma lists, so
-their alternatives are separated by ':' (`--hidden 200,200:100,100`). Adding a field
-means adding its Option here; tests/test_options.py fails for a field without one.
+Each `TrainConfig` and `HParams` field has one `Option` in OPTIONS. `jaxnaf-train` and
+`jaxnaf-bench` take one value per option (`add_single`); `jaxnaf-sweep` takes comma lists
+(`add_list`, `parse_list`: a static option's values are separate compiled programs, a
+hyperparameter's a grid, `parse_range` a `--random` range). Layer widths are themselves
+comma lists, so their alternatives are separated by ':' (`--hidden 200,200:100,100`).
+Adding a field means adding its Option here; tests/test_options.py fails for a field
+without one.
+
+How a command runs, not what it trains (checkpoints, the time limit, threads, the compile
+cache, the log), is a run option: one `RunOption` in RUN, added to each command's parser
+by `add_run` with that command's default. Every on/off switch is spelled alike on every
+command: `--X` / `--no-X`, and `--X on|off` (in a sweep `--X on,off`). Durations
+(`--time-limit`) are seconds, or a number with a unit: 90s, 30m, 2h.
 """
 
 from __future__ import annotations
@@ -15,9 +22,11 @@ import dataclasses
 import difflib
 import importlib.util
 import os
+import re
 import sys
 import textwrap
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 from jaxnaf.config import (
   ADAM_MOMENTS,
@@ -30,6 +39,10 @@ from jaxnaf.config import (
   HParams,
   TrainConfig,
 )
+
+
+class UsageError(ValueError):
+  """Bad input to a command: one line, exit 2 (`runtime.command`)."""
 
 
 class Option(NamedTuple):
@@ -171,6 +184,42 @@ def flag(name: str) -> str:
   return "--" + name.replace("_", "-")
 
 
+def no_flag(name: str) -> str:
+  return "--no-" + name.replace("_", "-")
+
+
+def switch(text: str) -> bool:
+  """An on/off switch's value (an argparse type: its error is the message)."""
+  if text.strip().lower() not in TRUE + FALSE:
+    raise argparse.ArgumentTypeError(f"expected on/off, got {text!r}")
+  return text.strip().lower() in TRUE
+
+
+class Switch(argparse.Action):
+  """An on/off switch: --X alone sets `const`; --X on|off sets the value given. plain:
+  --help lists it as a bare flag."""
+
+  def __init__(self, option_strings, dest, plain: bool = False, **kw):
+    self.plain = plain
+    super().__init__(option_strings, dest, nargs="?", type=switch, **kw)
+
+  def __call__(self, parser, namespace, values, option_string=None):
+    setattr(namespace, self.dest, self.const if values is None else values)
+
+
+def add_switch(group, name: str, default_value: bool, helptext: str,
+               shown: str = "") -> None:
+  """An on/off switch as every command spells it: --X (on), --X on|off, --no-X (off).
+  shown: 'on' or 'off' lists only --X or only --no-X in --help, as a bare flag (the one
+  that changes the default: `helptext` says what it does); '' lists --X [on|off] with
+  its default and hides --no-X."""
+  group.add_argument(flag(name), dest=name, action=Switch, const=True,
+                     default=default_value, metavar="on|off", plain=shown == "on",
+                     help=argparse.SUPPRESS if shown == "off" else helptext)
+  group.add_argument(no_flag(name), dest=name, action="store_false",
+                     help=helptext if shown == "off" else argparse.SUPPRESS)
+
+
 def show(v) -> str:
   """A value as its option text: (200, 200) -> '200,200', True -> 'on'."""
   if isinstance(v, bool):
@@ -244,8 +293,9 @@ def add_single(group, name: str) -> None:
   o, k = OPTIONS[name], kind(name)
   kw = {"help": o.help, "default": default(name)}
   if k == "bool":
-    kw["action"] = argparse.BooleanOptionalAction
-  elif k == "widths":
+    add_switch(group, name, default(name), o.help)
+    return
+  if k == "widths":
     kw.update(type=widths, default=show(default(name)))  # shown as 200,200; parsed by type
   else:
     kw["type"] = {"int": int, "float": float, "str": str}[k]
@@ -261,7 +311,7 @@ def add_list(group, name: str) -> None:
   if k == "bool":
     group.add_argument(flag(name), dest=name, nargs="?", const="on", default=None,
                        metavar="on,off", help=helptext)
-    group.add_argument("--no-" + name.replace("_", "-"), dest=name, action="store_const",
+    group.add_argument(no_flag(name), dest=name, action="store_const",
                        const="off", help=argparse.SUPPRESS)
   else:
     metavar = "W,W:W,W" if k == "widths" else None
@@ -301,6 +351,11 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
   def __init__(self, prog):
     super().__init__(prog, max_help_position=30)
 
+  def _format_action_invocation(self, action):
+    if getattr(action, "plain", False):  # a switch shown as a bare flag
+      return ", ".join(action.option_strings)
+    return super()._format_action_invocation(action)
+
   def _split_lines(self, text, width):
     # A flag such as --no-imagine is never split at its hyphens.
     return textwrap.wrap(self._whitespace_matcher.sub(" ", text).strip(), width,
@@ -309,8 +364,8 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
   def _get_help_string(self, action):
     text = action.help or ""
     d = action.default
-    if "%(default)" in text or d in (None, "", argparse.SUPPRESS) or (
-        action.nargs == 0 and not isinstance(action, argparse.BooleanOptionalAction)):
+    if "%(default)" in text or d in (None, "", argparse.SUPPRESS) or action.nargs == 0 or (
+        getattr(action, "plain", False)):
       return text
     return f"{text} (default: {show(d)})".replace("%", "%%")
 
@@ -344,3 +399,160 @@ def check_env(name: str) -> None:
   hint = suggest(name, env_names())
   raise ValueError(f"env: unknown environment {name!r}{hint}{' ' if hint else '; '}valid: "
                    f"{', '.join(env_names())}")
+
+
+# --- run options ---------------------------------------------------------------------------
+
+_UNITS = {"": 1.0, "s": 1.0, "m": 60.0, "min": 60.0, "h": 3600.0}
+
+
+def duration(text: str) -> float:
+  """'90', '90s', '30m', '2h', '1.5h' -> seconds (an argparse type). A negative or NaN
+  value parses: the command refuses it by name ('time_limit: must be >= 0')."""
+  m = re.fullmatch(r"\s*([-+]?(?:[0-9.]+(?:e[-+]?[0-9]+)?|nan|inf))\s*([a-z]*)\s*",
+                   text.lower())
+  if m is None or m[2] not in _UNITS:
+    raise argparse.ArgumentTypeError(
+        f"expected seconds, or a number with a unit (90s, 30m, 2h), got {text!r}")
+  try:
+    return float(m[1]) * _UNITS[m[2]]
+  except ValueError:
+    raise argparse.ArgumentTypeError(
+        f"expected seconds, or a number with a unit (90s, 30m, 2h), got {text!r}") from None
+
+
+def show_duration(seconds: float) -> str:
+  """A duration as a line gives it: '1e-09 s', '90 s', '30 min', '2 h'."""
+  for unit, size in (("h", 3600.0), ("min", 60.0)):
+    if seconds >= size and (seconds / size).is_integer():
+      return f"{seconds / size:g} {unit}"
+  return f"{seconds:g} s"
+
+
+def member_batch(text: str):
+  """--member-batch: 'auto', 'all' (every member of a device at once) or a positive int."""
+  if text in ("auto", "all"):
+    return text
+  if not text.isdigit() or int(text) < 1:
+    raise UsageError(f"member-batch: expected auto, all or a positive integer, got {text!r}")
+  return int(text)
+
+
+class RunOption(NamedTuple):
+  help: str
+  type: Callable | None = str  # None: an on/off switch
+  metavar: str | None = None
+  choices: tuple[str, ...] = ()
+
+
+LOG_FORMATS = ("auto", "bar", "plain", "jsonl")  # runlog.log_mode's
+
+RUN: dict[str, RunOption] = {
+    "checkpoint_every": RunOption(
+        "checkpoint every K chunks (0 = only at the end and on SIGINT/SIGTERM)", int, "K"),
+    "keep_checkpoints": RunOption("checkpoints kept, the latest N (0 = all)", int, "N"),
+    "time_limit": RunOption(
+        "stop after the first chunk that ends past DURATION of training in this process "
+        "(compiles excluded), tested; the results say so and --resume trains on for "
+        "another DURATION. DURATION: seconds, or a number with a unit (90s, 30m, 2h)",
+        duration, "DURATION"),
+    "video_every": RunOption("every K-th test also writes one test episode as an mp4 into "
+                             "RUN_DIR/videos/ (rendered on the spare core; 0 = no videos)",
+                             int, "K"),
+    "threads": RunOption("XLA CPU threading: 1 = pin the process to one core (fastest at "
+                         "these sizes), N = pin to N cores, flags1 = single-threaded eigen "
+                         "(one thread per device, unpinned), auto = XLA's default"),
+    "devices": RunOption("CPU only: host devices to shard the sweep over: 'cores' (one per "
+                         "core), '1', or N (sets --xla_force_host_platform_device_count)"),
+    "member_batch": RunOption("members each device trains at once, vmapped (the rest "
+                              "looped): 'auto' (1 on CPU: a loop, which keeps each member's "
+                              "weights in cache; all on GPU), 'all', or N"),
+    "compile_cache": RunOption(
+        "the persistent XLA compilation cache (in $JAXNAF_COMPILE_CACHE or "
+        "$XDG_CACHE_HOME/jaxnaf/xla or ~/.cache/jaxnaf/xla; 'off' there turns it off)", None),
+    "log_format": RunOption("progress on stdout: auto (a progress bar on a terminal; one "
+                            "plain line per chunk when stdout is a file or pipe: nohup, "
+                            "batch schedulers), bar, plain, or jsonl (one JSON object per "
+                            "line: chunk, info and done events)", str, None, LOG_FORMATS),
+    "wandb": RunOption("also track the run in Weights & Biases (pip install 'jaxnaf[wandb]'): "
+                       "its configuration and the TensorBoard scalars under the same tags, "
+                       "step = env steps; project "
+                       "$WANDB_PROJECT (default jaxnaf); WANDB_MODE=offline keeps it in "
+                       "RUN_DIR/wandb for `wandb sync`", None),
+    "quiet": RunOption("no progress bar or chunk lines", None),
+}
+
+# What --help says of a switch whose flag turns it off (the cache: on by default).
+_OFF_HELP = {"compile_cache": "do not use the persistent XLA compilation cache (default: on, "
+                              "in $JAXNAF_COMPILE_CACHE or $XDG_CACHE_HOME/jaxnaf/xla or "
+                              "~/.cache/jaxnaf/xla; 'off' there turns it off)"}
+
+
+def add_run(group, name: str, default_value: Any, extra: str = "") -> None:
+  """Run option `name` in a command's parser, with that command's default; extra: a
+  sentence the command adds to the help."""
+  o = RUN[name]
+  helptext = o.help + (f"; {extra}" if extra else "")
+  if o.type is None:
+    if default_value:  # on by default: --help shows the flag that turns it off
+      add_switch(group, name, True, _OFF_HELP.get(name, helptext), shown="off")
+    else:
+      add_switch(group, name, False, helptext, shown="on")
+    return
+  kw = {"type": o.type} if o.type is not str else {}
+  if o.choices:
+    kw["choices"] = o.choices
+  group.add_argument(flag(name), dest=name, default=default_value, metavar=o.metavar,
+                     help=helptext, **kw)
+
+
+def check_run(args, names) -> None:
+  """ValueError 'name: must be >= 0, got v' for a negative (or NaN) count or duration."""
+  for name in names:
+    v = getattr(args, name, None)
+    if v is not None and not v >= 0:
+      raise ValueError(f"{name}: must be >= 0, got {v}")
+
+
+# A run's options as config.json keeps them ("run"); the time limit in seconds under its
+# own key: records written before it was seconds hold "time_limit" in minutes.
+RECORDED = ("checkpoint_every", "keep_checkpoints", "video_every", "time_limit")
+
+
+def run_record(args) -> dict:
+  out = {k: getattr(args, k) for k in RECORDED if k != "time_limit"}
+  out["time_limit_s"] = args.time_limit
+  return out
+
+
+def from_run_record(record: dict) -> dict:
+  """config.json's "run" record -> run options (time_limit in seconds, whichever unit the
+  record was written in); a value that is not a number is left out."""
+  out = {k: record[k] for k in RECORDED if k != "time_limit" and k in record}
+  if "time_limit_s" in record:
+    out["time_limit"] = record["time_limit_s"]
+  elif isinstance(record.get("time_limit"), (int, float)):
+    out["time_limit"] = 60.0 * record["time_limit"]  # minutes, as jaxnaf-train took it
+  return {k: v for k, v in out.items() if isinstance(v, (int, float))}
+
+
+class Parser(argparse.ArgumentParser):
+  """argparse for every command: an error is one line (UsageError, exit 2, not 30 lines of
+  usage first), naming the closest option or choice to a mistyped one, and options are
+  never abbreviated (`--hid` is no `--hidden`). Nothing here imports jax: --help and a
+  usage error return before it starts."""
+
+  def __init__(self, **kw):
+    kw.setdefault("formatter_class", HelpFormatter)
+    super().__init__(allow_abbrev=False, **kw)
+
+  def error(self, message):
+    hint = ""
+    if message.startswith("unrecognized arguments:"):
+      flags = [o for a in self._actions for o in a.option_strings]
+      words = [w.split("=")[0] for w in message.split(":", 1)[1].split() if w.startswith("-")]
+      hint = next((h for w in words if (h := suggest(w, flags))), "")
+    elif m := re.match(r"argument (\S+): invalid choice: '([^']*)' \(choose from (.*)\)$",
+                       message):
+      hint = suggest(m[2], re.findall(r"'([^']*)'", m[3]))
+    raise UsageError(f"{message}{hint} (see {self.prog} --help)")

@@ -39,11 +39,11 @@ from jaxnaf.infra import compile_cache
 from jaxnaf.infra.machine import machine, write_report
 from jaxnaf.training import driver
 
+UsageError = options.UsageError
+
 
 def num_envs(text: str) -> list[int]:
   """--num-envs: one K, or a comma list of them (each measured in its own process)."""
-  from jaxnaf.cli.train import UsageError
-
   ks = text.split(",")
   for k in ks:
     if not k.isdigit():
@@ -53,7 +53,6 @@ def num_envs(text: str) -> list[int]:
 
 def precisions(text: str) -> list[str]:
   """--precision: one of config.PRECISIONS, or a comma list of them."""
-  from jaxnaf.cli.train import UsageError
   from jaxnaf.config import PRECISIONS
 
   out = text.split(",")
@@ -72,7 +71,7 @@ def config(args, k: int | None = None, precision: str | None = None):
 
   return TrainConfig(env=args.env, backend=args.backend, algo=args.algo, horizon=args.horizon,
                      precision=precision or precisions(args.precision)[0],
-                     buffer_capacity=args.buffer, batch_size=args.batch_size,
+                     buffer_capacity=args.buffer_capacity, batch_size=args.batch_size,
                      updates_per_step=args.updates_per_step, shared_trunk=args.shared_trunk,
                      num_envs=num_envs(args.num_envs)[0] if k is None else k,
                      hidden=tuple(args.hidden), model=args.model,
@@ -131,7 +130,7 @@ def _measure(args) -> dict:
   state = jax.jit(tr.init)(jax.random.PRNGKey(0), hp)
   t0 = time.perf_counter()
   with compile_cache.Watch() as cached:
-    step = jax.jit(tr.train_step, donate_argnums=0).lower(state).compile()
+    step = driver.compile(tr.train_step, state, donate=True)  # as jaxnaf-train compiles it
   out["compile_s"] = time.perf_counter() - t0
   out["compile_from_cache"] = cached.all_cached
 
@@ -365,7 +364,7 @@ def _measure_sweep(args, sizes) -> list[dict]:
   def check(sw, compiled: bool):
     memory.check_sweep(sw.need(compiled), sw.members.n, sw.devices, cfg.buffer_capacity,
                        max(cfg.batch_size, cfg.min_replay), what="sweep-sizes",
-                       capacity_flag="--buffer")
+                       capacity_flag="--buffer-capacity")
 
   for n in sizes:  # every size's state, before the first is measured
     check(make(n), compiled=False)
@@ -450,8 +449,8 @@ def _sweep_main(args, argv) -> int:
       "machine": machine(load_average_at_end=os.getloadavg()),
       "command": "jaxnaf-bench " + " ".join(argv),
       "config": {"env": args.env, "algo": args.algo, "horizon": args.horizon,
-                 "buffer": args.buffer, "batch_size": args.batch_size,
-                 "updates_per_step": args.updates_per_step, "hidden": args.hidden,
+                 "buffer": args.buffer_capacity, "batch_size": args.batch_size,
+                 "updates_per_step": args.updates_per_step, "hidden": list(args.hidden),
                  "repeats": args.repeats},
       "summary": summary, "sweep_results": results}
   print(json.dumps(summary, indent=2))
@@ -594,38 +593,28 @@ def _print_result(res: dict, label: str) -> None:
         f"{prof['xla_bytes_accessed_per_update'] / 1e6:.1f} MB accessed", flush=True)
 
 
-def main(argv=None) -> int:
-  from jaxnaf.cli.train import Parser, UsageError
-
-  p = Parser(prog="jaxnaf-bench", description=__doc__,
-             formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--env", default="ant")
-  p.add_argument("--backend", default="mjx")
-  p.add_argument("--algo", default="naf", choices=["naf", "ddpg"])
-  p.add_argument("--horizon", type=int, default=200,
-                 help="env steps per timed chunk (and episode length T)")
+def build_parser() -> argparse.ArgumentParser:
+  """jaxnaf-bench's options: the measured configuration as jaxnaf-train spells it, the
+  run options (`options.RUN`) and the measurement's own."""
+  p = options.Parser(prog="jaxnaf-bench", description=__doc__,
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
+  g = p.add_argument_group("the measured configuration (as jaxnaf-train's options)")
+  for name in ("env", "backend", "algo", "horizon", "batch_size", "updates_per_step", "hidden",
+               "shared_trunk", "model", "rollout_length", "refit_episodes", "buffer_capacity",
+               "adam_moments", "decay_in_adam"):  # the last two: docs/performance.md
+    options.add_single(g, name)
+  # --buffer N: the spelling of earlier saved commands (benchmarks/results/*.json).
+  p.add_argument("--buffer", dest="buffer_capacity", type=int, help=argparse.SUPPRESS)
+  p.set_defaults(horizon=200)  # a timed chunk of 200 env steps
   p.add_argument("--num-envs", default="1",
                  help="K envs stepped side by side (vmapped) in the training step; a comma "
                       "list (1,8,32) measures each K in its own process")
-  p.add_argument("--batch-size", type=int, default=64)
-  p.add_argument("--updates-per-step", type=int, default=5)
-  p.add_argument("--hidden", type=int, nargs="+", default=[200, 200])
-  p.add_argument("--shared-trunk", action="store_true")
-  for name in ("adam_moments", "decay_in_adam"):  # the optimiser pass (docs/performance.md)
-    options.add_single(p, name)
-  p.add_argument("--model", default="none", choices=["none", "fitted", "true", "nn"],
-                 help="imagination rollouts under this model (Algorithm 2)")
-  p.add_argument("--rollout-length", type=int, default=10)
-  p.add_argument("--refit-episodes", type=int, default=5)
-  p.add_argument("--buffer", type=int, default=1_000_000)
   p.add_argument("--updates", type=int, default=1000, help="updates per timed update scan")
   p.add_argument("--repeats", type=int, default=3)
   p.add_argument("--precision", default="f32",
                  help="the nets' matmul inputs, f32 or bf16 (f32 accumulation); a comma list "
                       "(f32,bf16) measures each in its own process")
-  p.add_argument("--threads", default="auto",
-                 help="XLA CPU threading to compare, comma-separated: auto, 1, 2 (see "
-                      "jaxnaf.infra.runtime); each runs in its own process")
+  options.add_run(p, "threads", "auto", "a comma list compares them, each in its own process")
   p.add_argument("--out", default="", help="JSON file to write (default: print only)")
   p.add_argument("--sweep-sizes", default="",
                  help="sweep mode: member counts to measure, e.g. 1,4,16,64")
@@ -633,14 +622,16 @@ def main(argv=None) -> int:
                  help="sweep mode: CPU layouts to compare (" + ", ".join(LAYOUTS) + ")")
   p.add_argument("--compare-sizes", default="1,16",
                  help="sweep mode: sizes measured for the layouts after the first")
-  p.add_argument("--compile-cache", action="store_true",
-                 help="use the persistent compilation cache (jaxnaf.infra.compile_cache); off by "
-                      "default here, unlike the other commands, because compile_s is one of "
-                      "the figures measured")
+  options.add_run(p, "compile_cache", False, "off by default here, unlike the other "
+                  "commands, because compile_s is one of the figures measured")
   p.add_argument("--member-batch", default="auto", help=argparse.SUPPRESS)  # set per layout
   p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+  return p
+
+
+def main(argv=None) -> int:
   try:
-    args = p.parse_args(argv)
+    args = build_parser().parse_args(argv)
     for name in ("repeats", "updates"):  # a median of no timings is NaN, not a figure
       if getattr(args, name) < 1:
         raise UsageError(f"{name}: must be >= 1, got {getattr(args, name)}")

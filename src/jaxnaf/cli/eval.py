@@ -28,15 +28,16 @@ import sys
 import time
 
 from jaxnaf import options
-from jaxnaf.cli import train as cli
 from jaxnaf.infra import compile_cache, rundir, runtime
-from jaxnaf.training import driver
+from jaxnaf.training import driver, session
+
+UsageError = runtime.UsageError
 
 PROG = "jaxnaf-eval"
 
 
 def build_parser() -> argparse.ArgumentParser:
-  p = cli.Parser(prog=PROG, description=__doc__)
+  p = options.Parser(prog=PROG, description=__doc__)
   p.add_argument("run_dir", metavar="RUN_DIR", help="a jaxnaf-train run directory")
   p.add_argument("--checkpoint", type=int, default=None, metavar="N",
                  help="the checkpoint after N chunks (default: the latest)")
@@ -53,9 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--video", default="", metavar="PATH", help="render episodes into this mp4")
   p.add_argument("--video-episodes", type=int, default=1, metavar="K",
                  help="episodes in the video, one after the other")
-  p.add_argument("--threads", default="1", help="XLA CPU threading (see jaxnaf-train)")
-  p.add_argument("--no-compile-cache", dest="compile_cache", action="store_false",
-                 help=compile_cache.FLAG_HELP)
+  options.add_run(p, "threads", "1")
+  options.add_run(p, "compile_cache", True)
   return p
 
 
@@ -67,15 +67,15 @@ def _key(args, cfg, tr, meta, step: int):
 
   if not args.last_test:
     if (why := seed_error(args.seed)) is not None:
-      raise cli.UsageError(f"seed: {why}")
+      raise UsageError(f"seed: {why}")
     return jax.random.PRNGKey(args.seed), args.episodes, f"PRNGKey({args.seed})"
   evals = meta["progress"]["evals"]
   # A test runs after chunk index c with key fold_in(eval key, c): the last test before
   # the checkpoint is on its state only if it ran after the checkpoint's last chunk.
   if not evals or evals[-1][1] != step * tr.steps_per_chunk:
-    raise cli.UsageError(f"last-test: checkpoint {step} was not written right after a test "
-                         f"(its last test ran at env step "
-                         f"{evals[-1][1] if evals else 'none'}); use --seed")
+    raise UsageError(f"last-test: checkpoint {step} was not written right after a test "
+                     f"(its last test ran at env step "
+                     f"{evals[-1][1] if evals else 'none'}); use --seed")
   key = driver.test_key(cfg.seed, step - 1)
   return key, cfg.eval_episodes, f"the run's test after chunk {step} (return {evals[-1][2]:.6g})"
 
@@ -86,14 +86,14 @@ def _run_state(args):
 
   from jaxnaf.training import checkpoint, trainer
 
-  cfg, hp, _ = cli.load_run(args.run_dir, "run_dir")
+  cfg, hp, _ = session.load_run(args.run_dir, "run_dir")
   avail = checkpoint.steps(args.run_dir)
   if not avail:
-    raise cli.UsageError(f"run_dir: no checkpoint in {checkpoint.directory(args.run_dir)}")
+    raise UsageError(f"run_dir: no checkpoint in {checkpoint.directory(args.run_dir)}")
   step = avail[-1] if args.checkpoint is None else args.checkpoint
   if step not in avail:
-    raise cli.UsageError(f"checkpoint: {args.run_dir} has checkpoints "
-                         f"{', '.join(map(str, avail))}, not {step}")
+    raise UsageError(f"checkpoint: {args.run_dir} has checkpoints "
+                     f"{', '.join(map(str, avail))}, not {step}")
   tr = trainer.make(cfg)
   mngr = checkpoint.manager(args.run_dir, read_only=True)
   template = jax.eval_shape(tr.init, jax.random.PRNGKey(cfg.seed), hp)
@@ -124,11 +124,11 @@ def _member_state(args):
       raise IndexError(f"member {args.member} of {n_seeds * len(info['settings'])}")
     hp, seed = HParams(**info["settings"][setting]), int(info["seeds"][seed])
   except (OSError, ValueError, KeyError, IndexError, TypeError) as e:
-    raise cli.UsageError(f"member: {path} does not hold program {args.program} member "
-                         f"{args.member} ({type(e).__name__}: {e})")
+    raise UsageError(f"member: {path} does not hold program {args.program} member "
+                     f"{args.member} ({type(e).__name__}: {e})")
   saved = os.path.join(args.run_dir, f"params-{args.program}.npz")
   if not os.path.isfile(saved):
-    raise cli.UsageError(f"member: {saved} is missing: run the sweep with --save-params")
+    raise UsageError(f"member: {saved} is missing: run the sweep with --save-params")
   tr = trainer.make(cfg)
   state = jax.jit(tr.init)(jax.random.PRNGKey(seed), hp)
   with np.load(saved) as z:
@@ -160,8 +160,8 @@ def measure(tr, state, key, n: int, video: str = "", video_episodes: int = 1) ->
   import numpy as np
 
   if video and tr.task.mj_model is None:
-    raise cli.UsageError(f"video: env {tr.cfg.env!r} has no MuJoCo model to render "
-                         f"(Task.mj_model)")
+    raise UsageError(f"video: env {tr.cfg.env!r} has no MuJoCo model to render "
+                     f"(Task.mj_model)")
   t0 = time.perf_counter()
   rec = jax.device_get(jax.jit(tr.record, static_argnums=2)(state, key, n))
   returns, q, running = rec["returns"], rec["q"], rec["running"]
@@ -193,13 +193,13 @@ def measure(tr, state, key, n: int, video: str = "", video_episodes: int = 1) ->
 def run(args) -> dict:
   for name in ("episodes", "video_episodes"):
     if getattr(args, name) < 1:
-      raise cli.UsageError(f"{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
+      raise UsageError(f"{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
   if args.member is None and os.path.isfile(os.path.join(args.run_dir, "sweep.json")):
-    raise cli.UsageError(f"member: {args.run_dir} is a jaxnaf-sweep run: name a --member")
+    raise UsageError(f"member: {args.run_dir} is a jaxnaf-sweep run: name a --member")
   if not os.path.isdir(args.run_dir):
-    raise cli.UsageError(f"run_dir: no run directory {args.run_dir!r}")
+    raise UsageError(f"run_dir: no run directory {args.run_dir!r}")
   if args.member is not None and not os.path.isfile(os.path.join(args.run_dir, "sweep.json")):
-    raise cli.UsageError(
+    raise UsageError(
         f"member: {args.run_dir} is not a jaxnaf-sweep run" + (
             " (it is a jaxnaf-train run: leave out --member and --program)"
             if os.path.isfile(os.path.join(args.run_dir, "config.json")) else

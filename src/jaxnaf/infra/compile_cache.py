@@ -31,8 +31,6 @@ OFF = ("off", "0", "false", "no", "none")
 MAX_BYTES = 4 << 30  # 4 GiB; an ant training step is ~10-30 MB
 # Programs that compile faster than this are not worth a file (eager ops, small jits).
 MIN_COMPILE_S = 0.2
-FLAG_HELP = (f"do not use the persistent XLA compilation cache (default: on, in ${ENV} or "
-             "$XDG_CACHE_HOME/jaxnaf/xla or ~/.cache/jaxnaf/xla; 'off' there turns it off)")
 
 _lock = threading.Lock()
 _counts = {"hits": 0, "writes": 0}

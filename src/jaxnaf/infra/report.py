@@ -19,6 +19,11 @@ from jaxnaf.infra import rundir
 if TYPE_CHECKING:  # numpy is imported where used: the commands' --help starts fast
   import numpy as np
 
+# A run (or sweep member) that skipped more than this fraction of its updates (non-finite
+# loss or gradient) has diverged: its done line says so and jaxnaf-train exits 1, though
+# every saved state is finite.
+DIVERGED_FRACTION = 0.1
+
 
 def paper_metric(episodes, test_returns, tolerance: float = 0.05):
   """(best test return, first episode within `tolerance` of it) - the paper's Table 1.

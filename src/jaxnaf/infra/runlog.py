@@ -18,11 +18,8 @@ from jaxnaf.infra.machine import versions
 TB_DIR = "tb"  # TensorBoard event files, in the run directory: tensorboard --logdir runs
 
 # --log-format: a progress bar on a terminal and one plain line per chunk elsewhere (auto),
-# or either forced, or one JSON object per line (jsonl) for machines.
+# or either forced, or one JSON object per line (jsonl) for machines (options.RUN's help).
 LOG_FORMATS = ("auto", "bar", "plain", "jsonl")
-LOG_FORMAT_HELP = ("progress on stdout: auto (a progress bar on a terminal; one plain line "
-                   "per chunk when stdout is a file or pipe: nohup, batch schedulers), bar, "
-                   "plain, or jsonl (one JSON object per line: chunk, info and done events)")
 
 
 def log_mode(log_format: str = "auto", quiet: bool = False) -> str:
@@ -76,12 +73,6 @@ def tb_tag(metric: str) -> str:
   """metrics.csv column -> TensorBoard tag: test/return, train/return, train/loss, ..."""
   return {"test_return": "test/return", "train_return": "train/return"}.get(
       metric, f"train/{metric}")
-
-
-WANDB_HELP = ("also track the run in Weights & Biases (pip install 'jaxnaf[wandb]'): its "
-              "configuration and the TensorBoard scalars under the same tags, step = env "
-              "steps; project $WANDB_PROJECT (default jaxnaf); WANDB_MODE=offline keeps it "
-              "in RUN_DIR/wandb for `wandb sync`")
 
 
 class Tracker:

@@ -15,6 +15,8 @@ import sys
 import threading
 import time
 
+from jaxnaf.options import UsageError  # bad input: one line, exit 2 (`command`)
+
 THREAD_CHOICES = ("auto", "1", "2", "flags1")
 
 
@@ -37,6 +39,28 @@ def configure_threads(setting: str) -> None:
   chosen = idlest_cores(allowed)[:n]
   SPARE_CORES[:] = [c for c in allowed if c not in chosen]
   os.sched_setaffinity(0, set(chosen))
+
+
+def configure_cpu(devices: str, threads: str) -> int:
+  """Before JAX's CPU client starts: N host devices ('cores': one per core, or a count),
+  XLA threading (`configure_threads`). Returns N."""
+  if devices == "cores":
+    n = len(os.sched_getaffinity(0))
+  else:
+    try:
+      n = int(devices)
+    except ValueError:
+      raise UsageError(f"devices: expected 'cores' or a count, got {devices!r}")
+    if n < 1:
+      raise UsageError(f"devices: needs >= 1, got {n}")
+  if threads == "1" and n > 1:
+    raise UsageError(f"threads: '1' pins the process to one core, which {n} devices would "
+                     f"share; use --threads flags1 or --devices 1")
+  configure_threads(threads)
+  flags = os.environ.get("XLA_FLAGS", "")
+  if n > 1 and "xla_force_host_platform_device_count" not in flags:
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+  return n
 
 
 # Cores the process could run on but was not pinned to: `in_background` work goes there.
@@ -172,10 +196,6 @@ def stderr():
 
 
 EXIT_USAGE, EXIT_OS = 2, 3  # bad input; an operating-system error (a path, a full disk)
-
-
-class UsageError(ValueError):
-  """Bad input to a command: one line, exit 2 (`command`)."""
 
 
 class CommandError(RuntimeError):

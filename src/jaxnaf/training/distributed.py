@@ -31,7 +31,7 @@ import sys
 import threading
 import time
 
-from jaxnaf.infra import runtime
+from jaxnaf.infra import rundir, runtime
 
 EXIT_PEER = 4  # a peer process died or the coordinator stopped answering
 DEFAULT_PEER_TIMEOUT = 60.0
@@ -91,6 +91,23 @@ def setup(args: argparse.Namespace) -> Setup | None:
   if not 0 <= i < n:
     raise runtime.UsageError(f"process-id: needs 0 <= I < {n}, got {i}")
   return Setup(args.coordinator, n, i, peer)
+
+
+def refuse(args) -> None:
+  """What a sweep over several processes refuses (the resumed command's options too)."""
+  if args.time_limit is not None:  # each process's clock would stop it at another chunk
+    raise runtime.UsageError("time-limit: not available over several processes (each would "
+                             "stop at its own chunk); use --episodes, or stop them with a "
+                             "signal")
+
+
+def lock_per_process(launch: Setup) -> None:
+  """Each process holds its own lock on the run directory while it runs: RUN_DIR/.lock
+  (process 0) or .lock-I."""
+  rank = launch.process_id if launch.process_id is not None else int(
+      os.environ.get("SLURM_PROCID", "0"))
+  if rank:
+    rundir.LOCK = f"{rundir.LOCK}-{rank}"
 
 
 def initialize(s: Setup, prog: str) -> None:

@@ -1,6 +1,7 @@
 """The one chunk loop: jaxnaf-train, jaxnaf-sweep, jaxnaf-bench and the experiments drive
 their compiled train_step through `run`, so they share one test schedule and key stream,
-one non-finite guard hook, one time limit, one stop rule and one checkpoint cadence.
+one non-finite guard hook, one time limit, one stop rule and one checkpoint cadence; and
+they compile it one way (`compile`: `.lower().compile()`, `compile_later` on the spare core).
 
     state, outcome = run(step, state, progress, plan, test=..., on_chunk=..., ...)
 
@@ -49,6 +50,31 @@ def test_key(seed, chunk):
   import jax
 
   return jax.random.fold_in(jax.random.PRNGKey(seed + EVAL_KEY_OFFSET), chunk)
+
+
+def shapes(tree):
+  """The ShapeDtypeStructs of `tree`'s leaves (what a program is lowered from)."""
+  import jax
+
+  return jax.tree.map(
+      lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type), tree)
+
+
+def compile(fn, *args, donate: bool = False):
+  """`fn` jitted (unless it is already: a sweep's, with its shardings), lowered for `args`
+  (arrays or their shapes) and compiled; donate: the first argument's buffers (a step's
+  state)."""
+  import jax
+
+  if not hasattr(fn, "lower"):
+    fn = jax.jit(fn, donate_argnums=0 if donate else ())
+  return fn.lower(*args).compile()
+
+
+def compile_later(fn, *args) -> runtime.Background:
+  """`compile(fn, *args)` on the spare core (`runtime.Background`): a program first needed
+  after the first chunk (the test episodes) compiles while that chunk trains."""
+  return runtime.Background(lambda: compile(fn, *args))
 
 
 @dataclasses.dataclass

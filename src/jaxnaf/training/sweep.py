@@ -299,8 +299,8 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
     """The compiled train_step; compiles the test episodes too (without running them).
     `state` may be its shapes (`shapes()`): nothing is allocated."""
     if "step" not in executables:
-      executables["step"] = step_fn.lower(state).compile()
-      executables["eval"] = eval_fn.lower(state, seeds, np.int32(0)).compile()
+      executables["step"] = driver.compile(step_fn, state)
+      executables["eval"] = driver.compile(eval_fn, state, seeds, np.int32(0))
     return executables["step"]
 
   def shapes() -> TrainState:
