@@ -107,7 +107,7 @@ def test_bench_sweep_sizes_too_large_are_refused_before_any_is_measured(monkeypa
   assert rc == 2
   (line,) = [ln for ln in err.splitlines() if ln.startswith("jaxnaf-bench")]
   assert line.startswith("jaxnaf-bench: error: sweep-sizes: 8 members need ") and \
-      "at most 5 members fit, or 8 with --buffer " in line, line
+      "at most 5 members fit, or 8 with --buffer-capacity " in line, line
   assert "N=1:" not in err  # refused before the first size was measured
 
 

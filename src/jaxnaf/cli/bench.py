@@ -34,9 +34,7 @@ import subprocess
 import sys
 
 from jaxnaf import options
-from jaxnaf.cli.train import Parser
 from jaxnaf.infra.machine import machine, write_report
-from jaxnaf.infra.runtime import UsageError
 
 # TrainConfig fields taken as comma lists here, each value measured in its own process.
 LISTED = ("num_envs", "precision")
@@ -45,6 +43,8 @@ LISTED = ("num_envs", "precision")
 LAYOUTS = {"dev2": (2, "flags1", "auto"), "pin1": (1, "1", "auto"), "auto": (1, "auto", "auto"),
            "dev2auto": (2, "auto", "auto"), "dev2-vmap": (2, "flags1", "all"),
            "pin1-vmap": (1, "1", "all")}
+
+UsageError = options.UsageError
 
 
 def num_envs(text: str) -> list[int]:
@@ -168,10 +168,11 @@ def _print_result(res: dict, label: str) -> None:
         f"{prof['xla_bytes_accessed_per_update'] / 1e6:.1f} MB accessed", flush=True)
 
 
-def build_parser() -> Parser:
+def build_parser() -> options.Parser:
   """jaxnaf-bench's options: the TrainConfig fields as jaxnaf-train declares them
   (options.py; --num-envs and --precision as comma lists), then what is measured how."""
-  p = Parser(prog="jaxnaf-bench", description=__doc__)
+  p = options.Parser(prog="jaxnaf-bench", description=__doc__,
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
   for title, names in options.GROUPS:
     g = p.add_argument_group(title)
     for name in names:
@@ -189,9 +190,7 @@ def build_parser() -> Parser:
                       "(f32,bf16) measures each in its own process")
   m.add_argument("--updates", type=int, default=1000, help="updates per timed update scan")
   m.add_argument("--repeats", type=int, default=3)
-  m.add_argument("--threads", default="auto",
-                 help="XLA CPU threading to compare, comma-separated: auto, 1, 2 (see "
-                      "jaxnaf.infra.runtime); each runs in its own process")
+  options.add_run(m, "threads", "auto", "a comma list compares them, each in its own process")
   m.add_argument("--out", default="", help="JSON file to write (default: print only)")
   m.add_argument("--sweep-sizes", default="",
                  help="sweep mode: member counts to measure, e.g. 1,4,16,64")
@@ -199,10 +198,8 @@ def build_parser() -> Parser:
                  help="sweep mode: CPU layouts to compare (" + ", ".join(LAYOUTS) + ")")
   m.add_argument("--compare-sizes", default="1,16",
                  help="sweep mode: sizes measured for the layouts after the first")
-  m.add_argument("--compile-cache", action="store_true",
-                 help="use the persistent compilation cache (jaxnaf.infra.compile_cache); off "
-                      "by default here, unlike the other commands, because compile_s is one "
-                      "of the figures measured")
+  options.add_run(m, "compile_cache", False, "off by default here, unlike the other "
+                  "commands, because compile_s is one of the figures measured")
   m.add_argument("--member-batch", default="auto", help=argparse.SUPPRESS)  # set per layout
   m.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
   return p

@@ -75,7 +75,7 @@ def measure(cfg, repeats: int, updates: int) -> dict:
   state = jax.jit(tr.init)(jax.random.PRNGKey(0), hp)
   t0 = time.perf_counter()
   with compile_cache.Watch() as cached:
-    step = jax.jit(tr.train_step, donate_argnums=0).lower(state).compile()
+    step = driver.compile(tr.train_step, state, donate=True)  # as jaxnaf-train compiles it
   out["compile_s"] = time.perf_counter() - t0
   out["compile_from_cache"] = cached.all_cached
 
