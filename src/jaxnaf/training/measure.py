@@ -262,7 +262,7 @@ def measure_sweep(cfg, sizes: list[int], member_batch: str, repeats: int) -> lis
   def check(sw, compiled: bool):
     memory.check_sweep(sw.need(compiled), sw.members.n, sw.devices, cfg.buffer_capacity,
                        max(cfg.batch_size, cfg.min_replay), what="sweep-sizes",
-                       capacity_flag="--buffer")
+                       capacity_flag="--buffer-capacity")
 
   for n in sizes:  # every size's state, before the first is measured
     check(make(n), compiled=False)
