@@ -76,7 +76,7 @@ FILE_SECONDS = {
     "test_ddpg.py": 34, "test_ilqg.py": 9, "test_exploration.py": 6, "test_replay.py": 4,
     "test_driver.py": 7, "test_report.py": 5, "test_gmm.py": 15, "test_bench.py": 17,
     "test_frontdoor.py": 90, "test_fixtures_resume.py": 55, "test_layers.py": 1,
-    "test_adam_moments.py": 90, "test_episodes.py": 80,
+    "test_adam_moments.py": 90, "test_episodes.py": 80, "test_update_gate.py": 180,
 }
 
 

@@ -25,6 +25,7 @@ MODELS = variants.MODEL_NAMES  # "none" and the model kinds (variants.MODELS), l
 PRIORS = ("pooled", "gmm")
 PRECISIONS = ("f32", "bf16")
 ADAM_MOMENTS = ("f32", "bf16")
+UPDATE_GATES = ("cond", "mask")
 # A run's test episodes draw from PRNGKey(seed + EVAL_KEY_OFFSET), a stream its training
 # never touches. Seeds are int32 (x64 off): a larger one would alias a smaller seed's run.
 EVAL_KEY_OFFSET = 1_000_003
@@ -78,6 +79,10 @@ class TrainConfig:
   # The L2 penalty's gradient 2 weight_decay theta added inside Adam's pass instead of by
   # autodiff (algos.learner.decay_grads): the gradient is not materialised once more per update.
   decay_in_adam: bool = False
+  # How a step's I updates wait for R to hold `warmup` transitions: a lax.cond (skipped
+  # unrun), or computed and masked inside Adam's pass (algos.learner.gate). Under a sweep's
+  # vmap the cond is a select over the whole learner state each step; the mask is not.
+  update_gate: str = "cond"
   # Model-based acceleration (Algorithm 2): imagination rollouts under a model.
   model: str = "none"  # none | fitted (time-varying linear) | true (simulator) | nn
   rollout_length: int = 10  # l: steps per imagination rollout
@@ -119,6 +124,9 @@ class TrainConfig:
     if self.adam_moments not in ADAM_MOMENTS:
       bad("adam_moments", f"unknown dtype {self.adam_moments!r}; valid: "
           f"{', '.join(ADAM_MOMENTS)}")
+    if self.update_gate not in UPDATE_GATES:
+      bad("update_gate", f"unknown gate {self.update_gate!r}; valid: "
+          f"{', '.join(UPDATE_GATES)}")
     if self.exploration not in EXPLORATIONS:
       bad("exploration",
           f"unknown exploration {self.exploration!r}; valid: {', '.join(EXPLORATIONS)}")

@@ -36,6 +36,7 @@ from jaxnaf.config import (
   MODELS,
   PRECISIONS,
   PRIORS,
+  UPDATE_GATES,
   HParams,
   TrainConfig,
 )
@@ -110,6 +111,11 @@ OPTIONS: dict[str, Option] = {
                             "by autodiff, which writes the whole gradient once more per "
                             "update; the non-finite guard then checks the loss's gradient and "
                             "the objective (penalty included), not their sum"),
+    "update_gate": Option("how each step's updates wait for the replay buffer to hold a "
+                          "batch: cond skips them; mask computes them and applies none "
+                          "inside Adam's pass (same results; under a sweep's vmap the cond "
+                          "becomes a select over the whole learner state every step)",
+                          UPDATE_GATES),
     "l_diag_bound": Option("NAF: bound on L's diagonal pre-activation before exp"),
     "model": Option("model-based acceleration (Algorithm 2): imagination rollouts under the "
                     "fitted time-varying linear-Gaussian model, the true simulator, or a "
@@ -331,9 +337,10 @@ GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
                          "episodes_per_chunk", "num_envs", "eval_every", "eval_episodes",
                          "seed")),
     ("algorithm", ("algo", "hidden", "batch_norm", "shared_trunk", "obs_norm", "twin_q",
-                   "alpha", "precision", "adam_moments", "decay_in_adam", "l_diag_bound",
-                   "buffer_capacity", "batch_size", "updates_per_step", "min_replay", "lr",
-                   "actor_lr", "tau", "gamma", "weight_decay", "mu_reg")),
+                   "alpha", "precision", "adam_moments", "decay_in_adam", "update_gate",
+                   "l_diag_bound", "buffer_capacity", "batch_size", "updates_per_step",
+                   "min_replay", "lr", "actor_lr", "tau", "gamma", "weight_decay",
+                   "mu_reg")),
     ("exploration", ("exploration", "noise_scale", "noise_spread", "ou_theta", "ou_sigma",
                      "pinv_start_step", "pinv_temperature")),
     ("model-based acceleration (Algorithm 2)", (

@@ -25,6 +25,7 @@ from jaxnaf.algos.learner import (
   decay_grads,
   finish,
   first_net,
+  gate,
   guarded_adam,
   keep_if,
   l2_penalty,
@@ -93,7 +94,7 @@ def make(cfg, task) -> Learner:
     q, _ = critic_apply(params, stats, x, mu, False)
     return -jnp.mean(q) + hp.mu_reg * jnp.mean(pre**2), a_stats
 
-  def update(state: LearnerState, batch, hp) -> tuple[LearnerState, dict]:
+  def update(state: LearnerState, batch, hp, ready=None) -> tuple[LearnerState, dict]:
     p, s = state.params, state.stats
     (c_loss, (c_stats, q)), g_c = jax.value_and_grad(critic_loss, has_aux=True)(
         p["critic"], p, s, state.target_params, state.target_stats, batch, hp)
@@ -104,19 +105,19 @@ def make(cfg, task) -> Learner:
     ok = jnp.isfinite(c_loss + a_loss) & all_finite((g_c, g_a))
     if cfg.decay_in_adam:
       g_c = jax.tree.map(jnp.add, g_c, decay_grads(p["critic"], hp.weight_decay))
-    tp = state.target_params
+    tp, go = state.target_params, gate(ok, ready)
     critic, opt_c, t_critic = guarded_adam(g_c, state.opt_state["critic"], p["critic"],
-                                           tp["critic"], hp.lr, hp.tau, ok)
+                                           tp["critic"], hp.lr, hp.tau, go)
     actor, opt_a, t_actor = guarded_adam(g_a, state.opt_state["actor"], p["actor"],
-                                         tp["actor"], hp.actor_lr, hp.tau, ok)
-    stats = keep_if(ok, {"actor": a_stats, "critic": c_stats} if bn else {}, s)
+                                         tp["actor"], hp.actor_lr, hp.tau, go)
+    stats = keep_if(go, {"actor": a_stats, "critic": c_stats} if bn else {}, s)
     # 'loss': per critic (a twin pair's objective is the sum of two).
     metrics = {"loss": c_loss / 2 if cfg.twin_q else c_loss, "actor_loss": a_loss,
                "q": jnp.mean(q)}
-    return finish(state, ok, metrics, params={"actor": actor, "critic": critic}, stats=stats,
-                  opt_state={"actor": opt_a, "critic": opt_c},
+    return finish(state, ok, metrics, ready, params={"actor": actor, "critic": critic},
+                  stats=stats, opt_state={"actor": opt_a, "critic": opt_c},
                   target_params={"actor": t_actor, "critic": t_critic},
-                  target_stats=keep_if(ok, soft_update(state.target_stats, stats, hp.tau),
+                  target_stats=keep_if(go, soft_update(state.target_stats, stats, hp.tau),
                                        state.target_stats))
 
   def policy(state: LearnerState, x: jax.Array) -> jax.Array:

@@ -29,7 +29,9 @@ class LearnerState(NamedTuple):
 
 class Learner(NamedTuple):
   init: Callable  # key -> LearnerState
-  update: Callable  # (LearnerState, Transition [B], HParams) -> (LearnerState, metrics)
+  # (LearnerState, Transition [B], HParams, ready=None) -> (LearnerState, metrics); with
+  # `ready` ([] bool, the mask gate) nothing changes and the metrics are zero where False.
+  update: Callable
   policy: Callable  # (LearnerState, x [B, dx]) -> mu [B, du]
   policy_and_l: Callable | None  # NAF: (LearnerState, x) -> (mu, L [B, du, du])
   q: Callable  # (LearnerState, x [B, dx], u [B, du]) -> Q [B]
@@ -40,13 +42,18 @@ class Learner(NamedTuple):
 
 
 def minibatch_updates(learner: Learner, state: LearnerState, buffer: replay.ReplayState,
-                      key: jax.Array, hp, n: int, batch_size: int):
+                      key: jax.Array, hp, n: int, batch_size: int, ready=None):
   """n updates on minibatches drawn uniformly from `buffer` (R, or R_f for Algorithm 2's
-  fictional updates): a scan, so the n steps compile once. -> (state, metrics averaged)."""
+  fictional updates): a scan, so the n steps compile once. -> (state, metrics averaged).
+  ready: None, or [] bool (the mask gate, `--update-gate mask`): the updates are computed
+  and applied only where True, with zero metrics where False."""
   def one(ls, k):
-    return learner.update(ls, replay.sample(buffer, k, batch_size), hp)
+    return learner.update(ls, replay.sample(buffer, k, batch_size), hp, ready)
   state, m = jax.lax.scan(one, state, jax.random.split(key, n))
-  return state, jax.tree.map(jnp.mean, m)
+  m = jax.tree.map(jnp.mean, m)
+  if ready is not None:  # a not-ready minibatch may be garbage (NaN): a select, not * 0
+    m = jax.tree.map(lambda a: jnp.where(ready, a, jnp.zeros_like(a)), m)
+  return state, m
 
 
 class AdamState(NamedTuple):
@@ -152,11 +159,18 @@ def all_finite(tree) -> jax.Array:
   return jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in leaves]))
 
 
-def finish(old: LearnerState, ok, metrics, **fields):
-  """The new LearnerState: `fields` replaced, counters advanced, skips counted."""
-  state = old._replace(**fields, updates=old.updates + ok.astype(jnp.int32),
-                       nonfinite=old.nonfinite + (~ok).astype(jnp.int32))
-  return state, {**metrics, "skipped": (~ok).astype(jnp.float32)}
+def gate(ok, ready=None):
+  """Where an update applies: finite (`ok`) and, under the mask gate, R ready."""
+  return ok if ready is None else ok & ready
+
+
+def finish(old: LearnerState, ok, metrics, ready=None, **fields):
+  """The new LearnerState: `fields` replaced, counters advanced, skips counted. A
+  not-ready update (ready False, the mask gate) is neither applied nor skipped."""
+  skipped = ~ok if ready is None else ready & ~ok
+  state = old._replace(**fields, updates=old.updates + gate(ok, ready).astype(jnp.int32),
+                       nonfinite=old.nonfinite + skipped.astype(jnp.int32))
+  return state, {**metrics, "skipped": skipped.astype(jnp.float32)}
 
 
 def keep_if(ok, new, old):

@@ -28,6 +28,7 @@ from jaxnaf.algos.learner import (
   decay_grads,
   finish,
   first_net,
+  gate,
   guarded_adam,
   keep_if,
   l2_penalty,
@@ -133,7 +134,7 @@ def make(cfg, task) -> Learner:
                                         "v": jnp.mean(m["v"]),
                                         "l_diag_max": jnp.max(m["l_diag_max"])})
 
-  def update(state: LearnerState, batch, hp) -> tuple[LearnerState, dict]:
+  def update(state: LearnerState, batch, hp, ready=None) -> tuple[LearnerState, dict]:
     (objective, (stats, metrics)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
         state.params, state.stats, state.target_params, state.target_stats, batch, hp)
     if cfg.decay_in_adam:
@@ -144,11 +145,12 @@ def make(cfg, task) -> Learner:
       grads = jax.tree.map(jnp.add, grads, decay_grads(state.params, hp.weight_decay))
     else:
       ok = jnp.isfinite(objective) & all_finite(grads)
+    go = gate(ok, ready)
     params, opt_state, target = guarded_adam(grads, state.opt_state, state.params,
-                                             state.target_params, hp.lr, hp.tau, ok)
-    return finish(state, ok, metrics, params=params, stats=keep_if(ok, stats, state.stats),
-                  opt_state=opt_state, target_params=target,
-                  target_stats=keep_if(ok, soft_update(state.target_stats, stats, hp.tau),
+                                             state.target_params, hp.lr, hp.tau, go)
+    return finish(state, ok, metrics, ready, params=params,
+                  stats=keep_if(go, stats, state.stats), opt_state=opt_state,
+                  target_params=target, target_stats=keep_if(go, soft_update(state.target_stats, stats, hp.tau),
                                        state.target_stats))
 
   def policy(state: LearnerState, x: jax.Array) -> jax.Array:

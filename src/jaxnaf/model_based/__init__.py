@@ -201,6 +201,11 @@ def _make_imagination(cfg, task, learner, model: Model):
       return ls, mb._replace(fictional_updates=mb.fictional_updates + n_fictional)
 
     go = imagining(episodes) & (mb.fictional.size >= cfg.batch_size)
+    if cfg.update_gate == "mask":  # as the trainer's: computed, applied where go
+      ls, _ = minibatch_updates(learner, learner_state, mb.fictional, key, hp, n_fictional,
+                                cfg.batch_size, ready=go)
+      return ls, mb._replace(fictional_updates=mb.fictional_updates
+                             + jnp.where(go, n_fictional, 0))
     return jax.lax.cond(go, run, lambda ls, mb, *_: (ls, mb), learner_state, mb, key, hp)
 
   return observe, fictional_updates

@@ -280,8 +280,11 @@ def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mod
     if learner.observe is not None:  # a dropped env's x_t is not observed
       learner_state = (learner.observe(learner_state, x) if keep is None
                        else learner.observe(learner_state, x, keep))
-    learner_state, m = jax.lax.cond(ready, updates, no_updates, learner_state, buffer,
-                                    k_update, state.hp)
+    if cfg.update_gate == "mask":  # no select over the learner state under vmap
+      learner_state, m = updates(learner_state, buffer, k_update, state.hp, ready=ready)
+    else:
+      learner_state, m = jax.lax.cond(ready, updates, no_updates, learner_state, buffer,
+                                      k_update, state.hp)
     learner_state, mb = alg2.fictional_updates(mb, k_fictional, learner_state, state.hp,
                                                state.episodes)
     ret = state.episode_return + nxt.reward
