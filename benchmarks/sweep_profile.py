@@ -42,8 +42,9 @@ and its smallest form, anywhere (seconds, not a measurement):
 Results (benchmarks/results/): gpu_ant_sweep_profile.json (H100, f32, with the analysis:
 the per-update Adam pass runs at HBM bandwidth), gpu_ant_sweep_profile_bf16.json (H200,
 bf16 matmul inputs, 1,024 members), gpu_ant_sweep_fusions_n64.txt (the step's largest
-fusions, from XLA's optimized HLO) and cpu_lqr_sweep_hlo_variants.json (the HLO counts of
-five variants on a CPU, docs/performance.md).
+fusions, from XLA's optimized HLO), cpu_lqr_sweep_hlo_variants.json (the HLO counts of
+five variants on a CPU, docs/performance.md) and cpu_lqr_sweep_hlo_update_gate.json
+(gate-cond vs gate-mask, the same counts).
 """
 
 from __future__ import annotations
@@ -119,7 +120,8 @@ def trace_summary(trace_dir: str, env_steps: int) -> dict:
 
 # --variants: each token's TrainConfig fields; a variant joins tokens with '+'.
 VARIANT_FIELDS = {"f32": {}, "moments-bf16": {"adam_moments": "bf16"},
-                  "decay-in-adam": {"decay_in_adam": True}, "matmul-bf16": {"precision": "bf16"}}
+                  "decay-in-adam": {"decay_in_adam": True}, "matmul-bf16": {"precision": "bf16"},
+                  "gate-cond": {"update_gate": "cond"}, "gate-mask": {"update_gate": "mask"}}
 
 
 def variant_fields(name: str) -> dict:
@@ -263,6 +265,7 @@ def measure(args, n: int, variant: str = "f32") -> dict:
   sw = sweep.make(tr, m, member_batch="all")
   out = {"members": n, "variant": variant, "precision": cfg.precision,
          "adam_moments": cfg.adam_moments, "decay_in_adam": cfg.decay_in_adam,
+         "update_gate": cfg.update_gate,
          "device": str(jax.devices()[0]),
          "device_kind": jax.devices()[0].device_kind}
   # The state's bytes first (nothing compiled or allocated), then the compiled step's
