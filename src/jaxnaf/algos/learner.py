@@ -48,7 +48,9 @@ def minibatch_updates(learner: Learner, state: LearnerState, buffer: replay.Repl
   ready: None, or [] bool (the mask gate, `--update-gate mask`): the updates are computed
   and applied only where True, with zero metrics where False."""
   def one(ls, k):
-    return learner.update(ls, replay.sample(buffer, k, batch_size), hp, ready)
+    batch = replay.sample(buffer, k, batch_size)  # a 3-argument update stays valid
+    return learner.update(ls, batch, hp) if ready is None else learner.update(
+        ls, batch, hp, ready)
   state, m = jax.lax.scan(one, state, jax.random.split(key, n))
   m = jax.tree.map(jnp.mean, m)
   if ready is not None:  # a not-ready minibatch may be garbage (NaN): a select, not * 0

@@ -80,7 +80,8 @@ def wrap(learner: Learner, dx: int) -> Learner:
   def update_(state: LearnerState, batch, hp, ready=None):
     # The target V'(x') / Q'(x', mu'(x')) sees x' under the same moments as Q(x, u) sees x.
     batch = batch._replace(x=z(state, batch.x), x_next=z(state, batch.x_next))
-    return learner.update(state, batch, hp, ready)
+    return learner.update(state, batch, hp) if ready is None else learner.update(
+        state, batch, hp, ready)
 
   return Learner(
       init=lambda key: learner.init(key)._replace(obs=init(dx)), update=update_,
