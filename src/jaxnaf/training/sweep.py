@@ -42,7 +42,6 @@ imagination). So "auto" is b = 1 on CPU devices and b = N elsewhere.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import itertools
 import time
 from collections.abc import Callable, Sequence
@@ -211,26 +210,6 @@ def default_member_batch(n_per_device: int, platform: str | None = None) -> int:
   return 1 if platform == "cpu" else n_per_device
 
 
-def _over_members(f, *, member_batch: int, per_device: int, mesh: Mesh | None):
-  """f over the leading member axis of every argument: vmap, or lax.map in groups of
-  member_batch, per device shard."""
-  b = member_batch
-  if b == per_device:
-    local = jax.vmap(f)
-  elif b == 1:  # lax.map's batch_size=1 would still vmap (size 1): conds into selects
-    local = lambda *a: jax.lax.map(lambda xs: f(*xs), a)  # noqa: E731
-  else:  # groups of b: [n, ...] -> [n / b, b, ...] (explicit: some leaves have size 0)
-    def local(*a):
-      group = lambda x: x.reshape((x.shape[0] // b, b) + x.shape[1:])  # noqa: E731
-      out = jax.lax.map(lambda xs: jax.vmap(f)(*xs), jax.tree.map(group, a))
-      return jax.tree.map(lambda x: x.reshape((x.shape[0] * b,) + x.shape[2:]), out)
-  if mesh is None or member_batch == per_device:
-    return local  # vmap needs no per-device view: jit partitions it by the shardings
-  spec = PartitionSpec(SWEEP_AXIS)
-  # check_vma off: the trainer is written per member; no collectives inside it.
-  return jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-
-
 def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members: bool = True,
          donate: bool = True, member_batch: int | str = "auto") -> Sweep:
   """Compiles nothing yet; returns jitted init / train_step / evaluate over the members.
@@ -266,8 +245,24 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
                      f"divides the {per_device} members per device (or 'all'), got "
                      f"{member_batch!r}")
 
-  over_members = functools.partial(_over_members, member_batch=member_batch,
-                                   per_device=per_device, mesh=mesh)
+  def over_members(f):
+    """f over the leading member axis of every argument: vmap, or lax.map in groups, per
+    device shard."""
+    b = member_batch
+    if b == per_device:
+      local = jax.vmap(f)
+    elif b == 1:  # lax.map's batch_size=1 would still vmap (size 1): conds into selects
+      local = lambda *a: jax.lax.map(lambda xs: f(*xs), a)  # noqa: E731
+    else:  # groups of b: [n, ...] -> [n / b, b, ...] (explicit: some leaves have size 0)
+      def local(*a):
+        group = lambda x: x.reshape((x.shape[0] // b, b) + x.shape[1:])  # noqa: E731
+        out = jax.lax.map(lambda xs: jax.vmap(f)(*xs), jax.tree.map(group, a))
+        return jax.tree.map(lambda x: x.reshape((x.shape[0] * b,) + x.shape[2:]), out)
+    if mesh is None or member_batch == per_device:
+      return local  # vmap needs no per-device view: jit partitions it by the shardings
+    spec = PartitionSpec(SWEEP_AXIS)
+    # check_vma off: the trainer is written per member; no collectives inside it.
+    return jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
 
   seeds = jnp.asarray(m.seeds, jnp.int32)
   hp = HParams(*(jnp.asarray(v, jnp.float32) for v in m.hp))
