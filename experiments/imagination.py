@@ -109,19 +109,45 @@ def load_runs(out, variants) -> dict:
   return result
 
 
-def load_sweep(run_dir) -> tuple[list, dict]:
+def previous_rows(out) -> dict:
+  """{variant: {seed: (imagined, fictional_updates)}} from the table already in `out`
+  (results.csv), for variants whose members.csv is not kept."""
+  found: dict = {}
+  try:
+    with open(os.path.join(out, "results.csv")) as f:
+      for r in csv.DictReader(f):
+        found.setdefault(r["variant"], {})[int(r["seed"])] = (
+            float(r["imagined"]), float(r["fictional_updates"]))
+  except (OSError, KeyError, ValueError):
+    pass
+  return found
+
+
+def load_sweep(run_dir, previous: dict | None = None) -> tuple[list, dict]:
   """(rows, meta) as run_variant gives them, from a jaxnaf-sweep of one setting's seeds (a
-  variant run in resumable slices by experiments/pending.py)."""
+  variant run in resumable slices by experiments/pending.py): its members.csv, or, for a
+  run collected before members.csv was kept, its evals.csv (the test returns) with the
+  last counts of imagined transitions and fictional updates from `previous`
+  (previous_rows of the table it was in)."""
   nan = float("nan")
   with open(os.path.join(run_dir, "sweep.json")) as f:
     saved = json.load(f)
   device = (saved.get("versions") or {}).get("machine", "?")
   rows = []
-  with open(os.path.join(run_dir, "members.csv")) as f:
-    for r in csv.DictReader(f):
-      num = lambda k: float(r[k]) if r.get(k) not in (None, "") else nan
-      rows.append((int(r["seed"]), num("episodes"), num("env_steps"), num("train_return"),
-                   num("test_return"), num("imagined"), num("fictional_updates")))
+  num = lambda r, k: float(r[k]) if r.get(k) not in (None, "") else nan  # noqa: E731
+  if os.path.exists(os.path.join(run_dir, "members.csv")):
+    with open(os.path.join(run_dir, "members.csv")) as f:
+      for r in csv.DictReader(f):
+        rows.append((int(r["seed"]), num(r, "episodes"), num(r, "env_steps"),
+                     num(r, "train_return"), num(r, "test_return"), num(r, "imagined"),
+                     num(r, "fictional_updates")))
+  else:
+    with open(os.path.join(run_dir, "evals.csv")) as f:
+      for r in csv.DictReader(f):
+        seed = int(r["seed"])
+        imagined, fictional = (previous or {}).get(seed, (nan, nan))
+        rows.append((seed, num(r, "episodes"), num(r, "env_steps"), nan,
+                     num(r, "test_return"), imagined, fictional))
   prog = saved["programs"][-1]
   return rows, {"wall_s": prog["wall_s"], "compile_s": prog["compile_s"], "device": device}
 

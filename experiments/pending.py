@@ -4,7 +4,10 @@ Each run is one `jaxnaf-sweep` (its seeds one program, checkpointed every few ep
 it stops at a time limit and resumes bit for bit. Run directories live outside the source
 checkout, in $JAXNAF_RUNS (default ~/jaxnaf-runs), so a fresh checkout loses nothing; a
 ledger there (slices.jsonl) records each slice's wall time and episodes, from which the
-rate and the hours left are measured.
+rate and the hours left are measured. A run directory can still vanish with its machine:
+what `collect` copied into experiments/results (a complete run's outputs, the ledger as
+experiments/results/slices.jsonl) is what git keeps, and a run committed there counts as
+complete, so it is neither started again nor left out of its group's table.
 
     python experiments/pending.py                          # what is done, what is left
     python experiments/pending.py run --limit 5400 --core 1   # 90 minutes of slices on core 1
@@ -33,7 +36,8 @@ from typing import NamedTuple
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(REPO, "experiments", "results")
 # What a completed run's directory keeps in git: tables, summaries and figures.
-KEPT = ("sweep.json", "results.md", "results.csv", "summary.csv", "evals.csv", "curves.png")
+KEPT = ("sweep.json", "members.csv", "results.md", "results.csv", "summary.csv", "evals.csv",
+        "curves.png")
 MARGIN_S = 300  # a slice's compile, last chunk and final checkpoint, past its time limit
 RUN_OPTS = ("--checkpoint-every", "10", "--devices", "1", "--threads", "1", "--quiet")
 
@@ -93,6 +97,20 @@ def run_dir(run: Run) -> str:
   return os.path.join(runs_root(), run.group, run.name)
 
 
+def committed_dir(run: Run) -> str:
+  """Where `collect` puts the run's outputs in the source tree."""
+  return os.path.join(RESULTS, run.group, run.name)
+
+
+def committed(run: Run) -> bool:
+  """Complete and collected: its outputs are in experiments/results (so in git)."""
+  try:
+    with open(os.path.join(committed_dir(run), "sweep.json")) as f:
+      return json.load(f).get("status") == "complete"
+  except (OSError, ValueError):
+    return False
+
+
 def _sweep_json(run: Run) -> dict | None:
   try:
     with open(os.path.join(run_dir(run), "sweep.json")) as f:
@@ -105,7 +123,7 @@ def episodes_done(run: Run) -> float:
   """Episodes every seed has done: the last slice's record, or the newest checkpoint (a
   slice killed before it wrote its record)."""
   saved = _sweep_json(run)
-  if saved and saved.get("status") == "complete":
+  if (saved and saved.get("status") == "complete") or (saved is None and committed(run)):
     return float(run.episodes)
   done = max((p.get("episodes_done", 0.0) for p in (saved or {}).get("programs", [])),
              default=0.0)
@@ -117,17 +135,47 @@ def episodes_done(run: Run) -> float:
 
 def state(run: Run) -> str:
   saved = _sweep_json(run)
-  if saved is None:
-    return "not started"
+  if saved is None:  # its directory gone with a machine, or never made
+    return "complete" if committed(run) else "not started"
   return "complete" if saved.get("status") == "complete" else "partial"
 
 
-def ledger() -> list[dict]:
-  path = os.path.join(runs_root(), "slices.jsonl")
+def _read_ledger(path: str) -> list[dict]:
   if not os.path.exists(path):
     return []
   with open(path) as f:
     return [json.loads(line) for line in f if line.strip()]
+
+
+def _slice_key(s: dict) -> tuple:
+  return s["run"], s.get("start"), s["episodes_before"], s["episodes_after"]
+
+
+def ledger_path() -> str:
+  """The ledger's copy in git: every slice's record."""
+  return os.path.join(RESULTS, "slices.jsonl")
+
+
+def ledger() -> list[dict]:
+  """Every slice on record: this machine's (runs root) and the committed copy, once each."""
+  seen, out = set(), []
+  for s in _read_ledger(os.path.join(runs_root(), "slices.jsonl")) + _read_ledger(ledger_path()):
+    if _slice_key(s) not in seen:
+      seen.add(_slice_key(s))
+      out.append(s)
+  return out
+
+
+def save_ledger() -> None:
+  """The merged ledger into experiments/results (atomically): the measured rates survive a
+  lost runs root."""
+  rows = sorted(ledger(), key=lambda s: (s.get("start") or 0.0, s["run"]))
+  path = ledger_path()
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  tmp = path + ".tmp"
+  with open(tmp, "w") as f:
+    f.writelines(json.dumps(s) + "\n" for s in rows)
+  os.replace(tmp, path)
 
 
 def rate(run: Run) -> tuple[float, str]:
@@ -198,9 +246,10 @@ def collect(plan=PLAN) -> list[str]:
   the groups that changed. -> the directories written."""
   written, groups = [], []
   for run in plan:
-    if state(run) != "complete":
-      continue
-    dest = os.path.join(RESULTS, run.group, run.name)
+    saved = _sweep_json(run)
+    if not saved or saved.get("status") != "complete":
+      continue  # not complete here (it may be committed already: nothing to copy)
+    dest = committed_dir(run)
     os.makedirs(dest, exist_ok=True)
     for name in KEPT:
       src = os.path.join(run_dir(run), name)
@@ -208,8 +257,9 @@ def collect(plan=PLAN) -> list[str]:
         shutil.copy2(src, os.path.join(dest, name))
     written.append(dest)
     groups.append(run.group) if run.group not in groups else None
-  for group in groups:
-    rebuild(group, [r for r in plan if r.group == group and state(r) == "complete"])
+  for group in groups:  # over every committed variant of the group, in the plan's order
+    rebuild(group, [r for r in PLAN if r.group == group and committed(r)])
+  save_ledger()
   return written
 
 
@@ -224,7 +274,7 @@ def table1_command(out: str) -> list[str]:
 
 
 def rebuild(group: str, done: list[Run]) -> None:
-  """The group's table over its completed runs."""
+  """The group's table over its committed runs (experiments/results/<group>/<name>/)."""
   out = os.path.join(RESULTS, group)
   if group == "table1_paper":
     subprocess.check_call(table1_command(out), cwd=REPO)
@@ -233,7 +283,9 @@ def rebuild(group: str, done: list[Run]) -> None:
   sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
   import imagination
 
-  rows_by_variant = {run.name: imagination.load_sweep(run_dir(run)) for run in done}
+  previous = imagination.previous_rows(out)
+  rows_by_variant = {run.name: imagination.load_sweep(committed_dir(run), previous.get(run.name))
+                     for run in done}
   first = done[0].argv
   args = argparse.Namespace(env=first[first.index("--env") + 1], seeds="0,1,2,3,4",
                             episodes=done[0].episodes,

@@ -38,6 +38,7 @@ def _fake_run(root, run, status, episodes_done, ckpt_steps=()):
 
 def test_status_from_records_checkpoints_and_ledger(tmp_path, monkeypatch):
   monkeypatch.setenv("JAXNAF_RUNS", str(tmp_path))
+  monkeypatch.setattr(pending, "RESULTS", str(tmp_path / "results"))  # nothing committed
   a, b, c = pending.PLAN[0], pending.PLAN[1], pending.PLAN[-1]
   _fake_run(tmp_path, a, "complete", a.episodes)
   # a slice killed after its checkpoint at 30 but before its record (20): the checkpoint counts
@@ -60,6 +61,7 @@ def test_status_from_records_checkpoints_and_ledger(tmp_path, monkeypatch):
 
 def test_commands_start_then_resume(tmp_path, monkeypatch):
   monkeypatch.setenv("JAXNAF_RUNS", str(tmp_path))
+  monkeypatch.setattr(pending, "RESULTS", str(tmp_path / "results"))
   run = pending.PLAN[-1]
   start = pending.command(run, 600, core=None)
   assert start[-2:] == ["--run-dir", str(tmp_path / run.group / run.name)]
@@ -96,7 +98,7 @@ def test_collect_builds_the_imagination_table(tmp_path, monkeypatch):
   written = pending.collect()
   assert len(written) == 2
   out = tmp_path / "results" / "fig2c_gripper_single"
-  assert sorted(os.listdir(out / fig2c[0].name)) == ["results.md", "sweep.json"]
+  assert sorted(os.listdir(out / fig2c[0].name)) == ["members.csv", "results.md", "sweep.json"]
   table = (out / "results.md").read_text()
   assert "| none | -5.00 ± 1.96 |" in table  # best over seeds 0-4: -7 + seed, at episode 3
   assert "| fitted | -4.00 ± 1.96 |" in table
@@ -112,3 +114,34 @@ def test_table1_rebuild_keeps_the_short_rows():
   for d in pending.TABLE1_INCLUDES:
     assert os.path.join(pending.RESULTS, d) in cmd
     assert f"--include experiments/results/{d}" in doc
+
+
+def test_a_lost_runs_root_loses_nothing_committed(tmp_path, monkeypatch):
+  """A new machine without the runs root: the collected variants count as complete (not
+  started again), the next collect rebuilds the group's table over them as well, and the
+  measured rates come from the ledger's copy in experiments/results."""
+  monkeypatch.setenv("JAXNAF_RUNS", str(tmp_path / "runs"))
+  monkeypatch.setattr(pending, "RESULTS", str(tmp_path / "results"))
+  first, second = [r for r in pending.PLAN if r.group == "fig2c_gripper_single"][:2]
+  head = "program,member,setting,seed,chunk,env_steps,episodes,train_return,imagined,test_return"
+  for k, run in enumerate((first, second)):
+    d = _fake_run(tmp_path / "runs", run, "complete", run.episodes)
+    lines = [head] + [f"0,{s},0,{s},{ep - 1},{150 * ep},{ep},-5.0,0,{-10.0 + ep + s + k:.1f}"
+                      for s in range(5) for ep in (1, 2)]
+    (d / "members.csv").write_text("\n".join(lines) + "\n")
+    with open(tmp_path / "runs" / "slices.jsonl", "a") as f:
+      f.write(json.dumps({"run": f"{run.group}/{run.name}", "start": 1.0 + k, "wall_s": 3600.0,
+                          "episodes_before": 0, "episodes_after": 100}) + "\n")
+    if k == 0:  # the first collected, then its machine lost
+      pending.collect()
+      import shutil
+      shutil.rmtree(tmp_path / "runs")
+  assert pending.state(first) == "complete" and pending.episodes_done(first) == first.episodes
+  assert pending.state(second) == "complete"  # from its run directory, here
+  pending.collect()
+  table = (tmp_path / "results" / "fig2c_gripper_single" / "results.md").read_text()
+  assert "| none | -6.00 ± 1.96 |" in table and "| fitted | -5.00 ± 1.96 |" in table
+  assert "(2 of 4 variants complete)" in table
+  assert pending.rate(first) == (pytest.approx(100.0), "measured over 1 slice(s)")
+  kept = [json.loads(x) for x in open(tmp_path / "results" / "slices.jsonl")]
+  assert [s["run"].split("/")[1] for s in kept] == [first.name, second.name]
