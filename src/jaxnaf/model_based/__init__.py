@@ -186,7 +186,9 @@ def _make_imagination(cfg, task, learner, model: Model):
     B = add(mb.B, slots(episodes), t, x, u, x_next)
     mb = mb._replace(B=B, dynamics=model.observe(mb.dynamics, k_model, x, u, x_next, hp))
     rounds = imagination_rounds(env_steps, K, m)
-    go = mb.ready & imagining(episodes) & (rounds > 0)
+    # "A model exists" from the count, not mb.ready (the same: the first refit ends the
+    # n-th episode): a sweep's shared counters keep the cond a cond (trainer.Lockstep).
+    go = (episodes >= n) & imagining(episodes) & (rounds > 0)
     if K <= m:  # at most one round per vector step
       return jax.lax.cond(go, imagine, lambda mb, *_: mb, mb, learner_state, k_imagine, hp)
     return jax.lax.fori_loop(
@@ -194,19 +196,26 @@ def _make_imagination(cfg, task, learner, model: Model):
         lambda i, mb: imagine(mb, learner_state, jax.random.fold_in(k_imagine, i), hp), mb)
 
   def fictional_updates(mb: ModelBasedState, key, learner_state, hp, episodes):
-    """I * l updates from R_f while imagination is on and R_f holds a minibatch."""
+    """I * l updates from R_f while imagination is on and R_f holds a minibatch. Two
+    conds: whether imagination is on is decided by the episode count (shared by a sweep's
+    members, so not a select: after imagination_episodes nothing runs), whether R_f holds
+    a batch by each member's R_f."""
     def run(ls, mb, key, hp):
       ls, _ = minibatch_updates(learner, ls, mb.fictional, key, hp, n_fictional,
                                 cfg.batch_size)
       return ls, mb._replace(fictional_updates=mb.fictional_updates + n_fictional)
 
-    go = imagining(episodes) & (mb.fictional.size >= cfg.batch_size)
-    if cfg.update_gate == "mask":  # as the trainer's: computed, applied where go
-      ls, _ = minibatch_updates(learner, learner_state, mb.fictional, key, hp, n_fictional,
-                                cfg.batch_size, ready=go)
-      return ls, mb._replace(fictional_updates=mb.fictional_updates
-                             + jnp.where(go, n_fictional, 0))
-    return jax.lax.cond(go, run, lambda ls, mb, *_: (ls, mb), learner_state, mb, key, hp)
+    def when_full(ls, mb, key, hp):
+      full = mb.fictional.size >= cfg.batch_size
+      if cfg.update_gate == "mask":  # as the trainer's: computed, applied where full
+        ls, _ = minibatch_updates(learner, ls, mb.fictional, key, hp, n_fictional,
+                                  cfg.batch_size, ready=full)
+        return ls, mb._replace(fictional_updates=mb.fictional_updates
+                               + jnp.where(full, n_fictional, 0))
+      return jax.lax.cond(full, run, lambda ls, mb, *_: (ls, mb), ls, mb, key, hp)
+
+    return jax.lax.cond(imagining(episodes), when_full, lambda ls, mb, *_: (ls, mb),
+                        learner_state, mb, key, hp)
 
   return observe, fictional_updates
 

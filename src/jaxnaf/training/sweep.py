@@ -245,24 +245,31 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
                      f"divides the {per_device} members per device (or 'all'), got "
                      f"{member_batch!r}")
 
-  def over_members(f):
-    """f over the leading member axis of every argument: vmap, or lax.map in groups, per
-    device shard."""
+  def over_members(f, shared: int = 0):
+    """f over the leading member axis of every argument but the last `shared` (the same
+    for every member, unbatched inside): vmap, or lax.map in groups, per device shard."""
     b = member_batch
-    if b == per_device:
-      local = jax.vmap(f)
-    elif b == 1:  # lax.map's batch_size=1 would still vmap (size 1): conds into selects
-      local = lambda *a: jax.lax.map(lambda xs: f(*xs), a)  # noqa: E731
-    else:  # groups of b: [n, ...] -> [n / b, b, ...] (explicit: some leaves have size 0)
-      def local(*a):
-        group = lambda x: x.reshape((x.shape[0] // b, b) + x.shape[1:])  # noqa: E731
-        out = jax.lax.map(lambda xs: jax.vmap(f)(*xs), jax.tree.map(group, a))
-        return jax.tree.map(lambda x: x.reshape((x.shape[0] * b,) + x.shape[2:]), out)
+
+    def local(*a):
+      per, common = a[:len(a) - shared], a[len(a) - shared:]
+      g = lambda *x: f(*x, *common)  # noqa: E731
+      if b == per_device:
+        return jax.vmap(g)(*per)
+      if b == 1:  # lax.map's batch_size=1 would still vmap (size 1): conds into selects
+        return jax.lax.map(lambda xs: g(*xs), per)
+      # groups of b: [n, ...] -> [n / b, b, ...] (explicit: some leaves have size 0)
+      group = lambda x: x.reshape((x.shape[0] // b, b) + x.shape[1:])  # noqa: E731
+      out = jax.lax.map(lambda xs: jax.vmap(g)(*xs), jax.tree.map(group, per))
+      return jax.tree.map(lambda x: x.reshape((x.shape[0] * b,) + x.shape[2:]), out)
     if mesh is None or member_batch == per_device:
       return local  # vmap needs no per-device view: jit partitions it by the shardings
     spec = PartitionSpec(SWEEP_AXIS)
+
+    def specs(*a):
+      return (spec,) * (len(a) - shared) + (PartitionSpec(),) * shared
     # check_vma off: the trainer is written per member; no collectives inside it.
-    return jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    return lambda *a: jax.shard_map(local, mesh=mesh, in_specs=specs(*a), out_specs=spec,
+                                    check_vma=False)(*a)
 
   seeds = jnp.asarray(m.seeds, jnp.int32)
   hp = HParams(*(jnp.asarray(v, jnp.float32) for v in m.hp))
@@ -271,7 +278,14 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
                                                                 for v in m.hp))), sharding)
   keys_init = jit(jax.vmap(jax.random.PRNGKey))
   init_fn = jit(jax.vmap(tr.init))
-  step_fn = jit(over_members(tr.train_step), donate_argnums=0 if donate else ())
+  if getattr(tr, "lockstep", False):  # a trainer of its own may have no such field
+    # Fixed-length episodes: every member has done the same episodes (they start and
+    # step together), so member 0's count is everyone's, unbatched (trainer.Lockstep).
+    def train_step(state):
+      return over_members(tr.train_step, shared=1)(state, state.episodes[0])
+  else:
+    train_step = over_members(tr.train_step)
+  step_fn = jit(train_step, donate_argnums=0 if donate else ())
 
   def init() -> TrainState:
     return init_fn(keys_init(seeds), hp)

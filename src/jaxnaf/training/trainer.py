@@ -79,6 +79,23 @@ class Trainer(NamedTuple):
   # (False where it has none). n is static.
   record: Callable | None = None
   episode_limit: int = 0  # train_step stops each run at this many episodes (0: never)
+  # train_step(state, episodes) also takes the episodes done, as an unbatched [] int32,
+  # where every episode lasts T steps: the members of a sweep then step together (see
+  # `Lockstep`), and sweep.make passes it
+  lockstep: bool = False
+
+
+class Lockstep(NamedTuple):
+  """An env step's counters where every episode lasts T steps: the same for every member
+  of a sweep, which all start together and step together, so the sweep passes them
+  unbatched. Under vmap a cond decided by a batched predicate becomes a select that runs
+  both branches for every member (each step's updates before R fills, Algorithm 2's
+  imagination, fictional updates and refit at every step or episode); decided by these,
+  it stays a cond. The values equal the state's own counters: the run is the same."""
+
+  t: jax.Array  # [] int32: the step's index in its episode
+  episodes: jax.Array  # [] int32: episodes completed before this step (per env: + K each)
+  env_steps: jax.Array  # [] int32: env steps before this step
 
 
 class StepOut(NamedTuple):
@@ -143,7 +160,7 @@ def make(cfg: TrainConfig, episode_scan: bool | None = None,
       cfg=cfg, task=task, learner=learner, init=make_init(cfg, task, learner, alg2),
       train_step=make_train_step(cfg, task, env_step, episode_end, alg2, by_episode, limit),
       evaluate=evaluate, steps_per_chunk=cfg.chunk_episodes * task.horizon,
-      record=record, episode_limit=limit)
+      record=record, episode_limit=limit, lockstep=by_episode)
 
 
 def episode_limit(cfg: TrainConfig) -> int:
@@ -252,14 +269,19 @@ def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mod
     shapes = jax.eval_shape(updates, learner_state, buffer, key, hp)[1]
     return learner_state, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
-  def env_step(state: TrainState, _) -> tuple[TrainState, StepOut]:
+  def env_step(state: TrainState, lock: Lockstep | None) -> tuple[TrainState, StepOut]:
     """Act, step the env(s), store in R, I updates from R. No env is reset here: that, and
-    the end-of-episode work, is `episode_end`'s, with this step's k_reset."""
+    the end-of-episode work, is `episode_end`'s, with this step's k_reset. `lock`: the
+    counters shared by a sweep's members (fixed-length episodes), or None."""
     key, k_noise, k_update, k_reset = jax.random.split(state.key, 4)
     x = state.env_state.obs
+    if lock is None:
+      t, episodes, env_steps = state.t, state.episodes, state.env_steps
+    else:
+      t, episodes, env_steps = jnp.broadcast_to(lock.t, envs_.lead), lock.episodes, lock.env_steps
     # Each env's episode kind (Algorithm 2's iLQG episodes; None without a model).
     use_ilqg = None if state.mb is None else state.mb.use_ilqg
-    u, noise, nxt = act_all(state, state.env_state, state.noise, state.t, use_ilqg,
+    u, noise, nxt = act_all(state, state.env_state, state.noise, t, use_ilqg,
                             envs_.keys(k_noise), noise_scales(cfg, state.hp.noise_scale))
     terminal = nxt.done if task.terminates else jnp.zeros(envs_.lead)
     t_next = state.t + 1
@@ -274,8 +296,11 @@ def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mod
     # are. Its per-step work (B, the model, imagination) precedes this step's updates.
     k_mb, k_fictional = jax.random.split(jax.random.fold_in(k_update, 1))
     mb = alg2.observe(state.mb, k_mb, state.env_state, u, nxt, state.learner, state.hp,
-                      t=state.t, episodes=state.episodes, env_steps=state.env_steps)
-    ready = buffer.size >= cfg.warmup
+                      t=t, episodes=episodes, env_steps=env_steps)
+    if lock is None:
+      ready = buffer.size >= cfg.warmup
+    else:  # R's size, from the shared count: every step stores K (none dropped here)
+      ready = jnp.minimum(env_steps + envs_.k, cfg.buffer_capacity) >= cfg.warmup
     learner_state = state.learner
     if learner.observe is not None:  # a dropped env's x_t is not observed
       learner_state = (learner.observe(learner_state, x) if keep is None
@@ -286,7 +311,7 @@ def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mod
       learner_state, m = jax.lax.cond(ready, updates, no_updates, learner_state, buffer,
                                       k_update, state.hp)
     learner_state, mb = alg2.fictional_updates(mb, k_fictional, learner_state, state.hp,
-                                               state.episodes)
+                                               episodes)
     ret = state.episode_return + nxt.reward
     before, state = state, state._replace(
         learner=learner_state, replay=buffer, env_state=nxt,
@@ -308,12 +333,14 @@ def make_env_step(cfg: TrainConfig, task: envs.Task, learner: Learner, alg2: Mod
                   r=nxt.reward, k_reset=k_reset)
     return state, out
 
-  def episode_end(state: TrainState, k_reset, end=None) -> TrainState:
+  def episode_end(state: TrainState, k_reset, end=None, episodes=None) -> TrainState:
     """Where an episode ends: Algorithm 2's end-of-episode work (every n-th episode the
     refit and iLQG step, the next episode's behaviour), and the env resets. end: [] (or
-    [K]) bool, or None at the last step of fixed-length episodes, which all end there."""
+    [K]) bool, or None at the last step of fixed-length episodes, which all end there;
+    episodes: the count after it, shared by a sweep's members (`Lockstep`), or None."""
     ended = jnp.ones((), bool) if end is None else end
-    mb = alg2.end_episode(state.mb, k_reset, ended, state.episodes, state.learner, state.hp)
+    episodes = state.episodes if episodes is None else episodes
+    mb = alg2.end_episode(state.mb, k_reset, ended, episodes, state.learner, state.hp)
     keys = envs_.keys(k_reset)
     if end is None:
       env_state = envs_.map(task.reset)(keys)
@@ -354,19 +381,30 @@ def make_train_step(cfg: TrainConfig, task: envs.Task, env_step: Callable,
       return state, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
     return jax.lax.cond(state.episodes < episode_limit, run, idle, state)
 
-  def episode(state: TrainState, _):
+  K = cfg.num_envs
+
+  def episode(state: TrainState, done):
     """T steps of a fixed-length episode, then its end: the same computation as T
     `flat_step`s, but the refit (with the iLQG step) and the reset run once per episode,
     not inside every step. Under vmap a `lax.cond` becomes a select running both
-    branches, so in the step they would run on every step for every member."""
-    state, out = jax.lax.scan(env_step, state, None, length=T)
-    return episode_end(state, out.k_reset[-1]), out
+    branches, so in the step they would run on every step for every member. done: the
+    episodes completed before this one, shared by a sweep's members, or None."""
+    if done is None:
+      state, out = jax.lax.scan(env_step, state, None, length=T)
+      return episode_end(state, out.k_reset[-1]), out
+    t = jnp.arange(T, dtype=jnp.int32)
+    lock = Lockstep(t=t, episodes=jnp.broadcast_to(done, (T,)), env_steps=done * T + t * K)
+    state, out = jax.lax.scan(env_step, state, lock)
+    return episode_end(state, out.k_reset[-1], episodes=done + K), out
 
-  def train_step(state: TrainState):
+  def train_step(state: TrainState, episodes=None):
     """Runs steps_per_chunk env steps (episodes_per_chunk * T vector steps); returns the new
-    state and chunk metrics."""
+    state and chunk metrics. episodes: [] int32, the episodes every member has done, where
+    they step together (`Trainer.lockstep`); the result is the same without it."""
     if by_episode:  # every episode is T steps and a chunk is whole episodes
-      state, out = jax.lax.scan(episode, state, None, length=cfg.episodes_per_chunk)
+      done = None if episodes is None else (
+          episodes + K * jnp.arange(cfg.episodes_per_chunk, dtype=jnp.int32))
+      state, out = jax.lax.scan(episode, state, done, length=cfg.episodes_per_chunk)
       out = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), out)
     else:
       state, out = jax.lax.scan(limited_step if episode_limit else flat_step, state, None,
