@@ -13,6 +13,12 @@ complete, so it is neither started again nor left out of its group's table.
     python experiments/pending.py run --limit 5400 --core 1   # 90 minutes of slices on core 1
     python experiments/pending.py run --only gripper-naf --limit 3600
     python experiments/pending.py collect                  # completed runs into experiments/results
+    python experiments/pending.py collect --only fitted --from RUN_DIR   # a run made elsewhere
+
+A run made elsewhere (all its seeds in one vmapped program on a GPU, say, with the run's
+own options and any of `--run-dir`, `--checkpoint-every`, `--devices`, `--threads`,
+`--quiet`, `--update-gate` beside them) is collected with `--from`: its sweep.json must be
+complete and its command the plan's.
 
 `run` resumes the runs already started first, then starts the rest in the plan's order
 (Table 2 on the true dynamics, Figure 2c, Table 1's gripper row), each for what is left of
@@ -241,20 +247,60 @@ def slice_run(run: Run, limit_s: float, core: int | None) -> int:
   return rc
 
 
-def collect(plan=PLAN) -> list[str]:
+# Options of a run's command that change where or how it runs, not what it computes (the
+# update gate: bit for bit the same, tests/test_update_gate.py).
+FREE_OPTS = {"--run-dir", "--checkpoint-every", "--keep-checkpoints", "--devices",
+             "--threads", "--quiet", "--time-limit", "--update-gate", "--member-batch"}
+
+
+def _options(argv) -> dict:
+  """{flag: value or True} of a jaxnaf-sweep command line."""
+  out, argv = {}, list(argv)
+  for i, a in enumerate(argv):
+    if a.startswith("--"):
+      nxt = argv[i + 1] if i + 1 < len(argv) else None
+      out[a] = nxt if nxt is not None and not nxt.startswith("--") else True
+  return out
+
+
+def foreign_error(run: Run, src: str) -> str | None:
+  """Why the run directory `src` is not a complete run of `run`'s command, or None."""
+  try:
+    with open(os.path.join(src, "sweep.json")) as f:
+      saved = json.load(f)
+  except (OSError, ValueError) as e:
+    return f"--from: {src}: no readable sweep.json ({e.__class__.__name__})"
+  if saved.get("status") != "complete":
+    return f"--from: {src}: the sweep is {saved.get('status', 'not complete')!r}, not complete"
+  want, got = _options(run.argv), _options(saved.get("argv", ()))
+  extra = {k: v for k, v in got.items() if k not in FREE_OPTS and want.get(k) != v}
+  missing = {k: v for k, v in want.items() if got.get(k) != v}
+  if extra or missing:
+    return (f"--from: {src} is not {run.group}/{run.name}'s command: "
+            f"it lacks {missing or '{}'} and adds {extra or '{}'}")
+  return None
+
+
+def collect(plan=PLAN, source: str | None = None) -> list[str]:
   """Copies each complete run's outputs into experiments/results and rebuilds the tables of
-  the groups that changed. -> the directories written."""
+  the groups that changed; with `source` (plan: one run), that run directory's instead of
+  the runs root's. -> the directories written."""
   written, groups = [], []
   for run in plan:
-    saved = _sweep_json(run)
+    src = run_dir(run) if source is None else source
+    try:
+      with open(os.path.join(src, "sweep.json")) as f:
+        saved = json.load(f)
+    except (OSError, ValueError):
+      saved = None
     if not saved or saved.get("status") != "complete":
       continue  # not complete here (it may be committed already: nothing to copy)
     dest = committed_dir(run)
     os.makedirs(dest, exist_ok=True)
     for name in KEPT:
-      src = os.path.join(run_dir(run), name)
-      if os.path.exists(src):
-        shutil.copy2(src, os.path.join(dest, name))
+      src_file = os.path.join(src, name)
+      if os.path.exists(src_file):
+        shutil.copy2(src_file, os.path.join(dest, name))
     written.append(dest)
     groups.append(run.group) if run.group not in groups else None
   for group in groups:  # over every committed variant of the group, in the plan's order
@@ -303,6 +349,8 @@ def main(argv=None) -> int:
                  help="run: seconds of slices in all (default: 3600)")
   p.add_argument("--core", type=int, default=None,
                  help="run: pin each slice to this core (taskset); default: not pinned")
+  p.add_argument("--from", dest="source", default="", metavar="RUN_DIR",
+                 help="collect: the run directory of the one run --only names, made elsewhere")
   p.add_argument("--only", default="",
                  help="comma-separated run names (e.g. gripper-naf, table2_true_reacher3_single/imr)")
   args = p.parse_args(argv)
@@ -318,7 +366,13 @@ def main(argv=None) -> int:
   if args.action == "status":
     print_status(plan)
   elif args.action == "collect":
-    for d in collect(plan):
+    if args.source:
+      if len(plan) != 1:
+        p.error("--from: name the one run it holds with --only")
+      err = foreign_error(plan[0], args.source)
+      if err:
+        p.error(err)
+    for d in collect(plan, args.source or None):
       print(f"pending: collected {os.path.relpath(d, REPO)}")
   else:
     end = time.time() + args.limit

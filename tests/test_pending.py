@@ -145,3 +145,36 @@ def test_a_lost_runs_root_loses_nothing_committed(tmp_path, monkeypatch):
   assert pending.rate(first) == (pytest.approx(100.0), "measured over 1 slice(s)")
   kept = [json.loads(x) for x in open(tmp_path / "results" / "slices.jsonl")]
   assert [s["run"].split("/")[1] for s in kept] == [first.name, second.name]
+
+
+def test_collect_from_a_run_made_elsewhere(tmp_path, monkeypatch, capsys):
+  """--from: a complete run of the plan's command (with options that change only where it
+  ran) is collected; another command, or an unfinished run, is refused in one line."""
+  monkeypatch.setenv("JAXNAF_RUNS", str(tmp_path / "runs"))
+  monkeypatch.setattr(pending, "RESULTS", str(tmp_path / "results"))
+  run = [r for r in pending.PLAN if r.group == "fig2c_gripper_single"][1]
+  src = tmp_path / "gpu"
+  src.mkdir()
+
+  def write(status, argv):
+    (src / "sweep.json").write_text(json.dumps({
+        "status": status, "argv": list(argv),
+        "programs": [{"episodes_done": 300, "wall_s": 404.0, "compile_s": 76.0}]}))
+  rows = [f"0,{s},0,{s},0,150,1,-5.0,0,{-9.0 + s}" for s in range(5)]
+  (src / "members.csv").write_text(
+      "program,member,setting,seed,chunk,env_steps,episodes,train_return,imagined,"
+      "test_return\n" + "\n".join(rows) + "\n")
+  argv = [*run.argv, "--checkpoint-every", "1000", "--run-dir", "/tmp/x"]
+  only = ["collect", "--only", f"{run.group}/{run.name}", "--from", str(src)]
+  for status, bad_argv, needle in (
+      ("running", argv, "the sweep is 'running', not complete"),
+      ("complete", [a.replace("130", "100") for a in argv], "is not fig2c_gripper_single/"
+       "fitted's command: it lacks {'--imagination-episodes': '130'}")):
+    write(status, bad_argv)
+    with pytest.raises(SystemExit) as e:
+      pending.main(only)
+    assert e.value.code == 2 and needle in capsys.readouterr().err
+  write("complete", argv)
+  assert pending.main(only) == 0
+  assert pending.committed(run) and pending.state(run) == "complete"
+  assert "| fitted | -7.00 ± 1.96 |" in (tmp_path / "results" / run.group / "results.md").read_text()
