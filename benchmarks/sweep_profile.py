@@ -22,7 +22,9 @@ member; ant by default), one process:
 `--variants` measures several settings side by side in one process, on one device, each
 size with every variant before the next size: `f32` (the default program), `moments-bf16`
 (--adam-moments bf16), `decay-in-adam` (--decay-in-adam), `matmul-bf16` (--precision
-bf16), or several joined by `+`. Each
+bf16), `gate-mask` (--update-gate mask), `per-member` (the gates decided by each member's
+own counters, as selects: sweeps before they passed the shared count), or several joined
+by `+`. Each
 (size, variant) is checked against the device's memory first (memory.check_sweep; set
 JAXNAF_MEMORY_LIMIT to force a limit) and refused in one line if it does not fit.
 
@@ -121,7 +123,10 @@ def trace_summary(trace_dir: str, env_steps: int) -> dict:
 # --variants: each token's TrainConfig fields; a variant joins tokens with '+'.
 VARIANT_FIELDS = {"f32": {}, "moments-bf16": {"adam_moments": "bf16"},
                   "decay-in-adam": {"decay_in_adam": True}, "matmul-bf16": {"precision": "bf16"},
-                  "gate-cond": {"update_gate": "cond"}, "gate-mask": {"update_gate": "mask"}}
+                  "gate-cond": {"update_gate": "cond"}, "gate-mask": {"update_gate": "mask"},
+                  # each member's own counters decide its gates (selects under vmap), as
+                  # before sweeps passed the shared count (sweep.make's lockstep)
+                  "per-member": {"lockstep": False}}
 
 
 def variant_fields(name: str) -> dict:
@@ -257,13 +262,14 @@ def measure(args, n: int, variant: str = "f32") -> dict:
   from jaxnaf.training import memory, sweep, trainer
 
   fields = {"precision": args.precision, **variant_fields(variant)}
+  lockstep = fields.pop("lockstep", True)  # sweep.make's, not a TrainConfig field
   cfg = TrainConfig(env=args.env, algo="naf", horizon=args.horizon,
                     buffer_capacity=args.buffer, batch_size=64, updates_per_step=5,
                     **fields).validate()
   tr = trainer.make(cfg)
   m = sweep.members([HParams()], range(n))
-  sw = sweep.make(tr, m, member_batch="all")
-  out = {"members": n, "variant": variant, "precision": cfg.precision,
+  sw = sweep.make(tr, m, member_batch="all", lockstep=lockstep)
+  out = {"members": n, "variant": variant, "lockstep": lockstep, "precision": cfg.precision,
          "adam_moments": cfg.adam_moments, "decay_in_adam": cfg.decay_in_adam,
          "update_gate": cfg.update_gate,
          "device": str(jax.devices()[0]),

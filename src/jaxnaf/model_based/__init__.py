@@ -197,9 +197,9 @@ def _make_imagination(cfg, task, learner, model: Model):
 
   def fictional_updates(mb: ModelBasedState, key, learner_state, hp, episodes):
     """I * l updates from R_f while imagination is on and R_f holds a minibatch. Two
-    conds: whether imagination is on is decided by the episode count (shared by a sweep's
-    members, so not a select: after imagination_episodes nothing runs), whether R_f holds
-    a batch by each member's R_f."""
+    conds: whether a model exists and imagination is on is decided by the episode count
+    (shared by a sweep's members, so not a select: before the first refit and after
+    imagination_episodes nothing runs), whether R_f holds a batch by each member's R_f."""
     def run(ls, mb, key, hp):
       ls, _ = minibatch_updates(learner, ls, mb.fictional, key, hp, n_fictional,
                                 cfg.batch_size)
@@ -214,8 +214,9 @@ def _make_imagination(cfg, task, learner, model: Model):
                                + jnp.where(full, n_fictional, 0))
       return jax.lax.cond(full, run, lambda ls, mb, *_: (ls, mb), ls, mb, key, hp)
 
-    return jax.lax.cond(imagining(episodes), when_full, lambda ls, mb, *_: (ls, mb),
-                        learner_state, mb, key, hp)
+    # R_f stays empty until a model exists (imagination waits for it): gated on that too
+    on = (episodes >= n) & imagining(episodes)
+    return jax.lax.cond(on, when_full, lambda ls, mb, *_: (ls, mb), learner_state, mb, key, hp)
 
   return observe, fictional_updates
 

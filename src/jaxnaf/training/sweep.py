@@ -42,6 +42,7 @@ imagination). So "auto" is b = 1 on CPU devices and b = N elsewhere.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import time
 from collections.abc import Callable, Sequence
@@ -210,14 +211,58 @@ def default_member_batch(n_per_device: int, platform: str | None = None) -> int:
   return 1 if platform == "cpu" else n_per_device
 
 
+def resolve_member_batch(member_batch: int | str, per_device: int) -> int:
+  """"auto" / "all" / an int -> the members each device vmaps at once; a bad one raises."""
+  if member_batch in ("auto", "all"):
+    member_batch = default_member_batch(per_device) if member_batch == "auto" else per_device
+  if (not isinstance(member_batch, int) or not 1 <= member_batch <= per_device
+      or per_device % member_batch):
+    raise ValueError(f"member_batch: expected 'auto' or an int in [1, {per_device}] that "
+                     f"divides the {per_device} members per device (or 'all'), got "
+                     f"{member_batch!r}")
+  return member_batch
+
+
+def member_map(f: Callable, shared: int = 0, *, member_batch: int, per_device: int,
+               mesh: Mesh | None) -> Callable:
+  """f over the leading member axis of every argument but the last `shared` (the same
+  for every member, unbatched inside): vmap, or lax.map in groups of member_batch, per
+  device shard (shard_map where a mesh holds the members and they are looped)."""
+  b = member_batch
+
+  def local(*a):
+    per, common = a[:len(a) - shared], a[len(a) - shared:]
+    g = lambda *x: f(*x, *common)  # noqa: E731
+    if b == per_device:
+      return jax.vmap(g)(*per)
+    if b == 1:  # lax.map's batch_size=1 would still vmap (size 1): conds into selects
+      return jax.lax.map(lambda xs: g(*xs), per)
+    # groups of b: [n, ...] -> [n / b, b, ...] (explicit: some leaves have size 0)
+    group = lambda x: x.reshape((x.shape[0] // b, b) + x.shape[1:])  # noqa: E731
+    out = jax.lax.map(lambda xs: jax.vmap(g)(*xs), jax.tree.map(group, per))
+    return jax.tree.map(lambda x: x.reshape((x.shape[0] * b,) + x.shape[2:]), out)
+  if mesh is None or member_batch == per_device:
+    return local  # vmap needs no per-device view: jit partitions it by the shardings
+  spec = PartitionSpec(SWEEP_AXIS)
+
+  def specs(*a):
+    return (spec,) * (len(a) - shared) + (PartitionSpec(),) * shared
+  # check_vma off: the trainer is written per member; no collectives inside it.
+  return lambda *a: jax.shard_map(local, mesh=mesh, in_specs=specs(*a), out_specs=spec,
+                                  check_vma=False)(*a)
+
+
 def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members: bool = True,
-         donate: bool = True, member_batch: int | str = "auto") -> Sweep:
+         donate: bool = True, member_batch: int | str = "auto", lockstep: bool = True) -> Sweep:
   """Compiles nothing yet; returns jitted init / train_step / evaluate over the members.
 
   mesh: "auto" lays the members over all local devices (none when there is one device);
   None runs unsharded on the default device; or a Mesh with a `sweep` axis.
   member_batch: members each device trains at once (see the module docstring): an int in
   [1, members per device], "all" or "auto".
+  lockstep: pass the members' shared episode count where the trainer takes it
+  (`trainer.Lockstep`; False: each member's own counters decide its gates, as selects
+  under vmap: the same numbers, for benchmarks to compare).
   """
   if isinstance(mesh, str):
     mesh = make_mesh(n_members=m.n) if len(jax.devices()) > 1 else None
@@ -237,39 +282,10 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
     sharding = None
     jit = jax.jit
   per_device = m.n // (1 if mesh is None else mesh.shape[SWEEP_AXIS])
-  if member_batch in ("auto", "all"):
-    member_batch = default_member_batch(per_device) if member_batch == "auto" else per_device
-  if (not isinstance(member_batch, int) or not 1 <= member_batch <= per_device
-      or per_device % member_batch):
-    raise ValueError(f"member_batch: expected 'auto' or an int in [1, {per_device}] that "
-                     f"divides the {per_device} members per device (or 'all'), got "
-                     f"{member_batch!r}")
+  member_batch = resolve_member_batch(member_batch, per_device)
 
-  def over_members(f, shared: int = 0):
-    """f over the leading member axis of every argument but the last `shared` (the same
-    for every member, unbatched inside): vmap, or lax.map in groups, per device shard."""
-    b = member_batch
-
-    def local(*a):
-      per, common = a[:len(a) - shared], a[len(a) - shared:]
-      g = lambda *x: f(*x, *common)  # noqa: E731
-      if b == per_device:
-        return jax.vmap(g)(*per)
-      if b == 1:  # lax.map's batch_size=1 would still vmap (size 1): conds into selects
-        return jax.lax.map(lambda xs: g(*xs), per)
-      # groups of b: [n, ...] -> [n / b, b, ...] (explicit: some leaves have size 0)
-      group = lambda x: x.reshape((x.shape[0] // b, b) + x.shape[1:])  # noqa: E731
-      out = jax.lax.map(lambda xs: jax.vmap(g)(*xs), jax.tree.map(group, per))
-      return jax.tree.map(lambda x: x.reshape((x.shape[0] * b,) + x.shape[2:]), out)
-    if mesh is None or member_batch == per_device:
-      return local  # vmap needs no per-device view: jit partitions it by the shardings
-    spec = PartitionSpec(SWEEP_AXIS)
-
-    def specs(*a):
-      return (spec,) * (len(a) - shared) + (PartitionSpec(),) * shared
-    # check_vma off: the trainer is written per member; no collectives inside it.
-    return lambda *a: jax.shard_map(local, mesh=mesh, in_specs=specs(*a), out_specs=spec,
-                                    check_vma=False)(*a)
+  over_members = functools.partial(member_map, member_batch=member_batch,
+                                   per_device=per_device, mesh=mesh)
 
   seeds = jnp.asarray(m.seeds, jnp.int32)
   hp = HParams(*(jnp.asarray(v, jnp.float32) for v in m.hp))
@@ -278,7 +294,7 @@ def make(tr: Trainer, m: Members, mesh: Mesh | None | str = "auto", pad_members:
                                                                 for v in m.hp))), sharding)
   keys_init = jit(jax.vmap(jax.random.PRNGKey))
   init_fn = jit(jax.vmap(tr.init))
-  if getattr(tr, "lockstep", False):  # a trainer of its own may have no such field
+  if lockstep and getattr(tr, "lockstep", False):  # a trainer of its own may have none
     # Fixed-length episodes: every member has done the same episodes (they start and
     # step together), so member 0's count is everyone's, unbatched (trainer.Lockstep).
     def train_step(state):
