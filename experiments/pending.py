@@ -13,6 +13,7 @@ complete, so it is neither started again nor left out of its group's table.
     python experiments/pending.py run --limit 5400 --core 1   # 90 minutes of slices on core 1
     python experiments/pending.py run --only gripper-naf --limit 3600
     python experiments/pending.py collect                  # completed runs into experiments/results
+    python experiments/pending.py command --only fitted     # its command, to run it elsewhere
     python experiments/pending.py collect --only fitted --from RUN_DIR   # a run made elsewhere
 
 A run made elsewhere (all its seeds in one vmapped program on a GPU, say, with the run's
@@ -344,7 +345,8 @@ def rebuild(group: str, done: list[Run]) -> None:
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("action", nargs="?", default="status", choices=("status", "run", "collect"))
+  p.add_argument("action", nargs="?", default="status",
+                 choices=("status", "run", "collect", "command"))
   p.add_argument("--limit", type=float, default=3600,
                  help="run: seconds of slices in all (default: 3600)")
   p.add_argument("--core", type=int, default=None,
@@ -365,6 +367,11 @@ def main(argv=None) -> int:
     p.error(f"--limit: must exceed {MARGIN_S} s (a slice's compile and final checkpoint)")
   if args.action == "status":
     print_status(plan)
+  elif args.action == "command":  # each pending run whole, in one go (a GPU vmaps its seeds)
+    for run in plan:
+      if state(run) != "complete":
+        print(shlex.join(["python", "-m", "jaxnaf.cli.sweep", *run.argv, "--checkpoint-every",
+                          "1000", "--run-dir", f"runs/{run.group}-{run.name}"]))
   elif args.action == "collect":
     if args.source:
       if len(plan) != 1:

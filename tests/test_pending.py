@@ -2,6 +2,7 @@
 
 import json
 import os
+import shlex
 
 import pytest
 
@@ -178,3 +179,18 @@ def test_collect_from_a_run_made_elsewhere(tmp_path, monkeypatch, capsys):
   assert pending.main(only) == 0
   assert pending.committed(run) and pending.state(run) == "complete"
   assert "| fitted | -7.00 ± 1.96 |" in (tmp_path / "results" / run.group / "results.md").read_text()
+
+
+def test_command_prints_what_collect_from_accepts(tmp_path, monkeypatch, capsys):
+  """`command` gives each pending run's whole command; a run directory made by it passes
+  collect --from's check (the plan's options, nothing else that changes the numbers)."""
+  monkeypatch.setenv("JAXNAF_RUNS", str(tmp_path / "runs"))
+  monkeypatch.setattr(pending, "RESULTS", str(tmp_path / "results"))
+  run = [r for r in pending.PLAN if r.group == "fig2c_gripper_single"][2]
+  assert pending.main(["command", "--only", f"{run.group}/{run.name}"]) == 0
+  line = capsys.readouterr().out.strip()
+  argv = shlex.split(line)[3:]
+  assert argv[:len(run.argv)] == list(run.argv)
+  (tmp_path / "x").mkdir()
+  (tmp_path / "x" / "sweep.json").write_text(json.dumps({"status": "complete", "argv": argv}))
+  assert pending.foreign_error(run, str(tmp_path / "x")) is None
