@@ -2,6 +2,7 @@
 and the update profile's parts and XLA's FLOP count are consistent with the update."""
 
 import json
+import os
 
 from jaxnaf import envs
 from jaxnaf.cli import bench
@@ -82,3 +83,35 @@ def test_gpu_flags_refuses_an_unknown_variant(capsys):
   assert gf.main(["--variants", "default,graphs"]) == 2
   err = capsys.readouterr().err.strip()
   assert err.count("\n") == 0 and "unknown variant(s) graphs" in err
+
+
+def test_sweep_bound_recovers_a_known_step_cost(tmp_path):
+  """benchmarks/sweep_bound.py: vector-step times made from T(N) = L + c N are fitted back
+  to L and c, and the caps follow (L alone: N / L; c alone: 1 / c); the committed bound
+  JSON is what the script writes from the committed profile."""
+  from conftest import load_experiment
+
+  sb = load_experiment("sweep_bound", "benchmarks")
+  L, c = 2.5, 0.02  # ms, ms a member
+  res = [{"members": n, "variant": "v", "vector_step_ms": L + c * n} for n in (64, 256, 1024)]
+  (row,) = sb.bound(res, target=100_000, members=256)
+  assert abs(row["fixed_ms_per_vector_step"] - L) < 1e-9
+  assert abs(row["us_per_member_env_step"] - c * 1e3) < 1e-9
+  at = row["at_256"]
+  assert abs(at["fixed_alone_caps_env_steps_per_s"] - 256 / L * 1e3) < 1e-6
+  assert abs(at["per_member_alone_caps_env_steps_per_s"] - 1 / c * 1e3) < 1e-6
+  assert abs(at["needs_us_per_member_at_this_fixed"] - (2.56 - L) / 256 * 1e3) < 1e-9
+  assert sb.bound(res[:1], 100_000, 256) == []  # one member count: nothing to fit
+
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  out = tmp_path / "bound.json"
+  src = "benchmarks/results/gpu_ant_sweep_update_gate.json"
+  cwd = os.getcwd()
+  try:
+    os.chdir(root)
+    assert sb.main([src, "--target", "100000", "--members", "256", "--out", str(out)]) == 0
+  finally:
+    os.chdir(cwd)
+  with open(os.path.join(root, "benchmarks/results/gpu_ant_sweep_bound.json")) as f:
+    committed = json.load(f)
+  assert json.loads(out.read_text())["variants"] == committed["variants"]
