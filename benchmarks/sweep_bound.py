@@ -19,6 +19,7 @@ the JSON's.
 
 import argparse
 import json
+import os
 import sys
 
 
@@ -103,14 +104,13 @@ def main(argv=None) -> int:
           f"{r['fixed_ms_per_vector_step']:5.2f} {r['us_per_member_env_step']:6.2f} "
           f"{meas or float('nan'):7.0f} {a['fixed_alone_caps_env_steps_per_s']:8.0f} "
           f"{a['per_member_alone_caps_env_steps_per_s']:8.0f}")
-  if args.out:
-    doc = {"command": "python benchmarks/sweep_bound.py " + " ".join(argv or sys.argv[1:]),
-           "source": {"file": args.profile, "command": prof.get("command"),
-                      "machine": prof.get("machine")},
-           "model": "T(N) = L + c N, least squares per variant", "variants": rows}
-    with open(args.out, "w") as f:
-      json.dump(doc, f, indent=2)
-      f.write("\n")
+  sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
+  from jaxnaf.infra.machine import write_report
+
+  write_report(args.out, {
+      "command": "python benchmarks/sweep_bound.py " + " ".join(argv or sys.argv[1:]),
+      "source": {"file": args.profile, "command": prof.get("command")},
+      "model": "T(N) = L + c N, least squares per variant", "variants": rows})
   return 0
 
 
