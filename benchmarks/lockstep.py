@@ -10,7 +10,8 @@ two programs train the same numbers (tests/test_lockstep.py); this measures thei
 
 Phases, each timed over --repeats chunks of one episode (median) from the same saved state
 (the state is not donated, so each variant and repeat starts from it; the programs are
-compiled first; --warm runs an untimed chunk before, since a program's first call from a
+compiled first; --looped adds the members one at a time, lax.map with the shared count,
+as a sweep runs on a CPU by default; --warm runs an untimed chunk before, since a program's first call from a
 state pays one-off costs): `before-ready` (R not
 yet holding a batch: the first chunk), `imagining` (after the first refit, imagination
 on), `after-imagination` (past imagination_episodes). Writes JSON to --out.
@@ -39,6 +40,8 @@ def measure(args) -> dict:
   m = sweep.members([HParams()], range(args.members))
   sws = {name: sweep.make(tr, m, mesh=None, member_batch="all", donate=False, lockstep=lock)
          for name, lock in (("per-member", False), ("lockstep", True))}
+  if args.looped:  # the CPU default: members one at a time (lax.map), each gate a cond
+    sws["looped"] = sweep.make(tr, m, mesh=None, member_batch=1, donate=False, lockstep=True)
   first = sws["lockstep"]
   state = first.init()
   steps, out = {}, {"config": {"env": cfg.env, "model": cfg.model, "members": args.members,
@@ -72,9 +75,14 @@ def measure(args) -> dict:
       row[name] = {"chunk_s": float(np.median(times)),
                    "env_steps_per_s": args.members * tr.steps_per_chunk / float(np.median(times))}
     row["speedup"] = row["per-member"]["chunk_s"] / row["lockstep"]["chunk_s"]
+    looped = ""
+    if "looped" in row:  # > 1: the loop is faster than the vmapped lockstep
+      row["looped_vs_lockstep"] = row["lockstep"]["chunk_s"] / row["looped"]["chunk_s"]
+      looped = (f", looped {row['looped']['chunk_s'] * 1e3:.0f} ms "
+                f"({row['looped_vs_lockstep']:.2f}x lockstep's)")
     phases[phase] = row
     print(f"{phase}: per-member {row['per-member']['chunk_s'] * 1e3:.0f} ms, lockstep "
-          f"{row['lockstep']['chunk_s'] * 1e3:.0f} ms a chunk ({row['speedup']:.2f}x)",
+          f"{row['lockstep']['chunk_s'] * 1e3:.0f} ms a chunk ({row['speedup']:.2f}x){looped}",
           flush=True)
   out["phases"] = phases
   return out
@@ -92,6 +100,8 @@ def main(argv=None) -> int:
   p.add_argument("--repeats", type=int, default=1)
   p.add_argument("--warm", action="store_true",
                  help="an untimed chunk per variant and phase before the timed ones")
+  p.add_argument("--looped", action="store_true",
+                 help="also the members one at a time (member batch 1, CPU's default)")
   p.add_argument("--out", default="")
   args = p.parse_args(argv)
   sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))

@@ -12,6 +12,7 @@ complete, so it is neither started again nor left out of its group's table.
     python experiments/pending.py                          # what is done, what is left
     python experiments/pending.py run --limit 5400 --core 1   # 90 minutes of slices on core 1
     python experiments/pending.py run --only gripper-naf --limit 3600
+    python experiments/pending.py run --only gripper-naf --core 0,1 --devices 2 --limit 9000
     python experiments/pending.py collect                  # completed runs into experiments/results
     python experiments/pending.py command --only fitted     # its command, to run it elsewhere
     python experiments/pending.py collect --only fitted --from RUN_DIR   # a run made elsewhere
@@ -207,7 +208,7 @@ def status(plan=PLAN) -> list[list]:
 
 def print_status(plan=PLAN) -> None:
   rows = status(plan)
-  head = ["run", "state", "episodes", "episodes/h on one core", "hours left"]
+  head = ["run", "state", "episodes", "episodes/h (its slices, or one core)", "hours left"]
   widths = [max(len(str(r[i])) for r in [head, *rows]) for i in range(len(head))]
   for r in [head, ["-" * w for w in widths], *rows]:
     print("  ".join(str(c).ljust(w) for c, w in zip(r, widths)).rstrip())
@@ -216,19 +217,23 @@ def print_status(plan=PLAN) -> None:
         f"{total:.1f} core-hours left at these rates (runs in {runs_root()})")
 
 
-def command(run: Run, limit_s: float, core: int | None) -> list[str]:
-  """The slice's command: a resume where the run has started, else its start."""
+def command(run: Run, limit_s: float, core: str | None, devices: int = 1) -> list[str]:
+  """The slice's command: a resume where the run has started (on the devices it started
+  with: the sweep keeps its command), else its start on `devices` CPU devices (one core
+  each: `core` should name as many)."""
   sweep = [sys.executable, "-m", "jaxnaf.cli.sweep"]
   limit = ["--time-limit", str(int(limit_s))]
   pin = ["taskset", "-c", str(core)] if core is not None and shutil.which("taskset") else []
   if state(run) == "not started":
-    return [*pin, *sweep, *run.argv, *RUN_OPTS, *limit, "--run-dir", run_dir(run)]
+    opts = list(RUN_OPTS)
+    opts[opts.index("--devices") + 1] = str(devices)
+    return [*pin, *sweep, *run.argv, *opts, *limit, "--run-dir", run_dir(run)]
   return [*pin, *sweep, "--resume", run_dir(run), *limit, "--quiet"]
 
 
-def slice_run(run: Run, limit_s: float, core: int | None) -> int:
+def slice_run(run: Run, limit_s: float, core: str | None, devices: int = 1) -> int:
   """One slice of `run`, at most limit_s (plus MARGIN_S); the ledger gets its figures."""
-  cmd = command(run, limit_s, core)
+  cmd = command(run, limit_s, core, devices)
   os.makedirs(os.path.join(runs_root(), "logs"), exist_ok=True)
   log = os.path.join(runs_root(), "logs", f"{run.group}-{run.name}.log")
   before, t0 = episodes_done(run), time.time()
@@ -239,7 +244,8 @@ def slice_run(run: Run, limit_s: float, core: int | None) -> int:
     f.flush()
     rc = subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=REPO)
   entry = {"run": f"{run.group}/{run.name}", "start": t0, "wall_s": time.time() - t0,
-           "episodes_before": before, "episodes_after": episodes_done(run), "rc": rc}
+           "episodes_before": before, "episodes_after": episodes_done(run), "rc": rc,
+           "cores": core}
   with open(os.path.join(runs_root(), "slices.jsonl"), "a") as f:
     f.write(json.dumps(entry) + "\n")
   print(f"pending: {run.group}/{run.name}: episodes {before:.0f} -> "
@@ -349,8 +355,12 @@ def main(argv=None) -> int:
                  choices=("status", "run", "collect", "command"))
   p.add_argument("--limit", type=float, default=3600,
                  help="run: seconds of slices in all (default: 3600)")
-  p.add_argument("--core", type=int, default=None,
-                 help="run: pin each slice to this core (taskset); default: not pinned")
+  p.add_argument("--core", default=None,
+                 help="run: pin each slice to these cores (taskset -c: 1, or 0,1); "
+                      "default: not pinned")
+  p.add_argument("--devices", type=int, default=1,
+                 help="run: CPU devices (one core each) for a run it starts, its members "
+                      "split over them (a resume keeps the run's own); default: 1")
   p.add_argument("--from", dest="source", default="", metavar="RUN_DIR",
                  help="collect: the run directory of the one run --only names, made elsewhere")
   p.add_argument("--only", default="",
@@ -390,7 +400,7 @@ def main(argv=None) -> int:
         break
       if state(run) == "complete":
         continue
-      slice_run(run, left, args.core)
+      slice_run(run, left, args.core, args.devices)
       if state(run) == "complete":
         for d in collect(tuple(r for r in PLAN if r.group == run.group)):
           print(f"pending: collected {os.path.relpath(d, REPO)}")

@@ -67,8 +67,14 @@ def test_commands_start_then_resume(tmp_path, monkeypatch):
   start = pending.command(run, 600, core=None)
   assert start[-2:] == ["--run-dir", str(tmp_path / run.group / run.name)]
   assert "--time-limit" in start and start[start.index("--time-limit") + 1] == "600"
+  assert start[start.index("--devices") + 1] == "1"
+  two = pending.command(run, 600, core="0,1", devices=2)
+  assert two[two.index("--devices") + 1] == "2" and start.count("--devices") == 1
+  if two[0] == "taskset":
+    assert two[:3] == ["taskset", "-c", "0,1"]
   _fake_run(tmp_path, run, "running", 5.0)
-  resume = pending.command(run, 900, core=None)
+  resume = pending.command(run, 900, core=None, devices=2)
+  assert "--devices" not in resume  # a resume keeps the devices the run started with
   assert resume[resume.index("--resume") + 1] == str(tmp_path / run.group / run.name)
   assert os.path.basename(resume[0]).startswith("python") or "python" in resume[0]
 
