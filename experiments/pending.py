@@ -227,6 +227,8 @@ def command(run: Run, limit_s: float, core: str | None, devices: int = 1) -> lis
   if state(run) == "not started":
     opts = list(RUN_OPTS)
     opts[opts.index("--devices") + 1] = str(devices)
+    if devices > 1:  # one single-threaded device per core ('1' pins the process to one)
+      opts[opts.index("--threads") + 1] = "flags1"
     return [*pin, *sweep, *run.argv, *opts, *limit, "--run-dir", run_dir(run)]
   return [*pin, *sweep, "--resume", run_dir(run), *limit, "--quiet"]
 

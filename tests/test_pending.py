@@ -70,6 +70,7 @@ def test_commands_start_then_resume(tmp_path, monkeypatch):
   assert start[start.index("--devices") + 1] == "1"
   two = pending.command(run, 600, core="0,1", devices=2)
   assert two[two.index("--devices") + 1] == "2" and start.count("--devices") == 1
+  assert two[two.index("--threads") + 1] == "flags1"  # '1' would pin both to one core
   if two[0] == "taskset":
     assert two[:3] == ["taskset", "-c", "0,1"]
   _fake_run(tmp_path, run, "running", 5.0)
