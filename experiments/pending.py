@@ -77,8 +77,10 @@ def _fig2c(label, *flags):  # Figure 2c on gripper_single: 5 seeds, 300 episodes
 def _table1(algo, lr):  # Table 1's gripper row at the paper's 2,420 episodes (table1_paper.sh)
   argv = ("--env", "gripper", "--algo", algo, "--seeds", "5", "--lr", lr, "--noise", "0.3",
           "--episodes", "2420", "--eval-every", "10", "--buffer-capacity", "100000")
-  # 140 env-steps/s for 5 members (gripper_mobile's sweep), T = 150: ~670 episodes an hour
-  return Run("table1_paper", f"gripper-{algo}", argv, 2420, 670.0)
+  # NAF on gripper alone: 122 env-steps/s on one core (benchmarks/results/cpu_gripper_naf.json),
+  # 5 members looped, T = 150: ~585 episodes an hour (~4.1 h); on two CPU devices (3 + 3
+  # padded) ~975 (~2.5 h). DDPG's update is cheaper: an upper bound for it.
+  return Run("table1_paper", f"gripper-{algo}", argv, 2420, 585.0)
 
 
 PLAN = (
