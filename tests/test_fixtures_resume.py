@@ -10,8 +10,11 @@ last) and `JAXNAF_CRASH_AT=5 jaxnaf-sweep <crash_points.SWEEP> --run-dir D` (kil
 before checkpoint 4 of 4, so checkpoint 2 is the one resumed); .lock removed from both.
 The expected numbers are those of the uninterrupted runs of the same commands with that
 same code (summary.json and summary.csv of `crash_points.points("train"|"sweep", D)`, run
-outside pytest). The resumes run with XLA's default flags, as a user's would: the suite's
-fast-compile flags (conftest.TEST_XLA_FLAGS) round differently.
+outside pytest), on an AVX2 CPU (Zen 3). The resumes run with XLA's default flags, as a
+user's would: the suite's fast-compile flags (conftest.TEST_XLA_FLAGS) round differently.
+Counts must match exactly and returns to conftest.assert_pinned's 1e-3 (relative): on
+another CPU (AVX-512's dot orders) the same resume rounds a few ulps apart, where a resume
+that lost or repeated anything (replay, PRNG, optimiser state) moves the first digits.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import os
 import shutil
 
 import crash_points
-from conftest import TEST_XLA_FLAGS
+from conftest import TEST_XLA_FLAGS, assert_pinned
 
 FIXTURES = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fixtures")
 
@@ -48,7 +51,10 @@ def test_train_run_resumes_to_the_uninterrupted_numbers(tmp_path):
   run_dir = _resume("train", "train-lqr-stopped", tmp_path)
   with open(os.path.join(run_dir, "summary.json")) as f:
     summary = json.load(f)
-  assert {k: summary[k] for k in TRAIN} == TRAIN
+  exact = [k for k, v in TRAIN.items() if not k.endswith("_return")]
+  assert {k: summary[k] for k in exact} == {k: TRAIN[k] for k in exact}
+  returns = [k for k in TRAIN if k.endswith("_return")]
+  assert_pinned([summary[k] for k in returns], [TRAIN[k] for k in returns], "train resume")
   with open(os.path.join(run_dir, "metrics.csv"), newline="") as f:
     assert len(list(csv.DictReader(f))) == 6
 
@@ -60,4 +66,6 @@ def test_sweep_resumes_to_the_uninterrupted_numbers(tmp_path):
   with open(os.path.join(run_dir, "summary.csv"), newline="") as f:
     got = {r["member"]: (r["lr"], r["best_test_return"], r["final_test_return"])
            for r in csv.DictReader(f)}
-  assert got == SWEEP
+  assert {m: v[0] for m, v in got.items()} == {m: v[0] for m, v in SWEEP.items()}
+  assert_pinned([float(x) for m in sorted(got) for x in got[m][1:]],
+                [float(x) for m in sorted(SWEEP) for x in SWEEP[m][1:]], "sweep resume")
