@@ -40,6 +40,7 @@ import time
 PAPER = {
     "none": "baseline",
     "fitted": "2-5x fewer episodes than none (single-target reacher, gripper)",
+    "fitted-gmm": "2-5x fewer episodes than none (single-target reacher, gripper)",
     "true": "~1.6x fewer (3-joint reacher: 740 -> 450 episodes)",
     "nn": "no gain over none",
     # Figure 2a (true dynamics) and section 6.2: iLQG-guided off-policy exploration alone
