@@ -201,3 +201,31 @@ def test_command_prints_what_collect_from_accepts(tmp_path, monkeypatch, capsys)
   (tmp_path / "x").mkdir()
   (tmp_path / "x" / "sweep.json").write_text(json.dumps({"status": "complete", "argv": argv}))
   assert pending.foreign_error(run, str(tmp_path / "x")) is None
+
+
+def test_divergence_table_finds_bars_and_q_above_the_ceiling(tmp_path, capsys):
+  """experiments/divergence.py: per seed the first test reaching each bar and the first
+  chunk whose mean Q exceeds the ceiling; a variant without members.csv says so; a
+  variant without evals.csv is one line."""
+  div = load_experiment("divergence")
+  for v, tests, qs in (("a", [-30, -20, -15, -14], [-1, -2, 3, 5]),
+                       ("b", [-30, -29, -28, -27], [-1, -1, -1, -1])):
+    d = tmp_path / v
+    d.mkdir()
+    with open(d / "evals.csv", "w") as f:
+      f.write("member,seed,episodes,test_return\n")
+      for m in (0, 1):
+        for i, t in enumerate(tests):
+          f.write(f"{m},{m + 7},{10 * i + 1},{t if m == 0 else t - 100}\n")
+    if v == "a":
+      with open(d / "members.csv", "w") as f:
+        f.write("member,episodes,q\n")
+        for m in (0, 1):
+          for i, q in enumerate(qs):
+            f.write(f"{m},{i + 1},{q if m == 1 else -1}\n")
+  out = div.table(str(tmp_path), ["a", "b"], [-15.0, -29.5], 0.0).splitlines()
+  assert out[2] == "| a | 1: 21 | 1: 11 | 1: seed 8 (3) |"
+  assert out[3] == "| b | 0 | 1: 11 | (not kept) |"
+  with pytest.raises(SystemExit) as e:
+    div.main([str(tmp_path), "--variants", "a,c"])
+  assert e.value.code == 2 and "no evals.csv for c" in capsys.readouterr().err
