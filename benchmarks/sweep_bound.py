@@ -56,7 +56,6 @@ def bound(results: list[dict], target: float, members: int) -> list[dict]:
                    for n, t in sorted(pts)],
         "fixed_ms_per_vector_step": L,
         "us_per_member_env_step": c * 1e3,
-        "limit_env_steps_per_s": 1e3 / c if c > 0 else float("inf"),
         f"at_{members}": {
             "measured_env_steps_per_s": measured.get(members),
             "share_of_limit": (measured[members] * c / 1e3) if members in measured else None,
@@ -90,8 +89,8 @@ def main(argv=None) -> int:
   rows = bound(prof["results"], args.target, args.members)
   if not rows:
     p.error(f"{args.profile}: no variant measured at two or more member counts")
-  at = f"at_{args.members}"
   n = args.members
+  at = f"at_{n}"
   print(f"T(N) = L + c N per vector step; at N = {n}: the measured rate, and what L alone "
         f"(c = 0) and c alone (L = 0) would allow; the target {args.target:,.0f}/s needs "
         f"T({n}) <= {n / args.target * 1e3:.2f} ms")
